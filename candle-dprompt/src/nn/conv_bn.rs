@@ -222,10 +222,11 @@ impl ConvBnConfig {
 }
 
 /// The eval-mode parameters: BN folded in, and their fast-kernel layout once prepared.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 struct EvalParams {
-    weight: Tensor,
-    bias: Option<Tensor>,
+    /// The folded weight and bias; dropped once a prepared fast conv holds them in its own
+    /// layout (keeping both made every conv weight of the model resident twice more).
+    folded: Option<(Tensor, Option<Tensor>)>,
     /// `None`: not prepared yet; `Some(None)`: the fast kernels do not apply.
     fast: Option<Option<PreparedConv>>,
 }
@@ -357,8 +358,11 @@ impl ConvBn {
             imp: ConvImpl::default(),
         };
         if !out.trainable_params {
-            let p = out.compute_eval_params()?;
-            *out.write_cache() = Some(p);
+            // Fold and prepare once, now: the frozen layer's forwards only read the cache.
+            match out.imp {
+                ConvImpl::Fast(_) => drop(out.eval_fast()?),
+                ConvImpl::Candle => drop(out.eval_params()?),
+            }
         }
         Ok(out)
     }
@@ -411,35 +415,30 @@ impl ConvBn {
     /// The eval-mode weight and bias: the BatchNorm folded in, `w' = w * s` on the output
     /// channel axis (dim 0, or dim 1 for a transposed conv), `b' = beta + (b - mean) * s`,
     /// `s = gamma / sqrt(var + eps)`; computed in f64 for f32 layers.
+    /// Cached while no prepared fast conv replaces them (then recomputed on each call).
     pub fn eval_params(&self) -> Result<(Tensor, Option<Tensor>)> {
-        let p = self.cached_eval_params()?;
-        Ok((p.weight, p.bias))
+        let fast_prepared = match self.read_cache().as_ref() {
+            Some(EvalParams {
+                folded: Some(f), ..
+            }) => return Ok(f.clone()),
+            Some(p) => matches!(p.fast, Some(Some(_))),
+            None => false,
+        };
+        let folded = self.compute_folded()?;
+        if !self.trainable_params && !fast_prepared {
+            let mut cache = self.write_cache();
+            cache.get_or_insert_with(EvalParams::default).folded = Some(folded.clone());
+        }
+        Ok(folded)
     }
 
-    /// The eval parameters from the cache, else computed (and cached when nothing trains).
-    fn cached_eval_params(&self) -> Result<EvalParams> {
-        if let Some(p) = self.read_cache().as_ref() {
-            return Ok(p.clone());
-        }
-        let p = self.compute_eval_params()?;
-        if !self.trainable_params {
-            *self.write_cache() = Some(p.clone());
-        }
-        Ok(p)
-    }
-
-    fn compute_eval_params(&self) -> Result<EvalParams> {
-        let (weight, bias) = match self.bn {
+    fn compute_folded(&self) -> Result<(Tensor, Option<Tensor>)> {
+        Ok(match self.bn {
             None => (self.weight.clone(), self.bias.clone()),
             Some(_) => {
                 let (w, b) = self.fold()?;
                 (w, Some(b))
             }
-        };
-        Ok(EvalParams {
-            weight,
-            bias,
-            fast: None,
         })
     }
 
@@ -463,11 +462,16 @@ impl ConvBn {
         if let Some(Some(f)) = self.read_cache().as_ref().map(|p| &p.fast) {
             return Ok(f.clone());
         }
-        let mut p = self.cached_eval_params()?;
-        let fast = self.prepare(&p.weight, p.bias.as_ref())?;
+        let (w, b) = self.eval_params()?;
+        let fast = self.prepare(&w, b.as_ref())?;
         if !self.trainable_params {
-            p.fast = Some(fast.clone());
-            *self.write_cache() = Some(p);
+            // The prepared conv holds the folded parameters: the cache keeps them only where
+            // the fast kernels do not apply.
+            let folded = fast.is_none().then_some((w, b));
+            *self.write_cache() = Some(EvalParams {
+                folded,
+                fast: Some(fast.clone()),
+            });
         }
         Ok(fast)
     }
@@ -587,8 +591,8 @@ impl ModuleT for ConvBn {
                 match fast {
                     Some(f) if f.accepts(x) => f.forward(x, act),
                     _ => {
-                        let p = self.cached_eval_params()?;
-                        self.conv(x, (&p.weight, p.bias.as_ref()), None, act)
+                        let (w, b) = self.eval_params()?;
+                        self.conv(x, (&w, b.as_ref()), None, act)
                     }
                 }
             }

@@ -196,6 +196,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             }
         };
         let build_s = t0.elapsed().as_secs_f64();
+        let (rss_built, peak_built) = (rss::current_rss(), rss::peak_rss());
         let rgb = Tensor::randn(0f32, 1.0, (1, 3, h, w), &dev)?.to_dtype(dtype)?;
         let dep = sparse_input(preset, h, w)?.to_dtype(dtype)?;
         let points = dep
@@ -204,6 +205,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             .sum_all()?
             .to_scalar::<f32>()?;
         model.forward_timed(&rgb, &dep, false)?;
+        let rss_warm = rss::current_rss();
         let mut runs: Vec<ForwardTimes> = Vec::new();
         let mut walls = Vec::new();
         for _ in 0..args.reps.max(1) {
@@ -226,6 +228,13 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             "\n{h}x{w} ({preset:?} preset, {points} sparse points): model ready in {build_s:.1} \
              s; load average {load0} (start) / {} (end)",
             rss::load_average()
+        );
+        println!(
+            "  memory: resident {} after building (peak {} so far), {} after the warm-up \
+             forward",
+            rss::gb(rss_built),
+            rss::gb(peak_built),
+            rss::gb(rss_warm)
         );
         println!(
             "  {:<24} {:>9} {:>11} {:>8}",

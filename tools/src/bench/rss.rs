@@ -29,6 +29,11 @@ pub fn peak_rss() -> Option<u64> {
     status_bytes("VmHWM:")
 }
 
+/// Resident memory of this process now (`VmRSS`), in bytes.
+pub fn current_rss() -> Option<u64> {
+    status_bytes("VmRSS:")
+}
+
 /// `12.34 GB` (10^9 bytes, as `/usr/bin/time -v` figures are usually quoted) or `n/a`.
 pub fn gb(bytes: Option<u64>) -> String {
     bytes

@@ -170,11 +170,40 @@ pub struct PreparedConv {
     k: usize,
     /// The Winograd variant and weight `G g G^T` (a^2, Cout, Cin), for the 3x3 / stride 1 /
     /// padding 1 convs it serves.
-    winograd: Option<Arc<(WinogradVariant, Vec<f32>)>>,
-    /// For the stride-2 transposed convs: the F(2, 2) phase weights (25, Cout, Cin), used
-    /// for inputs of at least `transposed_min_tiles` 2x2 tiles.
-    transposed: Option<Arc<Vec<f32>>>,
-    transposed_min_tiles: usize,
+    winograd: Option<Arc<(WinogradVariant, LazyTransform)>>,
+    /// For the stride-2 transposed convs: the F(2, 2) phase weights (25, Cout, Cin).
+    transposed: Option<Arc<LazyTransform>>,
+}
+
+/// A transformed weight (Winograd's `G g G^T`, the transposed conv's phase weights), built
+/// the first time an input with at least `min_tiles` tiles arrives. Smaller inputs run the
+/// direct kernels: the transformed weight is 1.8x (F2), 4x (F4) or 2.8x (phases) the size of
+/// the weight, so for the low-resolution layers (few tiles, weight-bound) it would cost
+/// memory and time, and at the NYU size several of the largest layers never need it.
+#[derive(Debug)]
+struct LazyTransform {
+    min_tiles: usize,
+    weight: std::sync::OnceLock<Vec<f32>>,
+}
+
+impl LazyTransform {
+    fn new(min_tiles: usize) -> Self {
+        Self {
+            min_tiles,
+            weight: std::sync::OnceLock::new(),
+        }
+    }
+
+    /// The transformed weight for an input of `tiles` tiles (`make` builds it on first use),
+    /// or `None` when the direct kernels should run.
+    fn for_tiles(&self, tiles: usize, make: impl FnOnce() -> Vec<f32>) -> Option<&[f32]> {
+        (tiles >= self.min_tiles).then(|| self.weight.get_or_init(make).as_slice())
+    }
+
+    /// Whether the transformed weight has been built.
+    fn is_built(&self) -> bool {
+        self.weight.get().is_some()
+    }
 }
 
 /// Smallest `Cin * Cout` that takes the Winograd path (narrow convs gain nothing from it).
@@ -184,6 +213,12 @@ const WINOGRAD_MIN_CHANNELS: usize = 256;
 /// at 64 input channels, 1.1e-5 at 128, 1.2e-5 at 256 and 2.6e-5 at 512, against under 1e-6
 /// for F(2x2, 3x3) and the direct sum (`winograd_matches_candle_and_the_direct_path`).
 pub const F4_MAX_CIN: usize = 256;
+/// Fewest output tiles for which a 3x3 conv runs as Winograd under the default policy (an
+/// explicit [`PreparedConv::with_winograd`] always does): below, streaming the larger
+/// transformed weight costs more than the gemms save. The official model's smallest maps
+/// (1/32 of 228x304: 20 tiles of 2x2 in `neck.trans_fusion.3`) still gain from it: with 128
+/// here the neck's convs measured 20-30% slower.
+const WINOGRAD_MIN_TILES: usize = 16;
 /// Fewest 2x2 input tiles for which a stride-2 transposed conv runs as F(2, 2): below, the 25
 /// transformed weights cost more to stream than the gemms save.
 const TRANSPOSED_MIN_TILES: usize = 128;
@@ -316,7 +351,7 @@ impl PreparedConv {
             Some(b) => b.clone(),
             None => Tensor::zeros(cout, DType::F32, weight.device())?,
         };
-        let out = Self {
+        let mut out = Self {
             geom,
             weight,
             bias,
@@ -324,20 +359,19 @@ impl PreparedConv {
             k,
             winograd: None,
             transposed: None,
-            transposed_min_tiles: TRANSPOSED_MIN_TILES,
         };
-        let mut out = out.with_winograd(winograd.variant(cin, cout))?;
+        out.set_winograd(winograd.variant(cin, cout), WINOGRAD_MIN_TILES);
         if let Geom::TransposedS2K3 { .. } = geom {
             // Exact-coefficient transforms: used under every policy but Off.
             if winograd != Winograd::Off && cin * cout >= WINOGRAD_MIN_CHANNELS {
-                let w = out.weight.flatten_all()?.to_vec1::<f32>()?;
-                out.transposed = Some(Arc::new(transposed::transform_weight(&w, cout, cin)));
+                out.transposed = Some(Arc::new(LazyTransform::new(TRANSPOSED_MIN_TILES)));
             }
         }
         Ok(out)
     }
 
-    /// Whether this stride-2 transposed conv runs as F(2, 2) on its output phases.
+    /// Whether this stride-2 transposed conv runs as F(2, 2) on its output phases (for inputs
+    /// of enough tiles).
     pub fn uses_transposed_winograd(&self) -> bool {
         self.transposed.is_some()
     }
@@ -350,34 +384,43 @@ impl PreparedConv {
 
     /// The same transposed conv with F(2, 2) whatever the input size (where it has it).
     pub fn always_transposed_winograd(mut self) -> Self {
-        self.transposed_min_tiles = 0;
+        if self.transposed.is_some() {
+            self.transposed = Some(Arc::new(LazyTransform::new(0)));
+        }
         self
     }
 
-    /// The same conv with the given Winograd variant (where the conv is 3x3 / stride 1 /
-    /// padding 1), or without Winograd (direct shift-gemm): e.g. to compare them.
+    /// The same conv with the given Winograd variant whatever the input size (where the conv
+    /// is 3x3 / stride 1 / padding 1), or without Winograd (direct shift-gemm): e.g. to
+    /// compare them.
     pub fn with_winograd(mut self, variant: Option<WinogradVariant>) -> Result<Self> {
+        self.set_winograd(variant, 0);
+        Ok(self)
+    }
+
+    fn set_winograd(&mut self, variant: Option<WinogradVariant>, min_tiles: usize) {
         let eligible = self.geom
             == (Geom::Conv {
                 stride: 1,
                 padding: 1,
             })
             && self.k == 3;
-        self.winograd = match variant {
-            Some(v) if eligible => {
-                let cout = self.weight.dim(0)?;
-                let w = self.weight.flatten_all()?.to_vec1::<f32>()?;
-                let u = winograd::transform_weight(v, &w, cout, self.cin);
-                Some(Arc::new((v, u)))
-            }
-            _ => None,
-        };
-        Ok(self)
+        self.winograd = variant
+            .filter(|_| eligible)
+            .map(|v| Arc::new((v, LazyTransform::new(min_tiles))));
     }
 
-    /// The Winograd variant this conv runs as, if any.
+    /// The Winograd variant this conv runs as (for inputs of enough tiles), if any.
     pub fn winograd(&self) -> Option<WinogradVariant> {
         self.winograd.as_ref().map(|w| w.0)
+    }
+
+    /// Floats held by the transformed weights built so far (0 until an input needs them).
+    pub fn transformed_floats(&self) -> usize {
+        let w = self.winograd.as_ref().filter(|w| w.1.is_built());
+        let t = self.transposed.as_ref().filter(|t| t.is_built());
+        w.and_then(|w| w.1.weight.get().map(Vec::len)).unwrap_or(0)
+            + t.and_then(|t| t.weight.get().map(Vec::len)).unwrap_or(0)
     }
 
     /// Whether `x` is an input these kernels take: (B, Cin, H, W) f32 on the CPU, at least
@@ -413,7 +456,6 @@ impl PreparedConv {
                 act: fused,
                 winograd: self.winograd.clone(),
                 transposed: self.transposed.clone(),
-                transposed_min_tiles: self.transposed_min_tiles,
             },
         )?;
         if fused.is_none() {
@@ -537,11 +579,9 @@ struct ConvOp {
     geom: Geom,
     act: Option<Activation>,
     /// [`winograd::transform_weight`] of the weight input, when that path runs.
-    winograd: Option<Arc<(WinogradVariant, Vec<f32>)>>,
-    /// [`transposed::transform_weight`] of the weight input, when that path runs, and from
-    /// how many 2x2 input tiles on.
-    transposed: Option<Arc<Vec<f32>>>,
-    transposed_min_tiles: usize,
+    winograd: Option<Arc<(WinogradVariant, LazyTransform)>>,
+    /// [`transposed::transform_weight`] of the weight input, when that path runs.
+    transposed: Option<Arc<LazyTransform>>,
 }
 
 impl CustomOp3 for ConvOp {
@@ -583,23 +623,33 @@ impl CustomOp3 for ConvOp {
         let mut out = vec![0f32; bsz * out_n];
         for (xs, ys) in x.chunks(in_n).zip(out.chunks_mut(out_n)) {
             let dims = (cin, h, wd);
+            // The transformed weight this input runs with, if any (built on first use).
+            let wino = match (self.geom, self.winograd.as_deref()) {
+                (Geom::Conv { .. }, Some((v, lazy))) if k == 3 => {
+                    let m = v.output_tile();
+                    lazy.for_tiles(ho.div_ceil(m) * wo.div_ceil(m), || {
+                        winograd::transform_weight(*v, &w, cout, cin)
+                    })
+                    .map(|u| (*v, u))
+                }
+                _ => None,
+            };
+            let phases = match self.transposed.as_deref() {
+                Some(lazy) => lazy.for_tiles(h.div_ceil(2) * wd.div_ceil(2), || {
+                    transposed::transform_weight(&w, cout, cin)
+                }),
+                None => None,
+            };
             match self.geom {
-                Geom::Conv {
-                    stride: 1,
-                    padding: 1,
-                } if k == 3 && self.winograd.is_some() => {
-                    if let Some(wg) = self.winograd.as_deref() {
-                        winograd::conv3x3(wg.0, xs, dims, &wg.1, cout, epi, ys)
+                Geom::Conv { .. } if wino.is_some() => {
+                    if let Some((v, u)) = wino {
+                        winograd::conv3x3(v, xs, dims, u, cout, epi, ys)
                     }
                 }
                 Geom::Conv { stride, padding } => {
                     kernels::conv(xs, dims, &w, cout, k, stride, padding, epi, ys)
                 }
-                Geom::TransposedS2K3 { output_padding } => match self
-                    .transposed
-                    .as_deref()
-                    .filter(|_| h.div_ceil(2) * wd.div_ceil(2) >= self.transposed_min_tiles)
-                {
+                Geom::TransposedS2K3 { output_padding } => match phases {
                     Some(u) => {
                         transposed::conv_transpose(xs, dims, u, cout, output_padding, epi, ys)
                     }

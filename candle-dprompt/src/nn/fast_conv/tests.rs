@@ -357,3 +357,40 @@ fn transposed_winograd_matches_candle_and_the_direct_phases() -> Result<()> {
     }
     Ok(())
 }
+
+#[test]
+fn transformed_weights_are_built_only_for_inputs_that_use_them() -> Result<()> {
+    let dev = Device::Cpu;
+    let act = Some(Activation::Relu);
+    let (cin, cout) = (64, 48);
+    let wt = randn(0f32, 0.05, (cout, cin, 3, 3), &dev)?;
+    let b = randn(0f32, 0.5, cout, &dev)?;
+    let p = PreparedConv::conv2d(&wt, Some(&b), 1, 1)?
+        .ok_or_else(|| candle_core::Error::Msg("no fast path".into()))?;
+    let variant = p.winograd();
+    assert_eq!(variant, Some(WinogradVariant::F4));
+    // 8x8 is 4 tiles of 4x4: the direct kernels run and nothing is transformed.
+    let small = randn(0f32, 1.0, (1, cin, 8, 8), &dev)?;
+    let direct = p.clone().with_winograd(None)?;
+    let got = p.forward(&small, act)?;
+    assert_eq!(p.transformed_floats(), 0);
+    assert_eq!(max_rel_err(&got, &direct.forward(&small, act)?), 0.0);
+    // 48x48 is 144 tiles: Winograd runs, its weight built once (36 per channel pair).
+    let large = randn(0f32, 1.0, (1, cin, 48, 48), &dev)?;
+    let got = p.forward(&large, act)?;
+    assert_eq!(p.transformed_floats(), 36 * cin * cout);
+    let forced = p.clone().with_winograd(variant)?.forward(&large, act)?;
+    assert_eq!(max_rel_err(&got, &forced), 0.0);
+    assert!(max_rel_err(&got, &direct.forward(&large, act)?) > 0.0);
+
+    let wt = randn(0f32, 0.05, (cin, cout, 3, 3), &dev)?;
+    let p = PreparedConv::conv_transpose2d(&wt, Some(&b), 2, 1, 1)?
+        .ok_or_else(|| candle_core::Error::Msg("no fast path".into()))?;
+    assert!(p.uses_transposed_winograd());
+    p.forward(&small, act)?;
+    assert_eq!(p.transformed_floats(), 0);
+    let got = p.forward(&randn(0f32, 1.0, (1, cin, 24, 24), &dev)?, act)?;
+    assert_eq!(got.dims(), [1, cout, 48, 48]);
+    assert_eq!(p.transformed_floats(), 25 * cin * cout);
+    Ok(())
+}

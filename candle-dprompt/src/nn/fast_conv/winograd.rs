@@ -42,6 +42,11 @@ pub enum Variant {
 
 impl Variant {
     /// Output tile size m.
+    pub fn output_tile(self) -> usize {
+        self.m()
+    }
+
+    /// Output tile size m.
     fn m(self) -> usize {
         match self {
             Variant::F2 => 2,
