@@ -310,3 +310,8 @@ pub fn uniform(name: &str, dims: &[usize], scale: f64) -> candle_core::Result<Te
     let v = ProceduralWeights::bare(99).generate_f64(name, &[n])?;
     Tensor::from_vec(v, dims, &Device::Cpu)? * (10.0 * scale)
 }
+
+/// Running the `dprompt` binary from end-to-end tests.
+pub mod dprompt_cli;
+/// Dataset layouts made of the real frames of `../shared/data`.
+pub mod layouts;

@@ -3,174 +3,24 @@
 //! finite metrics, the seed reproducible, the protocol settings (lines, grid, range) applied,
 //! and the errors (no weights, unknown layout, bad flags) naming the problem.
 //!
-//! The binary is the one cargo built beside this test (`target/<profile>/dprompt`);
-//! `cargo test --workspace` builds it, or `cargo build -p tools` does.
+//! The KITTI frame is run in both KITTI DC layouts: val_selection_cropped, and train/val
+//! beside the raw data (`--raw-root`, both cameras, the shipped PNG or the raw scan).
+//!
+//! The binary is the one cargo built beside this test (`dprompt_tests::dprompt_cli`).
 
-use dprompt_tests::{data_dir, workspace_root};
+use dprompt_tests::dprompt_cli::{output_text as text, run_dprompt as run};
+use dprompt_tests::layouts::{
+    arkit_export, kitti_train_val, kitti_val_selection, nyu_gt_folder, sunrgbd_scene, tum_sequence,
+    void_sequence, KITTI_DRIVE,
+};
+use dprompt_tests::workspace_root;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-use std::sync::OnceLock;
 
-fn binary() -> &'static Path {
-    static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test exe");
-        let profile_dir = exe
-            .parent()
-            .and_then(Path::parent)
-            .expect("target/<profile>");
-        let bin = profile_dir.join(format!("dprompt{}", std::env::consts::EXE_SUFFIX));
-        assert!(
-            bin.is_file(),
-            "{} not built: run `cargo build -p tools` (with this test's profile) or \
-             `cargo test --workspace`",
-            bin.display()
-        );
-        bin
-    })
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(binary())
-        .args(args)
-        .output()
-        .expect("run dprompt")
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
-}
-
-fn put(root: &Path, rel: &str, src: &Path) {
-    let dst = root.join(rel);
-    std::fs::create_dir_all(dst.parent().expect("parent")).expect("mkdir");
-    std::fs::copy(src, &dst)
-        .unwrap_or_else(|e| panic!("copy {} -> {}: {e}", src.display(), dst.display()));
-}
-
-fn kitti_dc() -> PathBuf {
-    data_dir().join("kitti_dc/andreaconti_torch_kitti/tests/test_data/depth_completion")
-}
-fn open3d(dataset: &str) -> PathBuf {
-    data_dir().join(format!(
-        "{dataset}/isl-org_Open3D/test_data/RGBD/other_formats"
-    ))
-}
-
-/// The KITTI frame in the val_selection_cropped layout.
-fn kitti_root(root: &Path) {
-    let dc = kitti_dc();
-    let base = "2011_09_26_drive_0001_sync";
-    put(
-        root,
-        &format!("image/{base}_image_0000000005_image_02.png"),
-        &dc.join("test_image.png"),
-    );
-    put(
-        root,
-        &format!("velodyne_raw/{base}_velodyne_raw_0000000005_image_02.png"),
-        &dc.join("velodyne_raw_image_02.png"),
-    );
-    put(
-        root,
-        &format!("groundtruth_depth/{base}_groundtruth_depth_0000000005_image_02.png"),
-        &dc.join("groundtruth_image_02.png"),
-    );
-    put(
-        root,
-        &format!("intrinsics/{base}_image_0000000005_image_02.txt"),
-        &dc.join("intrinsics.txt"),
-    );
-}
-
-/// The KITTI frame laid out as a VOID sequence (sparse = velodyne_raw, gt = groundtruth).
 fn void_root(root: &Path) {
-    let seq = "void_150/data/seq0";
-    let dc = kitti_dc();
-    put(
-        root,
-        &format!("{seq}/image/0001.png"),
-        &dc.join("test_image.png"),
-    );
-    put(
-        root,
-        &format!("{seq}/sparse_depth/0001.png"),
-        &dc.join("velodyne_raw_image_02.png"),
-    );
-    put(
-        root,
-        &format!("{seq}/ground_truth/0001.png"),
-        &dc.join("groundtruth_image_02.png"),
-    );
-    std::fs::write(
-        root.join(seq).join("K.txt"),
-        "7.215377e+02 0.0 5.965593e+02\n0.0 7.215377e+02 1.49854e+02\n0.0 0.0 1.0\n",
-    )
-    .expect("K.txt");
+    void_sequence(root, "void_150/data/seq0", "0001");
 }
-
 fn sunrgbd_root(root: &Path) {
-    put(
-        root,
-        "kv1/scene/image/SUN_color.jpg",
-        &open3d("sunrgbd").join("SUN_color.jpg"),
-    );
-    put(
-        root,
-        "kv1/scene/depth/SUN_depth.png",
-        &open3d("sunrgbd").join("SUN_depth.png"),
-    );
-    put(
-        root,
-        "kv1/scene/depth_bfx/SUN_depth.png",
-        &open3d("sunrgbd").join("SUN_depth.png"),
-    );
-}
-
-fn tum_root(root: &Path) {
-    put(
-        root,
-        "rgb/1305031102.175304.png",
-        &open3d("tum_rgbd").join("TUM_color.png"),
-    );
-    put(
-        root,
-        "depth/1305031102.160407.png",
-        &open3d("tum_rgbd").join("TUM_depth.png"),
-    );
-    std::fs::write(
-        root.join("rgb.txt"),
-        "1305031102.175304 rgb/1305031102.175304.png\n",
-    )
-    .expect("rgb.txt");
-    std::fs::write(
-        root.join("depth.txt"),
-        "1305031102.160407 depth/1305031102.160407.png\n",
-    )
-    .expect("depth.txt");
-}
-
-fn arkit_root(root: &Path) {
-    let dir = data_dir().join("arkit_iphone_lidar/DepthAnything_PromptDA/assets/example_images");
-    put(root, "wide/frame.jpg", &dir.join("image.jpg"));
-    put(root, "lowres_depth/frame.png", &dir.join("arkit_depth.png"));
-}
-
-/// The three NYUv2 frames of Metric3D's demo as a generic folder (gt only, mm PNGs).
-fn folder_root(root: &Path) {
-    let nyu = data_dir().join("nyuv2/YvanYin_Metric3D/data/nyu_demo");
-    for id in ["00000", "00050", "00100"] {
-        put(
-            root,
-            &format!("rgb/{id}.jpg"),
-            &nyu.join(format!("rgb/rgb_{id}.jpg")),
-        );
-        put(
-            root,
-            &format!("gt/{id}.png"),
-            &nyu.join(format!("depth/sync_depth_{id}.png")),
-        );
-    }
+    sunrgbd_scene(root, "kv1/scene", true);
 }
 
 fn nyu_h5() -> PathBuf {
@@ -271,7 +121,7 @@ fn check_report(
 #[test]
 fn kitti_runs_every_line_setting() {
     let data = tempfile::tempdir().expect("tmp");
-    kitti_root(data.path());
+    kitti_val_selection(data.path());
     let out = tempfile::tempdir().expect("tmp");
     let root = data.path().to_str().expect("utf-8");
     let (stdout, report, csv) = eval(&["--dataset", "kitti", "--root", root], out.path());
@@ -299,6 +149,119 @@ fn kitti_runs_every_line_setting() {
     assert!(
         stdout.contains("64 lines") && stdout.contains("RMSE[m]"),
         "{stdout}"
+    );
+}
+
+/// The mean sparse points of setting `i`'s only method.
+fn mean_points(report: &serde_json::Value, i: usize) -> f64 {
+    report["settings"][i]["results"][0]["mean_sparse_points"]
+        .as_f64()
+        .expect("mean_sparse_points")
+}
+
+#[test]
+fn kitti_train_val_layout_through_raw_root() {
+    let data = tempfile::tempdir().expect("tmp");
+    let (depth, raw) = (data.path().join("depth"), data.path().join("raw"));
+    kitti_train_val(&depth, &raw, "val", &["image_02", "image_03"], false);
+    let (depth, raw) = (depth.to_str().expect("utf-8"), raw.to_str().expect("utf-8"));
+    let base = ["--dataset", "kitti", "--root", depth, "--raw-root", raw];
+
+    // Both cameras (the default), the shipped velodyne_raw PNGs (19,154 and 19,205 points).
+    let out = tempfile::tempdir().expect("tmp");
+    let (stdout, report, csv) = eval(&[&base[..], &["--lines", "64,8"]].concat(), out.path());
+    let labels = check_report(&report, &csv, "kitti", 80.0, 2);
+    assert_eq!(labels, ["64 lines", "8 lines"]);
+    assert_eq!(report["reader"], "KITTI DC val");
+    assert_eq!(report["frame_size"], serde_json::json!([1242, 375]));
+    assert_eq!(mean_points(&report, 0), (19_154.0 + 19_205.0) / 2.0);
+    assert!(mean_points(&report, 1) < mean_points(&report, 0) / 2.0);
+    assert!(stdout.contains("KITTI DC val"), "{stdout}");
+
+    // The right camera alone, its sparse input projected from the raw scan.
+    let out = tempfile::tempdir().expect("tmp");
+    let args = [
+        "--kitti-cameras",
+        "image03",
+        "--kitti-sparse",
+        "raw-scan",
+        "--lines",
+        "64",
+    ];
+    let (_, report, csv) = eval(&[&base[..], &args].concat(), out.path());
+    check_report(&report, &csv, "kitti", 80.0, 1);
+    let projected = mean_points(&report, 0);
+    assert!(
+        (projected - 19_205.0).abs() < 500.0 && projected != 19_205.0,
+        "{projected} projected points vs 19,205 in velodyne_raw_image_03"
+    );
+}
+
+#[test]
+fn kitti_train_val_errors_say_what_is_missing_where() {
+    let data = tempfile::tempdir().expect("tmp");
+    let (depth, raw) = (data.path().join("depth"), data.path().join("raw"));
+    let frames = kitti_train_val(&depth, &raw, "val", &["image_02", "image_03"], true);
+    let (depth_s, raw_s) = (depth.to_str().expect("utf-8"), raw.to_str().expect("utf-8"));
+    let fails = |args: &[&str], needles: &[&str]| {
+        let mut all = vec!["eval", "--methods", "nearest", "--quiet"];
+        all.extend_from_slice(args);
+        let o = run(&all);
+        let err = text(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{all:?}: {err}");
+        for n in needles {
+            assert!(err.contains(n), "{all:?}: {n:?} not in {err}");
+        }
+    };
+    let with_raw = ["--dataset", "kitti", "--root", depth_s, "--raw-root", raw_s];
+    // A sparse frame without its ground truth, then one without its RGB.
+    for (what, frame) in [("ground truth", &frames[1]), ("RGB", &frames[0])] {
+        let file = if what == "RGB" { &frame.rgb } else { &frame.gt };
+        let saved = std::fs::read(file).expect("read");
+        std::fs::remove_file(file).expect("remove");
+        let incomplete = format!("{KITTI_DRIVE}/{}/0000000005: no {what}", frame.camera);
+        fails(
+            &with_raw,
+            &[
+                "not a KITTI DC train/val layout",
+                &incomplete,
+                &file.display().to_string(),
+                "data_depth_annotated/val/",
+            ],
+        );
+        std::fs::write(file, saved).expect("restore");
+    }
+    fails(
+        &[&with_raw[..], &["--kitti-split", "train"]].concat(),
+        &["no folder train/", "proj_depth/groundtruth"],
+    );
+    // The train/val layout without --raw-root: val_selection's error points to the flag.
+    fails(
+        &["--dataset", "kitti", "--root", depth_s],
+        &["not a KITTI DC val_selection_cropped layout", "--raw-root"],
+    );
+    fails(
+        &[
+            "--dataset",
+            "kitti",
+            "--root",
+            depth_s,
+            "--kitti-cameras",
+            "both",
+        ],
+        &["--kitti-cameras", "needs --raw-root"],
+    );
+    let h5 = nyu_h5();
+    fails(
+        &[
+            "--dataset",
+            "nyu",
+            "--root",
+            h5.to_str().expect("utf-8"),
+            "--raw-root",
+            raw_s,
+        ],
+        &["--raw-root", "--dataset kitti"],
     );
 }
 
@@ -399,9 +362,9 @@ fn shipped_sparse_datasets_void_and_sunrgbd() {
 #[test]
 fn dense_gt_datasets_tum_arkit_folder() {
     for (name, make, frames) in [
-        ("tum", tum_root as fn(&Path), 1),
-        ("arkit", arkit_root as fn(&Path), 1),
-        ("folder", folder_root as fn(&Path), 3),
+        ("tum", tum_sequence as fn(&Path), 1),
+        ("arkit", arkit_export as fn(&Path), 1),
+        ("folder", nyu_gt_folder as fn(&Path), 3),
     ] {
         let data = tempfile::tempdir().expect("tmp");
         make(data.path());
@@ -416,7 +379,7 @@ fn dense_gt_datasets_tum_arkit_folder() {
     }
     // --limit keeps the first frames.
     let data = tempfile::tempdir().expect("tmp");
-    folder_root(data.path());
+    nyu_gt_folder(data.path());
     let out = tempfile::tempdir().expect("tmp");
     let root = data.path().to_str().expect("utf-8");
     let (_, report, csv) = eval(

@@ -4,56 +4,15 @@
 //! written at the input's size with the input's scale; and the bad inputs (size mismatch,
 //! 8-bit PNG as depth, empty sparse map, no weights) refused with a message naming the problem.
 //!
-//! The binary is the one cargo built beside this test (`target/<profile>/dprompt`).
+//! The binary is the one cargo built beside this test (`dprompt_tests::dprompt_cli`).
 
 use candle_dprompt::sampling::{random_points, DepthMap};
-use dprompt_tests::data_dir;
+use dprompt_tests::dprompt_cli::{output_text as text, path_arg as s, run_dprompt as run};
+use dprompt_tests::layouts::{kitti_test_data as kitti, nyu_metric3d as nyu};
 use dprompt_tools::io::depth_png::{read_depth_png, read_u16_png, write_depth_png, DepthEncoding};
 use dprompt_tools::io::npy::{read_depth_npy, write_depth_npy};
 use dprompt_tools::io::rgb::read_rgb;
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-use std::sync::OnceLock;
-
-fn binary() -> &'static Path {
-    static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test exe");
-        let profile_dir = exe
-            .parent()
-            .and_then(Path::parent)
-            .expect("target/<profile>");
-        let bin = profile_dir.join(format!("dprompt{}", std::env::consts::EXE_SUFFIX));
-        assert!(
-            bin.is_file(),
-            "{} not built: run `cargo build -p tools` (with this test's profile)",
-            bin.display()
-        );
-        bin
-    })
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(binary())
-        .args(args)
-        .output()
-        .expect("run dprompt")
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 path")
-}
-
-fn kitti() -> PathBuf {
-    data_dir().join("kitti_dc/andreaconti_torch_kitti/tests/test_data")
-}
-fn nyu() -> PathBuf {
-    data_dir().join("nyuv2/YvanYin_Metric3D/data/nyu_demo")
-}
+use std::path::Path;
 
 fn infer_ok(args: &[&str]) -> String {
     let mut all = vec!["infer", "--method", "nearest", "--quiet"];
@@ -66,6 +25,19 @@ fn infer_ok(args: &[&str]) -> String {
         text(&o.stderr)
     );
     text(&o.stdout)
+}
+
+/// Asserts that `dprompt infer --quiet args...` exits with `code` and that its stderr
+/// contains every needle.
+fn infer_refused(args: &[&str], code: i32, needles: &[&str]) {
+    let mut all = vec!["infer", "--quiet"];
+    all.extend_from_slice(args);
+    let o = run(&all);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(code), "{all:?}: {err}");
+    for n in needles {
+        assert!(err.contains(n), "{all:?}: {n:?} not in {err}");
+    }
 }
 
 /// Checks the three standard outputs of `stem` in `out`: a 16-bit PNG at `scale` and an
@@ -190,19 +162,20 @@ fn kitti_raw_velodyne_scan_with_calibration() {
     // Intrinsics came from P_rect_02: the cloud exists.
     assert!(out.path().join("cam_02.ply").is_file());
     // Without --calib the scan cannot be projected.
-    let o = run(&[
-        "infer",
-        "--method",
-        "nearest",
-        "--rgb",
-        s(&raw.join("sync_rect/cam_02.png")),
-        "--sparse",
-        s(&raw.join("lidar_data.bin")),
-        "--out",
-        s(out.path()),
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(text(&o.stderr).contains("--calib"), "{}", text(&o.stderr));
+    infer_refused(
+        &[
+            "--method",
+            "nearest",
+            "--rgb",
+            s(&raw.join("sync_rect/cam_02.png")),
+            "--sparse",
+            s(&raw.join("lidar_data.bin")),
+            "--out",
+            s(out.path()),
+        ],
+        1,
+        &["--calib"],
+    );
 }
 
 #[test]
@@ -292,19 +265,32 @@ fn nyu_png_npy_csv_and_a_folder_batch() {
     }
     // An image without its sparse partner is named.
     std::fs::copy(&rgb, rgb_dir.join("lonely.jpg")).expect("copy");
-    let o = run(&[
-        "infer",
-        "--method",
-        "nearest",
-        "--rgb",
-        s(&rgb_dir),
-        "--sparse",
-        s(&sp_dir),
-        "--out",
-        s(&out),
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(text(&o.stderr).contains("lonely"), "{}", text(&o.stderr));
+    infer_refused(
+        &[
+            "--method",
+            "nearest",
+            "--rgb",
+            s(&rgb_dir),
+            "--sparse",
+            s(&sp_dir),
+            "--out",
+            s(&out),
+        ],
+        1,
+        &["lonely"],
+    );
+}
+
+/// One bad `infer` call: its inputs, the exit status and what stderr must say.
+struct Refusal<'a> {
+    why: &'a str,
+    /// `None`: the default method (the model).
+    method: Option<&'a str>,
+    rgb: &'a Path,
+    sparse: &'a Path,
+    extra: &'a [&'a str],
+    code: i32,
+    needles: &'a [&'a str],
 }
 
 #[test]
@@ -312,90 +298,16 @@ fn bad_inputs_are_refused_naming_the_problem() {
     let tmp = tempfile::tempdir().expect("tmp");
     let out = tmp.path().join("out");
     let dc = kitti().join("depth_completion");
+    let kitti_rgb = dc.join("test_image.png");
+    let kitti_sparse = dc.join("velodyne_raw_image_02.png");
     let nyu_rgb = nyu().join("rgb/rgb_00000.jpg");
-    let fail = |args: &[&str], code: i32, needles: &[&str]| {
-        let mut all = vec!["infer", "--quiet"];
-        all.extend_from_slice(args);
-        let o = run(&all);
-        let err = text(&o.stderr);
-        assert_eq!(o.status.code(), Some(code), "{all:?}: {err}");
-        for n in needles {
-            assert!(err.contains(n), "{all:?}: {n:?} not in {err}");
-        }
-    };
-    // KITTI depth with a NYU image.
-    fail(
-        &[
-            "--method",
-            "nearest",
-            "--rgb",
-            s(&nyu_rgb),
-            "--sparse",
-            s(&dc.join("velodyne_raw_image_02.png")),
-            "--out",
-            s(&out),
-        ],
-        1,
-        &["size mismatch", "640x480", "1242x375"],
-    );
     // An 8-bit grey PNG where 16-bit depth is expected.
     let grey = tmp.path().join("grey.png");
     image::GrayImage::from_pixel(640, 480, image::Luma([7u8]))
         .save(&grey)
         .expect("grey png");
-    fail(
-        &[
-            "--method",
-            "nearest",
-            "--rgb",
-            s(&nyu_rgb),
-            "--sparse",
-            s(&grey),
-            "--out",
-            s(&out),
-        ],
-        1,
-        &["16-bit", "grey.png"],
-    );
-    // The RGB image itself passed as depth.
-    fail(
-        &[
-            "--method",
-            "nearest",
-            "--rgb",
-            s(&dc.join("test_image.png")),
-            "--sparse",
-            s(&dc.join("test_image.png")),
-            "--out",
-            s(&out),
-        ],
-        1,
-        &["16-bit"],
-    );
-    // An all-zero sparse map.
     let zero = tmp.path().join("zero.png");
     write_depth_png(&zero, &DepthMap::zeros(640, 480).expect("zeros"), 1000.0).expect("zero png");
-    fail(
-        &[
-            "--method",
-            "nearest",
-            "--rgb",
-            s(&nyu_rgb),
-            "--sparse",
-            s(&zero),
-            "--out",
-            s(&out),
-        ],
-        1,
-        &["no valid point", "zero.png"],
-    );
-    // The model without weights (the default method).
-    fail(
-        &["--rgb", s(&nyu_rgb), "--sparse", s(&zero), "--out", s(&out)],
-        2,
-        &["--weights"],
-    );
-    // --ply without intrinsics, an unknown sparse type.
     let sp = tmp.path().join("sp.png");
     let dense = read_depth_png(
         &nyu().join("depth/sync_depth_00000.png"),
@@ -403,51 +315,92 @@ fn bad_inputs_are_refused_naming_the_problem() {
     )
     .expect("d");
     write_depth_png(&sp, &random_points(&dense, 50, 0).expect("pts"), 1000.0).expect("sp");
-    fail(
-        &[
-            "--method",
-            "nearest",
-            "--rgb",
-            s(&nyu_rgb),
-            "--sparse",
-            s(&sp),
-            "--out",
-            s(&out),
-            "--ply",
-        ],
-        1,
-        &["--fx"],
-    );
-    // The baseline has no confidence or foundation map to save.
-    fail(
-        &[
-            "--method",
-            "nearest",
-            "--rgb",
-            s(&nyu_rgb),
-            "--sparse",
-            s(&sp),
-            "--out",
-            s(&out),
-            "--save-confidence",
-        ],
-        1,
-        &["no confidence map"],
-    );
     let txt = tmp.path().join("sp.txt");
     std::fs::write(&txt, "1 2 3").expect("txt");
-    fail(
-        &[
-            "--method",
-            "nearest",
-            "--rgb",
-            s(&nyu_rgb),
-            "--sparse",
-            s(&txt),
-            "--out",
-            s(&out),
-        ],
-        1,
-        &["unknown sparse depth type", ".npy"],
-    );
+
+    let nearest = Some("nearest");
+    let refusals = [
+        Refusal {
+            why: "KITTI depth with a NYU image",
+            method: nearest,
+            rgb: &nyu_rgb,
+            sparse: &kitti_sparse,
+            extra: &[],
+            code: 1,
+            needles: &["size mismatch", "640x480", "1242x375"],
+        },
+        Refusal {
+            why: "an 8-bit grey PNG as depth",
+            method: nearest,
+            rgb: &nyu_rgb,
+            sparse: &grey,
+            extra: &[],
+            code: 1,
+            needles: &["16-bit", "grey.png"],
+        },
+        Refusal {
+            why: "the RGB image itself as depth",
+            method: nearest,
+            rgb: &kitti_rgb,
+            sparse: &kitti_rgb,
+            extra: &[],
+            code: 1,
+            needles: &["16-bit"],
+        },
+        Refusal {
+            why: "an all-zero sparse map",
+            method: nearest,
+            rgb: &nyu_rgb,
+            sparse: &zero,
+            extra: &[],
+            code: 1,
+            needles: &["no valid point", "zero.png"],
+        },
+        Refusal {
+            why: "the model (the default method) without weights",
+            method: None,
+            rgb: &nyu_rgb,
+            sparse: &zero,
+            extra: &[],
+            code: 2,
+            needles: &["--weights"],
+        },
+        Refusal {
+            why: "--ply without intrinsics",
+            method: nearest,
+            rgb: &nyu_rgb,
+            sparse: &sp,
+            extra: &["--ply"],
+            code: 1,
+            needles: &["--fx"],
+        },
+        Refusal {
+            why: "the baseline has no confidence map to save",
+            method: nearest,
+            rgb: &nyu_rgb,
+            sparse: &sp,
+            extra: &["--save-confidence"],
+            code: 1,
+            needles: &["no confidence map"],
+        },
+        Refusal {
+            why: "an unknown sparse file type",
+            method: nearest,
+            rgb: &nyu_rgb,
+            sparse: &txt,
+            extra: &[],
+            code: 1,
+            needles: &["unknown sparse depth type", ".npy"],
+        },
+    ];
+    for r in &refusals {
+        let mut args = Vec::new();
+        if let Some(m) = r.method {
+            args.extend(["--method", m]);
+        }
+        args.extend(["--rgb", s(r.rgb), "--sparse", s(r.sparse), "--out", s(&out)]);
+        args.extend_from_slice(r.extra);
+        println!("refused: {}", r.why);
+        infer_refused(&args, r.code, r.needles);
+    }
 }

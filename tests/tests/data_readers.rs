@@ -7,11 +7,17 @@
 
 use candle_core::Device;
 use candle_dprompt::sampling::{DepthMap, Intrinsics};
-use dprompt_tests::{data_dir, workspace_root};
+use dprompt_tests::layouts::{
+    arkit_dir, arkit_export, kitti_anonymous, kitti_train_val, kitti_val_selection, nyu_gt_folder,
+    nyu_metric3d, nyu_unidepth, open3d, put, sunrgbd_scene, tum_sequence, void_sequence,
+    KITTI_DRIVE, NYU_METRIC3D_IDS,
+};
+use dprompt_tests::workspace_root;
 use dprompt_tools::datasets::arkit::{Arkit, ArkitOptions, Registration};
 use dprompt_tools::datasets::folder::{FolderDataset, FolderOptions};
 use dprompt_tools::datasets::kind::{detect, DatasetKind};
 use dprompt_tools::datasets::kitti::{KittiDc, KittiSparse};
+use dprompt_tools::datasets::kitti_train_val::{KittiCameras, KittiSplit, KittiTrainVal};
 use dprompt_tools::datasets::nyu_h5::{read_nyu_h5, NyuH5, NYU_INTRINSICS};
 use dprompt_tools::datasets::preprocess::{nyu_test_input, top_crop};
 use dprompt_tools::datasets::sparse_source::{Origin, Protocol};
@@ -19,40 +25,12 @@ use dprompt_tools::datasets::sunrgbd::SunRgbd;
 use dprompt_tools::datasets::tum::TumRgbd;
 use dprompt_tools::datasets::void::VoidDataset;
 use dprompt_tools::datasets::{Dataset, Sample, SparseSource};
-use dprompt_tools::io::calib::KittiCamera;
 use dprompt_tools::io::csv::write_points_csv;
 use dprompt_tools::io::depth_png::{read_depth_png, read_u16_png, sun_rgbd_mm, DepthEncoding};
 use dprompt_tools::io::npy::{read_intrinsics_npy, write_depth_npy};
 use dprompt_tools::io::rgb::read_rgb;
 use dprompt_tools::io::velodyne::PixelRounding;
 use dprompt_tools::Error;
-use std::path::{Path, PathBuf};
-
-fn kitti_dc() -> PathBuf {
-    data_dir().join("kitti_dc/andreaconti_torch_kitti/tests/test_data")
-}
-fn nyu_metric3d() -> PathBuf {
-    data_dir().join("nyuv2/YvanYin_Metric3D/data/nyu_demo")
-}
-fn nyu_unidepth() -> PathBuf {
-    data_dir().join("nyuv2/lpiccinelli-eth_UniDepth/assets/demo")
-}
-fn open3d(dataset: &str) -> PathBuf {
-    data_dir().join(format!(
-        "{dataset}/isl-org_Open3D/test_data/RGBD/other_formats"
-    ))
-}
-fn arkit_dir() -> PathBuf {
-    data_dir().join("arkit_iphone_lidar/DepthAnything_PromptDA/assets/example_images")
-}
-
-/// Copies `src` to `root/rel`, creating folders.
-fn put(root: &Path, rel: &str, src: &Path) {
-    let dst = root.join(rel);
-    std::fs::create_dir_all(dst.parent().expect("parent")).expect("mkdir");
-    std::fs::copy(src, &dst)
-        .unwrap_or_else(|e| panic!("copy {} -> {}: {e}", src.display(), dst.display()));
-}
 
 /// (valid count, min, max) of the pixels > 0.
 fn stats(d: &DepthMap) -> (usize, f32, f32) {
@@ -153,31 +131,10 @@ fn nyu_hdf5_reads_the_real_frame_exactly() {
 fn kitti_val_selection_layout() {
     let tmp = tempfile::tempdir().expect("tmp");
     let root = tmp.path();
-    let dc = kitti_dc().join("depth_completion");
-    let base = "2011_09_26_drive_0001_sync";
-    put(
-        root,
-        &format!("image/{base}_image_0000000005_image_02.png"),
-        &dc.join("test_image.png"),
-    );
-    put(
-        root,
-        &format!("velodyne_raw/{base}_velodyne_raw_0000000005_image_02.png"),
-        &dc.join("velodyne_raw_image_02.png"),
-    );
-    put(
-        root,
-        &format!("groundtruth_depth/{base}_groundtruth_depth_0000000005_image_02.png"),
-        &dc.join("groundtruth_image_02.png"),
-    );
-    put(
-        root,
-        &format!("intrinsics/{base}_image_0000000005_image_02.txt"),
-        &dc.join("intrinsics.txt"),
-    );
+    kitti_val_selection(root);
     let ds = KittiDc::open_val_selection(root).expect("open");
     let s = one(&ds);
-    assert_eq!(s.id, format!("{base}_image_0000000005_image_02"));
+    assert_eq!(s.id, format!("{KITTI_DRIVE}_image_0000000005_image_02"));
     assert_eq!((s.rgb.width(), s.rgb.height()), (1242, 375));
     assert_depth(
         "KITTI velodyne_raw_02",
@@ -230,72 +187,39 @@ fn kitti_val_selection_layout() {
 
     // The anonymous test layout (one name everywhere, no ground truth).
     let tmp2 = tempfile::tempdir().expect("tmp");
-    put(
-        tmp2.path(),
-        "image/0000000000.png",
-        &dc.join("test_image.png"),
-    );
-    put(
-        tmp2.path(),
-        "velodyne_raw/0000000000.png",
-        &dc.join("velodyne_raw_image_02.png"),
-    );
-    put(
-        tmp2.path(),
-        "intrinsics/0000000000.txt",
-        &dc.join("intrinsics.txt"),
-    );
+    kitti_anonymous(tmp2.path());
     let s = one(&KittiDc::open_val_selection(tmp2.path()).expect("anonymous"));
     assert!(s.gt.is_none());
     assert_eq!(s.sparse.expect("sparse").num_valid(), 19_154);
+}
+
+/// The train/val layout of `depth_root` beside `raw_root`.
+fn train_val(
+    depth_root: &std::path::Path,
+    raw_root: &std::path::Path,
+    split: KittiSplit,
+    cameras: KittiCameras,
+    sparse: KittiSparse,
+) -> dprompt_tools::Result<KittiDc> {
+    KittiDc::open_train_val(&KittiTrainVal {
+        depth_root: depth_root.to_path_buf(),
+        raw_root: raw_root.to_path_buf(),
+        split,
+        cameras,
+        sparse,
+    })
 }
 
 #[test]
 fn kitti_train_val_layout_with_png_and_raw_scan() {
     let tmp = tempfile::tempdir().expect("tmp");
     let (depth_root, raw_root) = (tmp.path().join("depth"), tmp.path().join("raw"));
-    let dc = kitti_dc();
-    let drive = "2011_09_26_drive_0001_sync";
-    let pd = format!("train/{drive}/proj_depth");
-    put(
-        &depth_root,
-        &format!("{pd}/velodyne_raw/image_02/0000000005.png"),
-        &dc.join("depth_completion/velodyne_raw_image_02.png"),
-    );
-    put(
-        &depth_root,
-        &format!("{pd}/groundtruth/image_02/0000000005.png"),
-        &dc.join("depth_completion/groundtruth_image_02.png"),
-    );
-    put(
-        &raw_root,
-        &format!("2011_09_26/{drive}/image_02/data/0000000005.png"),
-        &dc.join("raw/sync_rect/cam_02.png"),
-    );
-    put(
-        &raw_root,
-        &format!("2011_09_26/{drive}/velodyne_points/data/0000000005.bin"),
-        &dc.join("raw/lidar_data.bin"),
-    );
-    put(
-        &raw_root,
-        "2011_09_26/calib_cam_to_cam.txt",
-        &dc.join("raw/calib_cam_to_cam.txt"),
-    );
-    put(
-        &raw_root,
-        "2011_09_26/calib_velo_to_cam.txt",
-        &dc.join("raw/calib_velo_to_cam.txt"),
-    );
+    let drive = KITTI_DRIVE;
+    kitti_train_val(&depth_root, &raw_root, "train", &["image_02"], false);
 
-    let ds = KittiDc::open_split(
-        &depth_root,
-        &raw_root,
-        "train",
-        KittiCamera::Image02,
-        KittiSparse::VelodyneRaw,
-    )
-    .expect("open");
+    let open =
+        |cameras, sparse| train_val(&depth_root, &raw_root, KittiSplit::Train, cameras, sparse);
+    let ds = open(KittiCameras::Image02, KittiSparse::VelodyneRaw).expect("open");
     let s = one(&ds);
     assert_eq!(s.id, format!("{drive}/image_02/0000000005"));
     assert_depth(
@@ -318,12 +242,20 @@ fn kitti_train_val_layout_with_png_and_raw_scan() {
         s.intrinsics,
         (721.5377, 721.5377, 609.5593, 172.854),
     );
+    // Both cameras asked, one present: the one present is read.
+    assert_eq!(
+        open(KittiCameras::Both, KittiSparse::VelodyneRaw)
+            .expect("both")
+            .len(),
+        1
+    );
+    let err = open(KittiCameras::Image03, KittiSparse::VelodyneRaw)
+        .expect_err("no image_03")
+        .to_string();
+    assert!(err.contains("no image_03 frame under"), "{err}");
 
-    let ds = KittiDc::open_split(
-        &depth_root,
-        &raw_root,
-        "train",
-        KittiCamera::Image02,
+    let ds = open(
+        KittiCameras::Image02,
         KittiSparse::RawScan(PixelRounding::Round),
     )
     .expect("open raw");
@@ -333,17 +265,117 @@ fn kitti_train_val_layout_with_png_and_raw_scan() {
     assert!(n.abs_diff(19_154) < 200, "{n} projected pixels");
     assert!(min > 4.0 && max < 81.0, "{min}-{max}");
 
-    let err = KittiDc::open_split(
+    let err = train_val(
         &depth_root,
         &raw_root,
-        "val",
-        KittiCamera::Image02,
+        KittiSplit::Val,
+        KittiCameras::Image02,
         KittiSparse::VelodyneRaw,
     )
     .expect_err("must fail")
     .to_string();
     assert!(
-        err.contains("not a KITTI DC train/val layout") && err.contains("proj_depth"),
+        err.contains("not a KITTI DC train/val layout")
+            && err.contains("no folder val/")
+            && err.contains("proj_depth")
+            && err.contains("calib_cam_to_cam.txt"),
+        "{err}"
+    );
+}
+
+#[test]
+fn kitti_train_val_archives_apart_both_cameras_and_incomplete_frames() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let (depth_root, raw_root) = (tmp.path().join("depth"), tmp.path().join("raw"));
+    let frames = kitti_train_val(
+        &depth_root,
+        &raw_root,
+        "val",
+        &["image_02", "image_03"],
+        true,
+    );
+    let open = |sparse| {
+        train_val(
+            &depth_root,
+            &raw_root,
+            KittiSplit::Val,
+            KittiCameras::Both,
+            sparse,
+        )
+    };
+    let ds = open(KittiSparse::VelodyneRaw).expect("open");
+    assert_eq!(ds.name(), "KITTI DC val");
+    assert_eq!(ds.len(), 2);
+    let right = ds.load(1).expect("image_03");
+    assert_eq!(right.id, format!("{KITTI_DRIVE}/image_03/0000000005"));
+    assert_depth(
+        "KITTI val velodyne_raw_03",
+        right.sparse.as_ref().expect("sparse"),
+        (1242, 375),
+        19_205,
+        (5.28, 78.02),
+    );
+    assert_depth(
+        "KITTI val groundtruth_03",
+        right.gt.as_ref().expect("gt"),
+        (1242, 375),
+        85_989,
+        (5.33, 84.90),
+    );
+    // K of image_03 from P_rect_03 (the same focal length and centre as P_rect_02 here).
+    assert_k(
+        "KITTI P_rect_03",
+        right.intrinsics,
+        (721.5377, 721.5377, 609.5593, 172.854),
+    );
+    // The raw scan seen from the right camera.
+    let scan = open(KittiSparse::RawScan(PixelRounding::Round)).expect("raw scan");
+    let n = scan
+        .load(1)
+        .expect("image_03 scan")
+        .sparse
+        .expect("sparse")
+        .num_valid();
+    assert!(n.abs_diff(19_205) < 500, "{n} projected pixels");
+
+    // Each missing file makes its frame incomplete, and the error names the file.
+    let image_03 = &frames[1];
+    for (what, file) in [
+        ("ground truth", &image_03.gt),
+        ("sparse velodyne_raw", &image_03.sparse),
+        ("RGB", &image_03.rgb),
+    ] {
+        let saved = std::fs::read(file).expect("read");
+        std::fs::remove_file(file).expect("remove");
+        let err = open(KittiSparse::VelodyneRaw)
+            .expect_err("incomplete")
+            .to_string();
+        std::fs::write(file, saved).expect("restore");
+        assert!(
+            err.contains("1 of 2 frames are incomplete")
+                && err.contains(&format!("{KITTI_DRIVE}/image_03/0000000005: no {what}"))
+                && err.contains(&file.display().to_string()),
+            "{what}: {err}"
+        );
+    }
+    std::fs::remove_file(raw_root.join(format!(
+        "2011_09_26/{KITTI_DRIVE}/velodyne_points/data/0000000005.bin"
+    )))
+    .expect("remove scan");
+    let err = open(KittiSparse::RawScan(PixelRounding::Round))
+        .expect_err("no scan")
+        .to_string();
+    assert!(
+        err.contains("2 of 2 frames are incomplete") && err.contains("no raw scan"),
+        "{err}"
+    );
+    std::fs::create_dir_all(depth_root.join("data_depth_annotated/val/seq0/proj_depth"))
+        .expect("mkdir");
+    let err = open(KittiSparse::VelodyneRaw)
+        .expect_err("misnamed drive")
+        .to_string();
+    assert!(
+        err.contains("\"seq0\" is not named YYYY_MM_DD_drive_NNNN_sync"),
         "{err}"
     );
 }
@@ -352,27 +384,7 @@ fn kitti_train_val_layout_with_png_and_raw_scan() {
 fn void_reader_on_the_kitti_frame_laid_out_as_void() {
     let tmp = tempfile::tempdir().expect("tmp");
     let seq = "void_1500/data/seq0";
-    let dc = kitti_dc().join("depth_completion");
-    put(
-        tmp.path(),
-        &format!("{seq}/image/1552695287.6675.png"),
-        &dc.join("test_image.png"),
-    );
-    put(
-        tmp.path(),
-        &format!("{seq}/sparse_depth/1552695287.6675.png"),
-        &dc.join("velodyne_raw_image_02.png"),
-    );
-    put(
-        tmp.path(),
-        &format!("{seq}/ground_truth/1552695287.6675.png"),
-        &dc.join("groundtruth_image_02.png"),
-    );
-    std::fs::write(
-        tmp.path().join(seq).join("K.txt"),
-        "7.215377e+02 0.0 5.965593e+02\n0.0 7.215377e+02 1.49854e+02\n0.0 0.0 1.0\n",
-    )
-    .expect("K.txt");
+    void_sequence(tmp.path(), seq, "1552695287.6675");
     let ds = VoidDataset::open(tmp.path()).expect("open");
     let s = one(&ds);
     assert_eq!(s.id, format!("{seq}/1552695287.6675"));
@@ -404,16 +416,7 @@ fn void_reader_on_the_kitti_frame_laid_out_as_void() {
 #[test]
 fn sun_rgbd_bit_rotation_gives_metres() {
     let tmp = tempfile::tempdir().expect("tmp");
-    put(
-        tmp.path(),
-        "kv1/scene/image/SUN_color.jpg",
-        &open3d("sunrgbd").join("SUN_color.jpg"),
-    );
-    put(
-        tmp.path(),
-        "kv1/scene/depth/SUN_depth.png",
-        &open3d("sunrgbd").join("SUN_depth.png"),
-    );
+    sunrgbd_scene(tmp.path(), "kv1/scene", false);
     let ds = SunRgbd::open(tmp.path()).expect("open");
     let s = one(&ds);
     assert_eq!(s.id, "kv1/scene");
@@ -458,26 +461,7 @@ fn sun_rgbd_bit_rotation_gives_metres() {
 #[test]
 fn tum_sequence_with_rgb_and_depth_lists() {
     let tmp = tempfile::tempdir().expect("tmp");
-    put(
-        tmp.path(),
-        "rgb/1305031102.175304.png",
-        &open3d("tum_rgbd").join("TUM_color.png"),
-    );
-    put(
-        tmp.path(),
-        "depth/1305031102.160407.png",
-        &open3d("tum_rgbd").join("TUM_depth.png"),
-    );
-    std::fs::write(
-        tmp.path().join("rgb.txt"),
-        "# color images\n# file\n1305031102.175304 rgb/1305031102.175304.png\n",
-    )
-    .expect("rgb.txt");
-    std::fs::write(
-        tmp.path().join("depth.txt"),
-        "# depth maps\n1305031102.160407 depth/1305031102.160407.png\n",
-    )
-    .expect("depth.txt");
+    tum_sequence(tmp.path());
     let s = one(&TumRgbd::open(tmp.path()).expect("open"));
     assert_eq!(s.id, "1305031102.160407");
     assert_eq!((s.rgb.width(), s.rgb.height()), (640, 480));
@@ -504,12 +488,7 @@ fn tum_sequence_with_rgb_and_depth_lists() {
 #[test]
 fn arkit_low_resolution_depth_registered_to_the_image() {
     let tmp = tempfile::tempdir().expect("tmp");
-    put(tmp.path(), "wide/frame.jpg", &arkit_dir().join("image.jpg"));
-    put(
-        tmp.path(),
-        "lowres_depth/frame.png",
-        &arkit_dir().join("arkit_depth.png"),
-    );
+    arkit_export(tmp.path());
     let low = read_depth_png(
         &arkit_dir().join("arkit_depth.png"),
         DepthEncoding::MILLIMETRES,
@@ -576,29 +555,18 @@ fn generic_folder_with_png_npy_and_csv_depth() {
         .collect();
     let k = Intrinsics::new(cam[0], cam[1], cam[2], cam[3]).expect("K");
     let expected = [
-        ("00000", 225_121, (1.39, 6.63)),
-        ("00050", 230_598, (0.89, 8.27)),
-        ("00100", 205_970, (0.71, 6.45)),
+        (225_121, (1.39, 6.63)),
+        (230_598, (0.89, 8.27)),
+        (205_970, (0.71, 6.45)),
     ];
-    for (id, _, _) in expected {
-        put(
-            root,
-            &format!("rgb/{id}.jpg"),
-            &nyu.join(format!("rgb/rgb_{id}.jpg")),
-        );
-        put(
-            root,
-            &format!("gt/{id}.png"),
-            &nyu.join(format!("depth/sync_depth_{id}.png")),
-        );
-    }
+    nyu_gt_folder(root);
     let opts = FolderOptions {
         encoding: DepthEncoding::MILLIMETRES,
         intrinsics: Some(k),
     };
     let ds = FolderDataset::open(root, opts).expect("open");
     assert_eq!(ds.len(), 3);
-    for (i, (id, valid, range)) in expected.into_iter().enumerate() {
+    for (i, (id, (valid, range))) in NYU_METRIC3D_IDS.into_iter().zip(expected).enumerate() {
         let s = ds.load(i).expect("load");
         assert_eq!(s.id, id);
         assert_eq!((s.rgb.width(), s.rgb.height()), (640, 480));
@@ -748,22 +716,7 @@ fn nyu_test_input_is_228x304_with_the_reference_k() {
 
     // KITTI --top_crop shifts cy.
     let tmp = tempfile::tempdir().expect("tmp");
-    let dc = kitti_dc().join("depth_completion");
-    put(
-        tmp.path(),
-        "image/0000000000.png",
-        &dc.join("test_image.png"),
-    );
-    put(
-        tmp.path(),
-        "velodyne_raw/0000000000.png",
-        &dc.join("velodyne_raw_image_02.png"),
-    );
-    put(
-        tmp.path(),
-        "intrinsics/0000000000.txt",
-        &dc.join("intrinsics.txt"),
-    );
+    kitti_anonymous(tmp.path());
     let s = one(&KittiDc::open_val_selection(tmp.path()).expect("open"));
     let c = top_crop(&s, 100).expect("top crop");
     assert_eq!((c.rgb.width(), c.rgb.height()), (1242, 275));
@@ -781,16 +734,7 @@ fn nyu_test_input_is_228x304_with_the_reference_k() {
 #[test]
 fn detect_finds_the_layout_or_lists_every_expectation() {
     let tmp = tempfile::tempdir().expect("tmp");
-    put(
-        tmp.path(),
-        "scene/image/SUN_color.jpg",
-        &open3d("sunrgbd").join("SUN_color.jpg"),
-    );
-    put(
-        tmp.path(),
-        "scene/depth/SUN_depth.png",
-        &open3d("sunrgbd").join("SUN_depth.png"),
-    );
+    sunrgbd_scene(tmp.path(), "scene", false);
     let (kind, ds) = detect(tmp.path(), DepthEncoding::MILLIMETRES).expect("detect");
     assert_eq!(kind, DatasetKind::SunRgbd);
     assert_eq!(ds.len(), 1);

@@ -2,12 +2,17 @@
 //! write JSON and CSV).
 
 use super::CommandError;
+use crate::datasets::kitti::KittiSparse;
+use crate::datasets::kitti_train_val::{KittiCameras, KittiSplit, KittiTrainVal};
 use crate::error::Error;
 use crate::eval::output::write_report;
-use crate::eval::protocol::{DefaultSparsity, EvalDataset, DEFAULT_LINES, DEFAULT_SAMPLES};
+use crate::eval::protocol::{
+    DefaultSparsity, EvalDataset, OpenOptions, DEFAULT_LINES, DEFAULT_SAMPLES,
+};
 use crate::eval::runner::select_frames;
 use crate::eval::settings::parse_counts;
 use crate::eval::{run_eval, EvalPlan, EvalReport, PointPattern, RangeBias, Setting, Sparsity};
+use crate::io::velodyne::PixelRounding;
 use crate::predictor::{make_predictor, Method, Predictor, PredictorOptions, Preset};
 use std::path::PathBuf;
 
@@ -17,9 +22,25 @@ pub struct EvalArgs {
     /// Dataset layout of --root.
     #[arg(long, value_enum)]
     pub dataset: EvalDataset,
-    /// Dataset root folder (or one .h5 file for nyu).
+    /// Dataset root folder (or one .h5 file for nyu; for kitti with --raw-root, the folder
+    /// holding <split>/<drive>/proj_depth/ or data_depth_velodyne/ and data_depth_annotated/).
     #[arg(long)]
     pub root: PathBuf,
+    /// KITTI raw data root (<date>/<drive>/image_0X/data/, <date>/calib_cam_to_cam.txt): reads
+    /// --dataset kitti in its train/val layout, RGB and K from here.
+    #[arg(long)]
+    pub raw_root: Option<PathBuf>,
+    /// Split of the KITTI train/val layout (needs --raw-root) [default: val].
+    #[arg(long, value_enum)]
+    pub kitti_split: Option<KittiSplit>,
+    /// Cameras of the KITTI train/val layout (needs --raw-root) [default: both].
+    #[arg(long, value_enum)]
+    pub kitti_cameras: Option<KittiCameras>,
+    /// Sparse input of the KITTI train/val layout (needs --raw-root): the proj_depth/velodyne_raw
+    /// PNG, or the raw scan <date>/<drive>/velodyne_points/data/<frame>.bin projected with
+    /// <date>/calib_velo_to_cam.txt [default: velodyne-raw].
+    #[arg(long, value_enum)]
+    pub kitti_sparse: Option<KittiSparseInput>,
     /// Text file of frame ids to evaluate, one per line (`#` comments), in that order.
     #[arg(long)]
     pub split: Option<PathBuf>,
@@ -62,6 +83,43 @@ pub struct EvalArgs {
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// `--kitti-sparse`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum KittiSparseInput {
+    /// `proj_depth/velodyne_raw/image_0X/<frame>.png`.
+    VelodyneRaw,
+    /// The raw Velodyne scan projected into the camera (nearest pixel centre).
+    RawScan,
+}
+
+/// The KITTI train/val layout `args` asks for: `None` without --raw-root (then the
+/// --kitti-* flags are an error: they would be ignored).
+pub fn kitti_train_val(args: &EvalArgs) -> Result<Option<KittiTrainVal>, Error> {
+    let Some(raw_root) = &args.raw_root else {
+        let given = [
+            ("--kitti-split", args.kitti_split.is_some()),
+            ("--kitti-cameras", args.kitti_cameras.is_some()),
+            ("--kitti-sparse", args.kitti_sparse.is_some()),
+        ];
+        return match given.iter().find(|(_, set)| *set) {
+            Some((flag, _)) => Err(Error::InvalidArgument(format!(
+                "{flag} chooses within the KITTI train/val layout, which needs --raw-root <KITTI raw data root>"
+            ))),
+            None => Ok(None),
+        };
+    };
+    Ok(Some(KittiTrainVal {
+        depth_root: args.root.clone(),
+        raw_root: raw_root.clone(),
+        split: args.kitti_split.unwrap_or(KittiSplit::Val),
+        cameras: args.kitti_cameras.unwrap_or(KittiCameras::Both),
+        sparse: match args.kitti_sparse.unwrap_or(KittiSparseInput::VelodyneRaw) {
+            KittiSparseInput::VelodyneRaw => KittiSparse::VelodyneRaw,
+            KittiSparseInput::RawScan => KittiSparse::RawScan(PixelRounding::Round),
+        },
+    }))
 }
 
 /// The settings `args` asks for; `default` is the dataset's when neither --samples nor
@@ -130,7 +188,11 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport, CommandError> {
         .iter()
         .map(|&m| make_predictor(m, &opts))
         .collect::<Result<_, _>>()?;
-    let ds = args.dataset.open(&args.root, args.depth_scale)?;
+    let open = OpenOptions {
+        folder_scale: args.depth_scale,
+        kitti_train_val: kitti_train_val(args)?,
+    };
+    let ds = args.dataset.open(&args.root, &open)?;
     let frames = select_frames(ds.as_ref(), args.split.as_deref(), args.limit)?;
     let ships_sparse = match (args.dataset, frames.first()) {
         (EvalDataset::Folder, Some(&first)) => ds.load(first)?.sparse.is_some(),

@@ -13,7 +13,7 @@ use crate::io::depth_png::DepthEncoding;
 use std::path::Path;
 
 /// The dataset layouts a single root folder can hold (KITTI's train/val layout needs a
-/// second root: `KittiDc::open_split`).
+/// second root: `KittiDc::open_train_val`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum DatasetKind {
     /// NYUv2 sparse-to-dense HDF5 files.

@@ -6,13 +6,12 @@
 //!   folder word: `<drive>_image_<frame>_image_02.png`, `<drive>_velodyne_raw_<frame>_image_02.png`,
 //!   `<drive>_groundtruth_depth_<frame>_image_02.png`, `intrinsics/<drive>_image_<frame>_image_02.txt`
 //!   (the anonymous test set uses one name in every folder; both are accepted).
-//! - train/val: `<depth_root>/<split>/<drive>/proj_depth/{velodyne_raw,groundtruth}/image_0X/<frame>.png`
-//!   beside the raw data `<raw_root>/<date>/<drive>/image_0X/data/<frame>.png` and
-//!   `<raw_root>/<date>/calib_cam_to_cam.txt` (K from `P_rect_0X`, as data/kittidc.py). The sparse
-//!   input may instead be the raw scan `<raw_root>/<date>/<drive>/velodyne_points/data/<frame>.bin`
+//! - train/val (opened by [`super::kitti_train_val`]): `proj_depth/{velodyne_raw,groundtruth}`
+//!   PNGs per drive beside the KITTI raw data, which gives the RGB and `calib_cam_to_cam.txt`
+//!   (K from `P_rect_0X`, as data/kittidc.py). The sparse input may instead be the raw scan
 //!   projected with `calib_velo_to_cam.txt` ([`KittiSparse::RawScan`], `io::velodyne`).
 
-use super::files::{files_by_stem, list_files};
+use super::files::list_files;
 use super::{out_of_range, Dataset, Sample};
 use crate::error::{Error, Result};
 use crate::io::calib::{read_intrinsics_txt, KittiCalib, KittiCamera};
@@ -32,7 +31,7 @@ pub enum KittiSparse {
 }
 
 #[derive(Debug, Clone, PartialEq)]
-enum SparseFile {
+pub(super) enum SparseFile {
     Png(PathBuf),
     Scan {
         bin: PathBuf,
@@ -43,26 +42,26 @@ enum SparseFile {
 }
 
 #[derive(Debug, Clone, PartialEq)]
-enum KFile {
+pub(super) enum KFile {
     Txt(PathBuf),
     Calib(PathBuf),
 }
 
 #[derive(Debug, Clone, PartialEq)]
-struct Frame {
-    id: String,
-    rgb: PathBuf,
-    sparse: SparseFile,
-    gt: Option<PathBuf>,
-    k: KFile,
+pub(super) struct Frame {
+    pub(super) id: String,
+    pub(super) camera: KittiCamera,
+    pub(super) rgb: PathBuf,
+    pub(super) sparse: SparseFile,
+    pub(super) gt: Option<PathBuf>,
+    pub(super) k: KFile,
 }
 
 /// A KITTI DC split.
 #[derive(Debug, Clone)]
 pub struct KittiDc {
-    name: String,
-    camera: KittiCamera,
-    frames: Vec<Frame>,
+    pub(super) name: String,
+    pub(super) frames: Vec<Frame>,
 }
 
 fn kitti_layout_error(root: &Path, what: &str) -> Error {
@@ -117,15 +116,16 @@ impl KittiDc {
             return Err(kitti_layout_error(root, "image/ holds no .png"));
         }
         let mut frames = Vec::with_capacity(images.len());
-        let mut camera = KittiCamera::Image02;
         for rgb in images {
             let name = rgb
                 .file_name()
                 .map(|n| n.to_string_lossy().into_owned())
                 .unwrap_or_default();
-            if name.contains("image_03") {
-                camera = KittiCamera::Image03;
-            }
+            let camera = if name.contains("image_03") {
+                KittiCamera::Image03
+            } else {
+                KittiCamera::Image02
+            };
             let sparse = partner(&sparse_dir, &name, "velodyne_raw", "png").ok_or_else(|| {
                 kitti_layout_error(
                     root,
@@ -154,6 +154,7 @@ impl KittiDc {
                     .with_extension("")
                     .to_string_lossy()
                     .into_owned(),
+                camera,
                 rgb,
                 sparse: SparseFile::Png(sparse),
                 gt,
@@ -162,94 +163,16 @@ impl KittiDc {
         }
         Ok(Self {
             name: "KITTI DC val_selection_cropped".into(),
-            camera,
             frames,
         })
     }
 
-    /// The train/val layout: `split` (`train` or `val`) of `depth_root` for `camera`, RGB and
-    /// calibration from `raw_root`. Frames are those with ground truth.
-    pub fn open_split(
-        depth_root: &Path,
-        raw_root: &Path,
-        split: &str,
-        camera: KittiCamera,
-        sparse: KittiSparse,
-    ) -> Result<Self> {
-        let split_dir = depth_root.join(split);
-        let expected = format!(
-            "expected <depth_root>/{split}/<date>_drive_<n>_sync/proj_depth/{{velodyne_raw,groundtruth}}/{cam}/<frame>.png \
-             and <raw_root>/<date>/<drive>/{cam}/data/<frame>.png with <raw_root>/<date>/calib_cam_to_cam.txt",
-            cam = camera.folder()
-        );
-        if !split_dir.is_dir() {
-            return Err(Error::layout(depth_root, "KITTI DC train/val", expected));
-        }
-        let mut drives: Vec<PathBuf> = std::fs::read_dir(&split_dir)
-            .map_err(|e| Error::io(&split_dir, e))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.join("proj_depth").is_dir())
-            .collect();
-        drives.sort();
-        let mut frames = Vec::new();
-        for drive_dir in drives {
-            let drive = super::files::stem(&drive_dir);
-            let date = drive.get(..10).unwrap_or_default().to_string();
-            let gt_dir = drive_dir
-                .join("proj_depth/groundtruth")
-                .join(camera.folder());
-            let sp_dir = drive_dir
-                .join("proj_depth/velodyne_raw")
-                .join(camera.folder());
-            let raw_drive = raw_root.join(&date).join(&drive);
-            let c2c = raw_root.join(&date).join("calib_cam_to_cam.txt");
-            let v2c = raw_root.join(&date).join("calib_velo_to_cam.txt");
-            if !gt_dir.is_dir() {
-                continue;
-            }
-            for (frame, gt) in files_by_stem(&gt_dir, &["png"])? {
-                let rgb = raw_drive
-                    .join(camera.folder())
-                    .join("data")
-                    .join(format!("{frame}.png"));
-                let sparse = match sparse {
-                    KittiSparse::VelodyneRaw => {
-                        SparseFile::Png(sp_dir.join(format!("{frame}.png")))
-                    }
-                    KittiSparse::RawScan(rounding) => SparseFile::Scan {
-                        bin: raw_drive
-                            .join("velodyne_points/data")
-                            .join(format!("{frame}.bin")),
-                        cam_to_cam: c2c.clone(),
-                        velo_to_cam: v2c.clone(),
-                        rounding,
-                    },
-                };
-                frames.push(Frame {
-                    id: format!("{drive}/{}/{frame}", camera.folder()),
-                    rgb,
-                    sparse,
-                    gt: Some(gt),
-                    k: KFile::Calib(c2c.clone()),
-                });
-            }
-        }
-        if frames.is_empty() {
-            return Err(Error::layout(depth_root, "KITTI DC train/val", expected));
-        }
-        Ok(Self {
-            name: format!("KITTI DC {split}"),
-            camera,
-            frames,
-        })
-    }
-
-    fn intrinsics(&self, k: &KFile) -> Result<Intrinsics> {
-        match k {
+    fn intrinsics(frame: &Frame) -> Result<Intrinsics> {
+        match &frame.k {
             KFile::Txt(p) => read_intrinsics_txt(p),
             KFile::Calib(c2c) => {
                 let file = crate::io::calib::CalibFile::read(c2c)?;
-                let key = match self.camera {
+                let key = match frame.camera {
                     KittiCamera::Image02 => "P_rect_02",
                     KittiCamera::Image03 => "P_rect_03",
                 };
@@ -290,7 +213,7 @@ impl Dataset for KittiDc {
                 velo_to_cam,
                 rounding,
             } => {
-                let calib = KittiCalib::read(cam_to_cam, velo_to_cam, self.camera)?;
+                let calib = KittiCalib::read(cam_to_cam, velo_to_cam, f.camera)?;
                 let points = read_velodyne_bin(bin)?;
                 project_scan(&points, &calib, rgb.width(), rgb.height(), *rounding)?.depth
             }
@@ -301,7 +224,7 @@ impl Dataset for KittiDc {
                 .transpose()?;
         let sample = Sample {
             id: f.id.clone(),
-            intrinsics: Some(self.intrinsics(&f.k)?),
+            intrinsics: Some(Self::intrinsics(f)?),
             rgb,
             sparse: Some(sparse),
             gt,

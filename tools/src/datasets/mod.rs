@@ -4,7 +4,8 @@
 //! the shipped map with `candle_dprompt::sampling`).
 //!
 //! Readers: [`nyu_h5`] (sparse-to-dense NYUv2 HDF5), [`kitti`] (KITTI DC val_selection_cropped,
-//! train/val, raw Velodyne scans), [`void`], [`sunrgbd`], [`tum`], [`arkit`] (low-resolution
+//! raw Velodyne scans), [`kitti_train_val`] (KITTI DC train/val beside the raw data),
+//! [`void`], [`sunrgbd`], [`tum`], [`arkit`] (low-resolution
 //! LiDAR depth beside a large image) and [`folder`] (`rgb/`, `sparse/`, `gt/` by file stem).
 //! Opening a folder that lacks a reader's layout is [`crate::Error::Layout`], which says what
 //! was expected where.
@@ -14,6 +15,7 @@ pub mod files;
 pub mod folder;
 pub mod kind;
 pub mod kitti;
+pub mod kitti_train_val;
 pub mod nyu_h5;
 pub mod preprocess;
 pub mod sparse_source;

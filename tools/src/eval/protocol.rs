@@ -3,8 +3,9 @@
 //!
 //! - NYUv2 (`nyu`, sparse-to-dense HDF5): `Resize(240)` + `CenterCrop(228, 304)`, N points of
 //!   the ground truth, seed 77 (data/nyu.py). Max depth 10 m.
-//! - KITTI DC (`kitti`, val_selection_cropped): full frames (`--top_crop 0`), L of 64 lines of
-//!   the shipped `velodyne_raw` (data/kittidc.py). Max depth 80 m.
+//! - KITTI DC (`kitti`, val_selection_cropped, or the train/val layout beside the raw data
+//!   when `--raw-root` is given): full frames (`--top_crop 0`), L of 64 lines of the shipped
+//!   `velodyne_raw` (data/kittidc.py). Max depth 80 m.
 //! - VOID (`void`) and SUN RGB-D (`sunrgbd`, raw depth as input, `--use_raw_depth_as_input`):
 //!   the shipped sparse input, resized and cropped as NYUv2 (data/void.py, data/sun_rgbd.py).
 //! - TUM RGB-D (`tum`, not in the reference): as NYUv2.
@@ -16,9 +17,11 @@
 
 use crate::datasets::arkit::{Arkit, ArkitOptions, Registration};
 use crate::datasets::kind::DatasetKind;
+use crate::datasets::kitti::KittiDc;
+use crate::datasets::kitti_train_val::KittiTrainVal;
 use crate::datasets::preprocess::nyu_test_input;
 use crate::datasets::{Dataset, Sample};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::io::depth_png::DepthEncoding;
 use crate::predictor::Preset;
 use std::path::Path;
@@ -34,7 +37,8 @@ pub const DEFAULT_LINES: [usize; 7] = [64, 32, 16, 8, 4, 2, 1];
 pub enum EvalDataset {
     /// NYUv2 in the sparse-to-dense HDF5 layout (a .h5 file or a folder of them).
     Nyu,
-    /// KITTI DC val_selection_cropped (image/, velodyne_raw/, groundtruth_depth/, intrinsics/).
+    /// KITTI DC val_selection_cropped (image/, velodyne_raw/, groundtruth_depth/, intrinsics/),
+    /// or with --raw-root the train/val layout (<split>/<drive>/proj_depth/).
     Kitti,
     /// VOID (<seq>/image, sparse_depth, ground_truth, K.txt).
     Void,
@@ -46,6 +50,46 @@ pub enum EvalDataset {
     Arkit,
     /// rgb/ + sparse/ and/or gt/ (PNG at --depth-scale, .npy or .csv).
     Folder,
+}
+
+/// How `--root` is read beyond its dataset kind.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OpenOptions {
+    /// Units per metre of the generic folder's 16-bit PNGs.
+    pub folder_scale: f32,
+    /// KITTI's train/val layout (`--raw-root`), whose depth root is `--root`; `None` reads
+    /// val_selection_cropped.
+    pub kitti_train_val: Option<KittiTrainVal>,
+}
+
+/// Folders of the KITTI DC train/val layout: finding one where val_selection_cropped was
+/// expected means `--raw-root` was left out.
+const KITTI_TRAIN_VAL_MARKS: [&str; 4] = [
+    "train",
+    "val",
+    "data_depth_velodyne",
+    "data_depth_annotated",
+];
+
+/// A val_selection_cropped layout error at `root`, with a pointer to `--raw-root` when
+/// `root` holds the train/val layout instead.
+fn kitti_hint(root: &Path, err: Error) -> Error {
+    match err {
+        Error::Layout {
+            root: r,
+            dataset,
+            expected,
+        } if KITTI_TRAIN_VAL_MARKS.iter().any(|m| root.join(m).is_dir()) => Error::Layout {
+            root: r,
+            dataset,
+            expected: format!(
+                "{expected}. It has a folder of the train/val layout ({}/): give --raw-root \
+                 <KITTI raw data root> to read <root>/<split>/<drive>/proj_depth/ with its RGB",
+                KITTI_TRAIN_VAL_MARKS.join("/, ")
+            ),
+        },
+        other => other,
+    }
 }
 
 /// What the default settings of a dataset are.
@@ -81,8 +125,26 @@ impl EvalDataset {
         }
     }
 
-    /// Opens `root`; `folder_scale` is the generic folder's PNG units per metre.
-    pub fn open(self, root: &Path, folder_scale: f32) -> Result<Box<dyn Dataset>> {
+    /// Opens `root` as `opts` says. The train/val layout is KITTI's alone: other datasets
+    /// refuse it.
+    pub fn open(self, root: &Path, opts: &OpenOptions) -> Result<Box<dyn Dataset>> {
+        match (self, &opts.kitti_train_val) {
+            (EvalDataset::Kitti, Some(layout)) => {
+                return Ok(Box::new(KittiDc::open_train_val(layout)?))
+            }
+            (EvalDataset::Kitti, None) => {
+                return KittiDc::open_val_selection(root)
+                    .map(|ds| Box::new(ds) as Box<dyn Dataset>)
+                    .map_err(|e| kitti_hint(root, e))
+            }
+            (_, Some(_)) => {
+                return Err(Error::InvalidArgument(format!(
+                    "--raw-root (the KITTI train/val layout) is for --dataset kitti, not {}",
+                    self.name()
+                )))
+            }
+            (_, None) => {}
+        }
         let kind = match self {
             EvalDataset::Nyu => DatasetKind::NyuH5,
             EvalDataset::Kitti => DatasetKind::KittiVal,
@@ -102,7 +164,7 @@ impl EvalDataset {
         kind.open(
             root,
             DepthEncoding::Scaled {
-                units_per_metre: folder_scale,
+                units_per_metre: opts.folder_scale,
             },
         )
     }
