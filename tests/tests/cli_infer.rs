@@ -14,6 +14,11 @@ use dprompt_tools::io::npy::{read_depth_npy, write_depth_npy};
 use dprompt_tools::io::rgb::read_rgb;
 use std::path::Path;
 
+/// `--rgb RGB --sparse SPARSE --out OUT`.
+fn io_args<'a>(rgb: &'a Path, sparse: &'a Path, out: &'a Path) -> Vec<&'a str> {
+    vec!["--rgb", s(rgb), "--sparse", s(sparse), "--out", s(out)]
+}
+
 fn infer_ok(args: &[&str]) -> String {
     let mut all = vec!["infer", "--method", "nearest", "--quiet"];
     all.extend_from_slice(args);
@@ -95,25 +100,21 @@ fn check_outputs(
 fn kitti_png_sparse_with_ply() {
     let out = tempfile::tempdir().expect("tmp");
     let dc = kitti().join("depth_completion");
-    let stdout = infer_ok(&[
-        "--preset",
-        "kitti",
-        "--rgb",
-        s(&dc.join("test_image.png")),
-        "--sparse",
-        s(&dc.join("velodyne_raw_image_02.png")),
-        "--out",
-        s(out.path()),
-        "--ply",
-        "--fx",
-        "721.5377",
-        "--fy",
-        "721.5377",
-        "--cx",
-        "596.5593",
-        "--cy",
-        "149.854",
-    ]);
+    let (rgb, sparse) = (
+        dc.join("test_image.png"),
+        dc.join("velodyne_raw_image_02.png"),
+    );
+    let k = [
+        "--fx", "721.5377", "--fy", "721.5377", "--cx", "596.5593", "--cy", "149.854",
+    ];
+    let stdout = infer_ok(
+        &[
+            &["--preset", "kitti", "--ply"][..],
+            &io_args(&rgb, &sparse, out.path()),
+            &k,
+        ]
+        .concat(),
+    );
     let sparse = read_depth_png(&dc.join("velodyne_raw_image_02.png"), DepthEncoding::KITTI)
         .expect("sparse");
     let (w, h) = (sparse.width(), sparse.height());
@@ -132,20 +133,16 @@ fn kitti_png_sparse_with_ply() {
 fn kitti_raw_velodyne_scan_with_calibration() {
     let out = tempfile::tempdir().expect("tmp");
     let raw = kitti().join("raw");
-    infer_ok(&[
-        "--preset",
-        "kitti",
-        "--rgb",
-        s(&raw.join("sync_rect/cam_02.png")),
-        "--sparse",
-        s(&raw.join("lidar_data.bin")),
-        "--calib",
-        s(&raw),
-        "--out",
-        s(out.path()),
-        "--ply",
-    ]);
-    let rgb = read_rgb(&raw.join("sync_rect/cam_02.png")).expect("rgb");
+    let (cam_02, scan) = (raw.join("sync_rect/cam_02.png"), raw.join("lidar_data.bin"));
+    let scan_args = io_args(&cam_02, &scan, out.path());
+    infer_ok(
+        &[
+            &["--preset", "kitti", "--ply", "--calib", s(&raw)][..],
+            &scan_args,
+        ]
+        .concat(),
+    );
+    let rgb = read_rgb(&cam_02).expect("rgb");
     let (w, h) = (rgb.width(), rgb.height());
     let npy = read_depth_npy(&out.path().join("cam_02_depth.npy")).expect("npy");
     assert_eq!((npy.width(), npy.height()), (w, h));
@@ -163,16 +160,7 @@ fn kitti_raw_velodyne_scan_with_calibration() {
     assert!(out.path().join("cam_02.ply").is_file());
     // Without --calib the scan cannot be projected.
     infer_refused(
-        &[
-            "--method",
-            "nearest",
-            "--rgb",
-            s(&raw.join("sync_rect/cam_02.png")),
-            "--sparse",
-            s(&raw.join("lidar_data.bin")),
-            "--out",
-            s(out.path()),
-        ],
+        &[&["--method", "nearest"][..], &scan_args].concat(),
         1,
         &["--calib"],
     );
@@ -206,16 +194,7 @@ fn nyu_png_npy_csv_and_a_folder_batch() {
     let mut results = Vec::new();
     for (name, file) in [("png", &png), ("npy", &npy), ("csv", &csv)] {
         let out = tmp.path().join(format!("out_{name}"));
-        infer_ok(&[
-            "--preset",
-            "nyu",
-            "--rgb",
-            s(&rgb),
-            "--sparse",
-            s(file),
-            "--out",
-            s(&out),
-        ]);
+        infer_ok(&[&["--preset", "nyu"][..], &io_args(&rgb, file, &out)].concat());
         results.push(check_outputs(&out, "rgb_00000", (w, h), 1000.0, &sparse_mm));
     }
     assert_eq!(results[0], results[1], "png vs npy");
@@ -243,14 +222,8 @@ fn nyu_png_npy_csv_and_a_folder_batch() {
         let sp = random_points(&d, 200, 1).expect("sample");
         write_depth_png(&sp_dir.join(format!("{id}.png")), &sp, 1000.0).expect("write");
     }
-    let stdout = infer_ok(&[
-        "--rgb",
-        s(&rgb_dir),
-        "--sparse",
-        s(&sp_dir),
-        "--out",
-        s(&out),
-    ]);
+    let batch_args = io_args(&rgb_dir, &sp_dir, &out);
+    let stdout = infer_ok(&batch_args);
     for id in ["00000", "00050"] {
         let sp = read_depth_png(
             &sp_dir.join(format!("{id}.png")),
@@ -266,16 +239,7 @@ fn nyu_png_npy_csv_and_a_folder_batch() {
     // An image without its sparse partner is named.
     std::fs::copy(&rgb, rgb_dir.join("lonely.jpg")).expect("copy");
     infer_refused(
-        &[
-            "--method",
-            "nearest",
-            "--rgb",
-            s(&rgb_dir),
-            "--sparse",
-            s(&sp_dir),
-            "--out",
-            s(&out),
-        ],
+        &[&["--method", "nearest"][..], &batch_args].concat(),
         1,
         &["lonely"],
     );
@@ -398,7 +362,7 @@ fn bad_inputs_are_refused_naming_the_problem() {
         if let Some(m) = r.method {
             args.extend(["--method", m]);
         }
-        args.extend(["--rgb", s(r.rgb), "--sparse", s(r.sparse), "--out", s(&out)]);
+        args.extend(io_args(r.rgb, r.sparse, &out));
         args.extend_from_slice(r.extra);
         println!("refused: {}", r.why);
         infer_refused(&args, r.code, r.needles);

@@ -76,6 +76,30 @@ fn assert_k(name: &str, k: Option<Intrinsics>, want: (f64, f64, f64, f64)) {
     }
 }
 
+/// Asserts the sparse map and ground truth of `s` are the KITTI frame's `camera` (`"02"`,
+/// `"03"`) as PROVENANCE states them: 1242x375, valid counts and ranges.
+fn assert_kitti_frame(name: &str, s: &Sample, camera: &str) {
+    let (sparse_valid, gt_valid) = match camera {
+        "02" => (19_154, 90_839),
+        "03" => (19_205, 85_989),
+        other => panic!("no KITTI camera {other}"),
+    };
+    assert_depth(
+        &format!("{name} velodyne_raw_{camera}"),
+        s.sparse.as_ref().expect("sparse"),
+        (1242, 375),
+        sparse_valid,
+        (5.28, 78.02),
+    );
+    assert_depth(
+        &format!("{name} groundtruth_{camera}"),
+        s.gt.as_ref().expect("gt"),
+        (1242, 375),
+        gt_valid,
+        (5.33, 84.90),
+    );
+}
+
 fn one(ds: &dyn Dataset) -> Sample {
     assert_eq!(ds.len(), 1, "{}: frames", ds.name());
     ds.load(0).unwrap_or_else(|e| panic!("{}: {e}", ds.name()))
@@ -136,20 +160,7 @@ fn kitti_val_selection_layout() {
     let s = one(&ds);
     assert_eq!(s.id, format!("{KITTI_DRIVE}_image_0000000005_image_02"));
     assert_eq!((s.rgb.width(), s.rgb.height()), (1242, 375));
-    assert_depth(
-        "KITTI velodyne_raw_02",
-        s.sparse.as_ref().expect("sparse"),
-        (1242, 375),
-        19_154,
-        (5.28, 78.02),
-    );
-    assert_depth(
-        "KITTI groundtruth_02",
-        s.gt.as_ref().expect("gt"),
-        (1242, 375),
-        90_839,
-        (5.33, 84.90),
-    );
+    assert_kitti_frame("KITTI val_selection", &s, "02");
     assert_k(
         "KITTI intrinsics.txt",
         s.intrinsics,
@@ -222,20 +233,7 @@ fn kitti_train_val_layout_with_png_and_raw_scan() {
     let ds = open(KittiCameras::Image02, KittiSparse::VelodyneRaw).expect("open");
     let s = one(&ds);
     assert_eq!(s.id, format!("{drive}/image_02/0000000005"));
-    assert_depth(
-        "KITTI train velodyne_raw",
-        s.sparse.as_ref().expect("sparse"),
-        (1242, 375),
-        19_154,
-        (5.28, 78.02),
-    );
-    assert_depth(
-        "KITTI train groundtruth",
-        s.gt.as_ref().expect("gt"),
-        (1242, 375),
-        90_839,
-        (5.33, 84.90),
-    );
+    assert_kitti_frame("KITTI train", &s, "02");
     // Train/val K comes from P_rect_02 of the uncropped image (data/kittidc.py).
     assert_k(
         "KITTI P_rect_02",
@@ -308,20 +306,7 @@ fn kitti_train_val_archives_apart_both_cameras_and_incomplete_frames() {
     assert_eq!(ds.len(), 2);
     let right = ds.load(1).expect("image_03");
     assert_eq!(right.id, format!("{KITTI_DRIVE}/image_03/0000000005"));
-    assert_depth(
-        "KITTI val velodyne_raw_03",
-        right.sparse.as_ref().expect("sparse"),
-        (1242, 375),
-        19_205,
-        (5.28, 78.02),
-    );
-    assert_depth(
-        "KITTI val groundtruth_03",
-        right.gt.as_ref().expect("gt"),
-        (1242, 375),
-        85_989,
-        (5.33, 84.90),
-    );
+    assert_kitti_frame("KITTI val", &right, "03");
     // K of image_03 from P_rect_03 (the same focal length and centre as P_rect_02 here).
     assert_k(
         "KITTI P_rect_03",
@@ -388,20 +373,7 @@ fn void_reader_on_the_kitti_frame_laid_out_as_void() {
     let ds = VoidDataset::open(tmp.path()).expect("open");
     let s = one(&ds);
     assert_eq!(s.id, format!("{seq}/1552695287.6675"));
-    assert_depth(
-        "VOID-layout sparse",
-        s.sparse.as_ref().expect("sparse"),
-        (1242, 375),
-        19_154,
-        (5.28, 78.02),
-    );
-    assert_depth(
-        "VOID-layout gt",
-        s.gt.as_ref().expect("gt"),
-        (1242, 375),
-        90_839,
-        (5.33, 84.90),
-    );
+    assert_kitti_frame("VOID-layout", &s, "02");
     assert_k(
         "VOID K.txt",
         s.intrinsics,
