@@ -204,6 +204,19 @@ fn kitti_val_selection_layout() {
     assert_eq!(s.sparse.expect("sparse").num_valid(), 19_154);
 }
 
+/// The KITTI frame of `camera` read from the train/val layout: its id, depth maps, and K
+/// from `P_rect_0X` of the uncropped image (data/kittidc.py; P_rect_02 and P_rect_03 share
+/// focal length and centre).
+fn assert_train_val_frame(name: &str, s: &Sample, camera: &str) {
+    assert_eq!(s.id, format!("{KITTI_DRIVE}/image_{camera}/0000000005"));
+    assert_kitti_frame(name, s, camera);
+    assert_k(
+        &format!("{name} P_rect_{camera}"),
+        s.intrinsics,
+        (721.5377, 721.5377, 609.5593, 172.854),
+    );
+}
+
 /// The train/val layout of `depth_root` beside `raw_root`.
 fn train_val(
     depth_root: &std::path::Path,
@@ -225,21 +238,12 @@ fn train_val(
 fn kitti_train_val_layout_with_png_and_raw_scan() {
     let tmp = tempfile::tempdir().expect("tmp");
     let (depth_root, raw_root) = (tmp.path().join("depth"), tmp.path().join("raw"));
-    let drive = KITTI_DRIVE;
     kitti_train_val(&depth_root, &raw_root, "train", &["image_02"], false);
 
     let open =
         |cameras, sparse| train_val(&depth_root, &raw_root, KittiSplit::Train, cameras, sparse);
     let ds = open(KittiCameras::Image02, KittiSparse::VelodyneRaw).expect("open");
-    let s = one(&ds);
-    assert_eq!(s.id, format!("{drive}/image_02/0000000005"));
-    assert_kitti_frame("KITTI train", &s, "02");
-    // Train/val K comes from P_rect_02 of the uncropped image (data/kittidc.py).
-    assert_k(
-        "KITTI P_rect_02",
-        s.intrinsics,
-        (721.5377, 721.5377, 609.5593, 172.854),
-    );
+    assert_train_val_frame("KITTI train", &one(&ds), "02");
     // Both cameras asked, one present: the one present is read.
     assert_eq!(
         open(KittiCameras::Both, KittiSparse::VelodyneRaw)
@@ -304,15 +308,8 @@ fn kitti_train_val_archives_apart_both_cameras_and_incomplete_frames() {
     let ds = open(KittiSparse::VelodyneRaw).expect("open");
     assert_eq!(ds.name(), "KITTI DC val");
     assert_eq!(ds.len(), 2);
-    let right = ds.load(1).expect("image_03");
-    assert_eq!(right.id, format!("{KITTI_DRIVE}/image_03/0000000005"));
-    assert_kitti_frame("KITTI val", &right, "03");
-    // K of image_03 from P_rect_03 (the same focal length and centre as P_rect_02 here).
-    assert_k(
-        "KITTI P_rect_03",
-        right.intrinsics,
-        (721.5377, 721.5377, 609.5593, 172.854),
-    );
+    assert_train_val_frame("KITTI val", &ds.load(0).expect("image_02"), "02");
+    assert_train_val_frame("KITTI val", &ds.load(1).expect("image_03"), "03");
     // The raw scan seen from the right camera.
     let scan = open(KittiSparse::RawScan(PixelRounding::Round)).expect("raw scan");
     let n = scan
