@@ -42,3 +42,36 @@ pub fn output_text(bytes: &[u8]) -> String {
 pub fn path_arg(p: &Path) -> &str {
     p.to_str().expect("utf-8 path")
 }
+
+/// The flags and arguments of `dprompt <subcommand> --help` that have no help line: in clap's
+/// long help an option line (`  -x, --flag <V>`, `      --flag`, `  [ARG]`) is followed by
+/// its indented description, so an undocumented one is followed by a blank line or the next
+/// option.
+pub fn undocumented_flags(subcommand: &str) -> Vec<String> {
+    let o = run_dprompt(&[subcommand, "--help"]);
+    assert!(o.status.success(), "dprompt {subcommand} --help failed");
+    let help = output_text(&o.stdout);
+    let lines: Vec<&str> = help.lines().collect();
+    let is_entry = |l: &str| {
+        let body = l.trim_start();
+        let indent = l.len() - body.len();
+        (2..=6).contains(&indent) && (body.starts_with('-') || body.starts_with('['))
+    };
+    let mut missing = Vec::new();
+    let mut entries = 0;
+    for (i, line) in lines.iter().enumerate() {
+        if !is_entry(line) {
+            continue;
+        }
+        entries += 1;
+        let next = lines.get(i + 1).copied().unwrap_or("");
+        if next.trim().is_empty() || is_entry(next) {
+            missing.push(line.trim().to_string());
+        }
+    }
+    assert!(
+        entries > 1,
+        "no option found in `dprompt {subcommand} --help`:\n{help}"
+    );
+    missing
+}

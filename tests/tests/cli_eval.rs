@@ -8,7 +8,7 @@
 //!
 //! The binary is the one cargo built beside this test (`dprompt_tests::dprompt_cli`).
 
-use dprompt_tests::dprompt_cli::{output_text as text, run_dprompt as run};
+use dprompt_tests::dprompt_cli::{output_text as text, run_dprompt as run, undocumented_flags};
 use dprompt_tests::layouts::{
     arkit_export, kitti_train_val, kitti_val_selection, nyu_gt_folder, sunrgbd_scene, tum_sequence,
     void_sequence, KITTI_DRIVE,
@@ -471,4 +471,77 @@ fn methods_without_weights_exit_2_and_bad_inputs_exit_1_naming_the_problem() {
         "{}",
         text(&o.stderr)
     );
+}
+
+#[test]
+fn compare_puts_model_foundation_and_nearest_side_by_side() {
+    let weights = workspace_root().join("weights/tiny.safetensors");
+    let (h5, weights) = (nyu_h5(), weights.to_str().expect("utf-8").to_string());
+    let h5 = h5.to_str().expect("utf-8");
+    let out = tempfile::tempdir().expect("tmp");
+    let base = [
+        "eval",
+        "--dataset",
+        "nyu",
+        "--root",
+        h5,
+        "--compare",
+        "--quiet",
+    ];
+    let args = [
+        &base[..],
+        &[
+            "--preset",
+            "tiny",
+            "--weights",
+            &weights,
+            "--samples",
+            "100",
+        ],
+        &["--out", out.path().to_str().expect("utf-8")],
+    ]
+    .concat();
+    let o = run(&args);
+    assert!(o.status.success(), "{args:?}: {}", text(&o.stderr));
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.path().join("eval.json")).expect("eval.json"),
+    )
+    .expect("json");
+    assert_eq!(
+        report["methods"],
+        serde_json::json!(["model", "foundation", "nearest"])
+    );
+    let results = report["settings"][0]["results"]
+        .as_array()
+        .expect("results");
+    assert_eq!(results.len(), 3);
+    for r in results {
+        for k in METRICS {
+            let v = r["metrics"][k].as_f64().unwrap_or(f64::NAN);
+            assert!(v.is_finite() && v >= 0.0, "{}: {k} = {v}", r["method"]);
+        }
+    }
+    let stdout = text(&o.stdout);
+    for m in ["model", "foundation", "nearest"] {
+        assert!(stdout.contains(m), "{m} missing from the table:\n{stdout}");
+    }
+    // Without weights the model cannot run; --compare names the methods itself.
+    let o = run(&base);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o.stderr).contains("--weights"), "{}", text(&o.stderr));
+    let o = run(&[&base[..], &["--methods", "nearest"]].concat());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        text(&o.stderr).contains("cannot be used with"),
+        "{}",
+        text(&o.stderr)
+    );
+}
+
+#[test]
+fn every_flag_of_every_subcommand_has_a_help_line() {
+    for sub in ["eval", "infer", "bench", "finetune", "demo"] {
+        let missing = undocumented_flags(sub);
+        assert!(missing.is_empty(), "dprompt {sub}: no help for {missing:?}");
+    }
 }

@@ -68,6 +68,10 @@ pub struct EvalArgs {
     /// Methods side by side, comma-separated: nearest, model, foundation.
     #[arg(long, value_enum, value_delimiter = ',', default_value = "model")]
     pub methods: Vec<Method>,
+    /// Compare the model, its least-squares-aligned foundation prediction and the
+    /// nearest-neighbour fill side by side (--methods model,foundation,nearest; needs --weights).
+    #[arg(long, conflicts_with = "methods")]
+    pub compare: bool,
     /// Checkpoint for model and foundation (converted .safetensors or the official .tar).
     #[arg(long)]
     pub weights: Option<PathBuf>,
@@ -84,6 +88,9 @@ pub struct EvalArgs {
     #[arg(long)]
     pub quiet: bool,
 }
+
+/// The methods of `--compare`, in table order.
+pub const COMPARED: [Method; 3] = [Method::Model, Method::Foundation, Method::Nearest];
 
 /// `--kitti-sparse`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -178,8 +185,14 @@ pub fn plan_settings(args: &EvalArgs, default: DefaultSparsity) -> Result<Vec<Se
 pub fn run(args: &EvalArgs) -> Result<EvalReport, CommandError> {
     let preset = args.preset.unwrap_or(args.dataset.default_preset());
     // Build the predictors first, so a method that cannot run says so before any data is read.
-    let mut methods = args.methods.clone();
-    methods.dedup();
+    let mut methods = if args.compare {
+        COMPARED.to_vec()
+    } else {
+        args.methods.clone()
+    };
+    // Each method once, in the order given.
+    let mut seen = std::collections::HashSet::new();
+    methods.retain(|m| seen.insert(*m));
     let opts = PredictorOptions {
         preset,
         weights: args.weights.clone(),
