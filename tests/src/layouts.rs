@@ -268,3 +268,17 @@ pub fn nyu_gt_folder(root: &Path) {
         );
     }
 }
+
+/// The KITTI frame as a generic folder (uint16 / 256 PNGs): `rgb/`, `sparse/` (velodyne_raw),
+/// `gt/` (groundtruth), each `0000000005.png`, and `intrinsics.txt`.
+pub fn kitti_folder(root: &Path) {
+    let (dc, f) = (kitti_dc(), KITTI_FRAME);
+    for (dir, file) in [
+        ("rgb", "test_image.png"),
+        ("sparse", "velodyne_raw_image_02.png"),
+        ("gt", "groundtruth_image_02.png"),
+    ] {
+        put(root, &format!("{dir}/{f}.png"), &dc.join(file));
+    }
+    write(root, "intrinsics.txt", KITTI_K_TXT);
+}

@@ -10,8 +10,8 @@
 
 use dprompt_tests::dprompt_cli::{output_text as text, run_dprompt as run, undocumented_flags};
 use dprompt_tests::layouts::{
-    arkit_export, kitti_train_val, kitti_val_selection, nyu_gt_folder, sunrgbd_scene, tum_sequence,
-    void_sequence, KITTI_DRIVE,
+    arkit_export, kitti_folder, kitti_train_val, kitti_val_selection, nyu_gt_folder, sunrgbd_scene,
+    tum_sequence, void_sequence, KITTI_DRIVE,
 };
 use dprompt_tests::workspace_root;
 use std::path::{Path, PathBuf};
@@ -396,6 +396,66 @@ fn dense_gt_datasets_tum_arkit_folder() {
         out.path(),
     );
     check_report(&report, &csv, "folder", 10.0, 2);
+}
+
+#[test]
+fn folder_of_the_real_kitti_frame_runs_every_protocol_setting() {
+    let data = tempfile::tempdir().expect("tmp");
+    kitti_folder(data.path());
+    let root = data.path().to_str().expect("utf-8");
+    let base = [
+        "--dataset",
+        "folder",
+        "--root",
+        root,
+        "--depth-scale",
+        "256",
+        "--preset",
+        "kitti",
+    ];
+    let run_with = |extra: &[&str]| {
+        let out = tempfile::tempdir().expect("tmp");
+        let (_, report, csv) = eval(&[&base[..], extra].concat(), out.path());
+        let labels = check_report(&report, &csv, "folder", 80.0, 1);
+        (labels, report)
+    };
+    // A folder that ships sparse/ uses it as is by default.
+    let (labels, report) = run_with(&[]);
+    assert_eq!(labels, ["shipped sparse"]);
+    assert_eq!(mean_points(&report, 0), 19_154.0);
+
+    // N points of the ground truth and L lines of the shipped scan, every default count.
+    let counts = "--samples=500,200,100,32,8,4,1";
+    let (labels, report) = run_with(&[counts, "--lines=64,32,16,8,4,2,1"]);
+    let want: Vec<String> = [500, 200, 100, 32, 8, 4, 1]
+        .iter()
+        .map(|n| format!("{n} random points"))
+        .chain(
+            [64, 32, 16, 8, 4, 2, 1]
+                .iter()
+                .map(|l| format!("{l} lines")),
+        )
+        .collect();
+    assert_eq!(labels, want);
+    for (i, n) in [500.0, 200.0, 100.0, 32.0, 8.0, 4.0, 1.0]
+        .into_iter()
+        .enumerate()
+    {
+        assert_eq!(mean_points(&report, i), n, "{}", labels[i]);
+    }
+    assert_eq!(mean_points(&report, 7), 19_154.0, "64 of 64 lines");
+    assert!(mean_points(&report, 13) < mean_points(&report, 8));
+
+    // Table 4's grid and Table 5's range bias.
+    let (labels, report) = run_with(&["--samples", "500", "--pattern", "grid"]);
+    assert_eq!(labels, ["~500 grid points"]);
+    assert!(mean_points(&report, 0) <= 500.0);
+    let (labels, report) = run_with(&["--samples", "200", "--lines", "64", "--range", "0-20"]);
+    assert_eq!(
+        labels,
+        ["200 random points, range 0-20 m", "64 lines, range 0-20 m"]
+    );
+    assert!(mean_points(&report, 1) < 19_154.0, "far points cut");
 }
 
 #[test]
