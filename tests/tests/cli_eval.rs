@@ -152,6 +152,19 @@ fn kitti_runs_every_line_setting() {
     );
 }
 
+/// Asserts that `dprompt eval --methods nearest --quiet args...` exits with status 1 and
+/// that its stderr contains every needle.
+fn eval_refused(args: &[&str], needles: &[&str]) {
+    let mut all = vec!["eval", "--methods", "nearest", "--quiet"];
+    all.extend_from_slice(args);
+    let o = run(&all);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{all:?}: {err}");
+    for n in needles {
+        assert!(err.contains(n), "{all:?}: {n:?} not in {err}");
+    }
+}
+
 /// The mean sparse points of setting `i`'s only method.
 fn mean_points(report: &serde_json::Value, i: usize) -> f64 {
     report["settings"][i]["results"][0]["mean_sparse_points"]
@@ -203,16 +216,6 @@ fn kitti_train_val_errors_say_what_is_missing_where() {
     let (depth, raw) = (data.path().join("depth"), data.path().join("raw"));
     let frames = kitti_train_val(&depth, &raw, "val", &["image_02", "image_03"], true);
     let (depth_s, raw_s) = (depth.to_str().expect("utf-8"), raw.to_str().expect("utf-8"));
-    let fails = |args: &[&str], needles: &[&str]| {
-        let mut all = vec!["eval", "--methods", "nearest", "--quiet"];
-        all.extend_from_slice(args);
-        let o = run(&all);
-        let err = text(&o.stderr);
-        assert_eq!(o.status.code(), Some(1), "{all:?}: {err}");
-        for n in needles {
-            assert!(err.contains(n), "{all:?}: {n:?} not in {err}");
-        }
-    };
     let with_raw = ["--dataset", "kitti", "--root", depth_s, "--raw-root", raw_s];
     // A sparse frame without its ground truth, then one without its RGB.
     for (what, frame) in [("ground truth", &frames[1]), ("RGB", &frames[0])] {
@@ -220,7 +223,7 @@ fn kitti_train_val_errors_say_what_is_missing_where() {
         let saved = std::fs::read(file).expect("read");
         std::fs::remove_file(file).expect("remove");
         let incomplete = format!("{KITTI_DRIVE}/{}/0000000005: no {what}", frame.camera);
-        fails(
+        eval_refused(
             &with_raw,
             &[
                 "not a KITTI DC train/val layout",
@@ -231,16 +234,16 @@ fn kitti_train_val_errors_say_what_is_missing_where() {
         );
         std::fs::write(file, saved).expect("restore");
     }
-    fails(
+    eval_refused(
         &[&with_raw[..], &["--kitti-split", "train"]].concat(),
         &["no folder train/", "proj_depth/groundtruth"],
     );
     // The train/val layout without --raw-root: val_selection's error points to the flag.
-    fails(
+    eval_refused(
         &["--dataset", "kitti", "--root", depth_s],
         &["not a KITTI DC val_selection_cropped layout", "--raw-root"],
     );
-    fails(
+    eval_refused(
         &[
             "--dataset",
             "kitti",
@@ -252,7 +255,7 @@ fn kitti_train_val_errors_say_what_is_missing_where() {
         &["--kitti-cameras", "needs --raw-root"],
     );
     let h5 = nyu_h5();
-    fails(
+    eval_refused(
         &[
             "--dataset",
             "nyu",
@@ -398,21 +401,24 @@ fn dense_gt_datasets_tum_arkit_folder() {
     check_report(&report, &csv, "folder", 10.0, 2);
 }
 
-#[test]
-fn folder_of_the_real_kitti_frame_runs_every_protocol_setting() {
-    let data = tempfile::tempdir().expect("tmp");
-    kitti_folder(data.path());
-    let root = data.path().to_str().expect("utf-8");
-    let base = [
+/// `--dataset folder --root ROOT` for [`kitti_folder`]'s PNGs in 1/256 m.
+fn kitti_folder_args(root: &str) -> [&str; 6] {
+    [
         "--dataset",
         "folder",
         "--root",
         root,
         "--depth-scale",
         "256",
-        "--preset",
-        "kitti",
-    ];
+    ]
+}
+
+#[test]
+fn folder_of_the_real_kitti_frame_runs_every_protocol_setting() {
+    let data = tempfile::tempdir().expect("tmp");
+    kitti_folder(data.path());
+    let root = data.path().to_str().expect("utf-8");
+    let base = [&kitti_folder_args(root)[..], &["--preset", "kitti"]].concat();
     let run_with = |extra: &[&str]| {
         let out = tempfile::tempdir().expect("tmp");
         let (_, report, csv) = eval(&[&base[..], extra].concat(), out.path());
@@ -604,4 +610,24 @@ fn every_flag_of_every_subcommand_has_a_help_line() {
         let missing = undocumented_flags(sub);
         assert!(missing.is_empty(), "dprompt {sub}: no help for {missing:?}");
     }
+}
+
+#[test]
+fn a_frame_whose_depth_does_not_fit_its_image_is_refused() {
+    let data = tempfile::tempdir().expect("tmp");
+    kitti_folder(data.path());
+    let root = data.path().to_str().expect("utf-8");
+    let folder = kitti_folder_args(root);
+    // A NYU image (640x480) beside the KITTI depth maps (1242x375).
+    let rgb = data.path().join("rgb/0000000005.png");
+    let nyu = dprompt_tests::layouts::nyu_unidepth().join("rgb.png");
+    std::fs::copy(&nyu, &rgb).expect("copy");
+    eval_refused(&folder, &["size mismatch", "640x480", "1242x375"]);
+    // The KITTI image back, and an 8-bit PNG where the 16-bit ground truth belongs.
+    kitti_folder(data.path());
+    let gt = data.path().join("gt/0000000005.png");
+    image::GrayImage::from_pixel(1242, 375, image::Luma([9u8]))
+        .save(&gt)
+        .expect("grey png");
+    eval_refused(&folder, &["16-bit", "0000000005.png"]);
 }
