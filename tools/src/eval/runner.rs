@@ -144,10 +144,8 @@ pub fn run_eval(
                 .collect()
         })
         .collect();
-    let bar = frames_bar(
-        plan.frames.len(),
-        &format!("eval {} x {} settings", ds.name(), plan.settings.len()),
-    );
+    let what = format!("eval {} x {} settings", ds.name(), plan.settings.len());
+    let bar = frames_bar(plan.frames.len(), &what);
     if !progress {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
@@ -166,6 +164,13 @@ pub fn run_eval(
             ))
         })?;
         for (si, setting) in plan.settings.iter().enumerate() {
+            // A frame can take long (the model, many settings): say which setting runs.
+            bar.set_message(format!(
+                "{what} ({}/{}: {})",
+                si + 1,
+                plan.settings.len(),
+                setting.label()
+            ));
             let sparse = match setting.source(&sample)?.resolve(&sample) {
                 Ok(s) => s,
                 // A range cut or a pattern that leaves nothing: an empty input, which methods
