@@ -170,7 +170,7 @@ fn frames_in(dir: &Path) -> Result<BTreeMap<String, PathBuf>> {
 impl KittiDc {
     /// The train/val layout of `layout`: every frame that has a sparse map or ground truth for
     /// one of the cameras, in drive, camera and frame order. A frame missing any of its files
-    /// is an error listing the first [`LISTED_PROBLEMS`] incomplete frames.
+    /// is an error listing the first five incomplete frames.
     pub fn open_train_val(layout: &KittiTrainVal) -> Result<Self> {
         let (sparse_split, gt_split) = layout
             .split_dirs()
