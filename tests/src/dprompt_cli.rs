@@ -1,28 +1,33 @@
-//! Running the `dprompt` binary from the end-to-end tests: the one cargo built beside the test
-//! (`target/<profile>/dprompt`; `cargo test --workspace` builds it, or `cargo build -p tools`).
+//! Running the workspace's binaries from the end-to-end tests: the ones cargo built beside the
+//! test (`target/<profile>/dprompt`; `cargo test --workspace` builds them, or
+//! `cargo build -p tools`).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
 
-/// `target/<profile>/dprompt` of the running test; panics (fails the test) when it is not built.
+/// `target/<profile>/<name>` beside the running test (cargo puts a workspace's binaries
+/// there); panics (fails the test) when it is not built, saying which package builds it.
+pub fn built_binary(name: &str, package: &str) -> PathBuf {
+    let exe = std::env::current_exe().expect("test exe");
+    let profile_dir = exe
+        .parent()
+        .and_then(Path::parent)
+        .expect("target/<profile>");
+    let bin = profile_dir.join(format!("{name}{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        bin.is_file(),
+        "{} not built: run `cargo build -p {package}` (with this test's profile) or \
+         `cargo test --workspace`",
+        bin.display()
+    );
+    bin
+}
+
+/// `target/<profile>/dprompt` of the running test ([`built_binary`]).
 pub fn dprompt_binary() -> &'static Path {
     static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test exe");
-        let profile_dir = exe
-            .parent()
-            .and_then(Path::parent)
-            .expect("target/<profile>");
-        let bin = profile_dir.join(format!("dprompt{}", std::env::consts::EXE_SUFFIX));
-        assert!(
-            bin.is_file(),
-            "{} not built: run `cargo build -p tools` (with this test's profile) or \
-             `cargo test --workspace`",
-            bin.display()
-        );
-        bin
-    })
+    BIN.get_or_init(|| built_binary("dprompt", "tools"))
 }
 
 /// Runs `dprompt args...` to completion.
