@@ -3,174 +3,24 @@
 //! finite metrics, the seed reproducible, the protocol settings (lines, grid, range) applied,
 //! and the errors (no weights, unknown layout, bad flags) naming the problem.
 //!
-//! The binary is the one cargo built beside this test (`target/<profile>/dprompt`);
-//! `cargo test --workspace` builds it, or `cargo build -p tools` does.
+//! The KITTI frame is run in both KITTI DC layouts: val_selection_cropped, and train/val
+//! beside the raw data (`--raw-root`, both cameras, the shipped PNG or the raw scan).
+//!
+//! The binary is the one cargo built beside this test (`dprompt_tests::dprompt_cli`).
 
-use dprompt_tests::{data_dir, workspace_root};
+use dprompt_tests::dprompt_cli::{output_text as text, run_dprompt as run, undocumented_flags};
+use dprompt_tests::layouts::{
+    arkit_export, kitti_folder, kitti_train_val, kitti_val_selection, nyu_gt_folder, sunrgbd_scene,
+    tum_sequence, void_sequence, KITTI_DRIVE,
+};
+use dprompt_tests::workspace_root;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-use std::sync::OnceLock;
 
-fn binary() -> &'static Path {
-    static BIN: OnceLock<PathBuf> = OnceLock::new();
-    BIN.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test exe");
-        let profile_dir = exe
-            .parent()
-            .and_then(Path::parent)
-            .expect("target/<profile>");
-        let bin = profile_dir.join(format!("dprompt{}", std::env::consts::EXE_SUFFIX));
-        assert!(
-            bin.is_file(),
-            "{} not built: run `cargo build -p tools` (with this test's profile) or \
-             `cargo test --workspace`",
-            bin.display()
-        );
-        bin
-    })
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(binary())
-        .args(args)
-        .output()
-        .expect("run dprompt")
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
-}
-
-fn put(root: &Path, rel: &str, src: &Path) {
-    let dst = root.join(rel);
-    std::fs::create_dir_all(dst.parent().expect("parent")).expect("mkdir");
-    std::fs::copy(src, &dst)
-        .unwrap_or_else(|e| panic!("copy {} -> {}: {e}", src.display(), dst.display()));
-}
-
-fn kitti_dc() -> PathBuf {
-    data_dir().join("kitti_dc/andreaconti_torch_kitti/tests/test_data/depth_completion")
-}
-fn open3d(dataset: &str) -> PathBuf {
-    data_dir().join(format!(
-        "{dataset}/isl-org_Open3D/test_data/RGBD/other_formats"
-    ))
-}
-
-/// The KITTI frame in the val_selection_cropped layout.
-fn kitti_root(root: &Path) {
-    let dc = kitti_dc();
-    let base = "2011_09_26_drive_0001_sync";
-    put(
-        root,
-        &format!("image/{base}_image_0000000005_image_02.png"),
-        &dc.join("test_image.png"),
-    );
-    put(
-        root,
-        &format!("velodyne_raw/{base}_velodyne_raw_0000000005_image_02.png"),
-        &dc.join("velodyne_raw_image_02.png"),
-    );
-    put(
-        root,
-        &format!("groundtruth_depth/{base}_groundtruth_depth_0000000005_image_02.png"),
-        &dc.join("groundtruth_image_02.png"),
-    );
-    put(
-        root,
-        &format!("intrinsics/{base}_image_0000000005_image_02.txt"),
-        &dc.join("intrinsics.txt"),
-    );
-}
-
-/// The KITTI frame laid out as a VOID sequence (sparse = velodyne_raw, gt = groundtruth).
 fn void_root(root: &Path) {
-    let seq = "void_150/data/seq0";
-    let dc = kitti_dc();
-    put(
-        root,
-        &format!("{seq}/image/0001.png"),
-        &dc.join("test_image.png"),
-    );
-    put(
-        root,
-        &format!("{seq}/sparse_depth/0001.png"),
-        &dc.join("velodyne_raw_image_02.png"),
-    );
-    put(
-        root,
-        &format!("{seq}/ground_truth/0001.png"),
-        &dc.join("groundtruth_image_02.png"),
-    );
-    std::fs::write(
-        root.join(seq).join("K.txt"),
-        "7.215377e+02 0.0 5.965593e+02\n0.0 7.215377e+02 1.49854e+02\n0.0 0.0 1.0\n",
-    )
-    .expect("K.txt");
+    void_sequence(root, "void_150/data/seq0", "0001");
 }
-
 fn sunrgbd_root(root: &Path) {
-    put(
-        root,
-        "kv1/scene/image/SUN_color.jpg",
-        &open3d("sunrgbd").join("SUN_color.jpg"),
-    );
-    put(
-        root,
-        "kv1/scene/depth/SUN_depth.png",
-        &open3d("sunrgbd").join("SUN_depth.png"),
-    );
-    put(
-        root,
-        "kv1/scene/depth_bfx/SUN_depth.png",
-        &open3d("sunrgbd").join("SUN_depth.png"),
-    );
-}
-
-fn tum_root(root: &Path) {
-    put(
-        root,
-        "rgb/1305031102.175304.png",
-        &open3d("tum_rgbd").join("TUM_color.png"),
-    );
-    put(
-        root,
-        "depth/1305031102.160407.png",
-        &open3d("tum_rgbd").join("TUM_depth.png"),
-    );
-    std::fs::write(
-        root.join("rgb.txt"),
-        "1305031102.175304 rgb/1305031102.175304.png\n",
-    )
-    .expect("rgb.txt");
-    std::fs::write(
-        root.join("depth.txt"),
-        "1305031102.160407 depth/1305031102.160407.png\n",
-    )
-    .expect("depth.txt");
-}
-
-fn arkit_root(root: &Path) {
-    let dir = data_dir().join("arkit_iphone_lidar/DepthAnything_PromptDA/assets/example_images");
-    put(root, "wide/frame.jpg", &dir.join("image.jpg"));
-    put(root, "lowres_depth/frame.png", &dir.join("arkit_depth.png"));
-}
-
-/// The three NYUv2 frames of Metric3D's demo as a generic folder (gt only, mm PNGs).
-fn folder_root(root: &Path) {
-    let nyu = data_dir().join("nyuv2/YvanYin_Metric3D/data/nyu_demo");
-    for id in ["00000", "00050", "00100"] {
-        put(
-            root,
-            &format!("rgb/{id}.jpg"),
-            &nyu.join(format!("rgb/rgb_{id}.jpg")),
-        );
-        put(
-            root,
-            &format!("gt/{id}.png"),
-            &nyu.join(format!("depth/sync_depth_{id}.png")),
-        );
-    }
+    sunrgbd_scene(root, "kv1/scene", true);
 }
 
 fn nyu_h5() -> PathBuf {
@@ -271,7 +121,7 @@ fn check_report(
 #[test]
 fn kitti_runs_every_line_setting() {
     let data = tempfile::tempdir().expect("tmp");
-    kitti_root(data.path());
+    kitti_val_selection(data.path());
     let out = tempfile::tempdir().expect("tmp");
     let root = data.path().to_str().expect("utf-8");
     let (stdout, report, csv) = eval(&["--dataset", "kitti", "--root", root], out.path());
@@ -299,6 +149,122 @@ fn kitti_runs_every_line_setting() {
     assert!(
         stdout.contains("64 lines") && stdout.contains("RMSE[m]"),
         "{stdout}"
+    );
+}
+
+/// Asserts that `dprompt eval --methods nearest --quiet args...` exits with status 1 and
+/// that its stderr contains every needle.
+fn eval_refused(args: &[&str], needles: &[&str]) {
+    let mut all = vec!["eval", "--methods", "nearest", "--quiet"];
+    all.extend_from_slice(args);
+    let o = run(&all);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{all:?}: {err}");
+    for n in needles {
+        assert!(err.contains(n), "{all:?}: {n:?} not in {err}");
+    }
+}
+
+/// The mean sparse points of setting `i`'s only method.
+fn mean_points(report: &serde_json::Value, i: usize) -> f64 {
+    report["settings"][i]["results"][0]["mean_sparse_points"]
+        .as_f64()
+        .expect("mean_sparse_points")
+}
+
+#[test]
+fn kitti_train_val_layout_through_raw_root() {
+    let data = tempfile::tempdir().expect("tmp");
+    let (depth, raw) = (data.path().join("depth"), data.path().join("raw"));
+    kitti_train_val(&depth, &raw, "val", &["image_02", "image_03"], false);
+    let (depth, raw) = (depth.to_str().expect("utf-8"), raw.to_str().expect("utf-8"));
+    let base = ["--dataset", "kitti", "--root", depth, "--raw-root", raw];
+
+    // Both cameras (the default), the shipped velodyne_raw PNGs (19,154 and 19,205 points).
+    let out = tempfile::tempdir().expect("tmp");
+    let (stdout, report, csv) = eval(&[&base[..], &["--lines", "64,8"]].concat(), out.path());
+    let labels = check_report(&report, &csv, "kitti", 80.0, 2);
+    assert_eq!(labels, ["64 lines", "8 lines"]);
+    assert_eq!(report["reader"], "KITTI DC val");
+    assert_eq!(report["frame_size"], serde_json::json!([1242, 375]));
+    assert_eq!(mean_points(&report, 0), (19_154.0 + 19_205.0) / 2.0);
+    assert!(mean_points(&report, 1) < mean_points(&report, 0) / 2.0);
+    assert!(stdout.contains("KITTI DC val"), "{stdout}");
+
+    // The right camera alone, its sparse input projected from the raw scan.
+    let out = tempfile::tempdir().expect("tmp");
+    let args = [
+        "--kitti-cameras",
+        "image03",
+        "--kitti-sparse",
+        "raw-scan",
+        "--lines",
+        "64",
+    ];
+    let (_, report, csv) = eval(&[&base[..], &args].concat(), out.path());
+    check_report(&report, &csv, "kitti", 80.0, 1);
+    let projected = mean_points(&report, 0);
+    assert!(
+        (projected - 19_205.0).abs() < 500.0 && projected != 19_205.0,
+        "{projected} projected points vs 19,205 in velodyne_raw_image_03"
+    );
+}
+
+#[test]
+fn kitti_train_val_errors_say_what_is_missing_where() {
+    let data = tempfile::tempdir().expect("tmp");
+    let (depth, raw) = (data.path().join("depth"), data.path().join("raw"));
+    let frames = kitti_train_val(&depth, &raw, "val", &["image_02", "image_03"], true);
+    let (depth_s, raw_s) = (depth.to_str().expect("utf-8"), raw.to_str().expect("utf-8"));
+    let with_raw = ["--dataset", "kitti", "--root", depth_s, "--raw-root", raw_s];
+    // A sparse frame without its ground truth, then one without its RGB.
+    for (what, frame) in [("ground truth", &frames[1]), ("RGB", &frames[0])] {
+        let file = if what == "RGB" { &frame.rgb } else { &frame.gt };
+        let saved = std::fs::read(file).expect("read");
+        std::fs::remove_file(file).expect("remove");
+        let incomplete = format!("{KITTI_DRIVE}/{}/0000000005: no {what}", frame.camera);
+        eval_refused(
+            &with_raw,
+            &[
+                "not a KITTI DC train/val layout",
+                &incomplete,
+                &file.display().to_string(),
+                "data_depth_annotated/val/",
+            ],
+        );
+        std::fs::write(file, saved).expect("restore");
+    }
+    eval_refused(
+        &[&with_raw[..], &["--kitti-split", "train"]].concat(),
+        &["no folder train/", "proj_depth/groundtruth"],
+    );
+    // The train/val layout without --raw-root: val_selection's error points to the flag.
+    eval_refused(
+        &["--dataset", "kitti", "--root", depth_s],
+        &["not a KITTI DC val_selection_cropped layout", "--raw-root"],
+    );
+    eval_refused(
+        &[
+            "--dataset",
+            "kitti",
+            "--root",
+            depth_s,
+            "--kitti-cameras",
+            "both",
+        ],
+        &["--kitti-cameras", "needs --raw-root"],
+    );
+    let h5 = nyu_h5();
+    eval_refused(
+        &[
+            "--dataset",
+            "nyu",
+            "--root",
+            h5.to_str().expect("utf-8"),
+            "--raw-root",
+            raw_s,
+        ],
+        &["--raw-root", "--dataset kitti"],
     );
 }
 
@@ -399,9 +365,9 @@ fn shipped_sparse_datasets_void_and_sunrgbd() {
 #[test]
 fn dense_gt_datasets_tum_arkit_folder() {
     for (name, make, frames) in [
-        ("tum", tum_root as fn(&Path), 1),
-        ("arkit", arkit_root as fn(&Path), 1),
-        ("folder", folder_root as fn(&Path), 3),
+        ("tum", tum_sequence as fn(&Path), 1),
+        ("arkit", arkit_export as fn(&Path), 1),
+        ("folder", nyu_gt_folder as fn(&Path), 3),
     ] {
         let data = tempfile::tempdir().expect("tmp");
         make(data.path());
@@ -416,7 +382,7 @@ fn dense_gt_datasets_tum_arkit_folder() {
     }
     // --limit keeps the first frames.
     let data = tempfile::tempdir().expect("tmp");
-    folder_root(data.path());
+    nyu_gt_folder(data.path());
     let out = tempfile::tempdir().expect("tmp");
     let root = data.path().to_str().expect("utf-8");
     let (_, report, csv) = eval(
@@ -433,6 +399,69 @@ fn dense_gt_datasets_tum_arkit_folder() {
         out.path(),
     );
     check_report(&report, &csv, "folder", 10.0, 2);
+}
+
+/// `--dataset folder --root ROOT` for [`kitti_folder`]'s PNGs in 1/256 m.
+fn kitti_folder_args(root: &str) -> [&str; 6] {
+    [
+        "--dataset",
+        "folder",
+        "--root",
+        root,
+        "--depth-scale",
+        "256",
+    ]
+}
+
+#[test]
+fn folder_of_the_real_kitti_frame_runs_every_protocol_setting() {
+    let data = tempfile::tempdir().expect("tmp");
+    kitti_folder(data.path());
+    let root = data.path().to_str().expect("utf-8");
+    let base = [&kitti_folder_args(root)[..], &["--preset", "kitti"]].concat();
+    let run_with = |extra: &[&str]| {
+        let out = tempfile::tempdir().expect("tmp");
+        let (_, report, csv) = eval(&[&base[..], extra].concat(), out.path());
+        let labels = check_report(&report, &csv, "folder", 80.0, 1);
+        (labels, report)
+    };
+    // A folder that ships sparse/ uses it as is by default.
+    let (labels, report) = run_with(&[]);
+    assert_eq!(labels, ["shipped sparse"]);
+    assert_eq!(mean_points(&report, 0), 19_154.0);
+
+    // N points of the ground truth and L lines of the shipped scan, every default count.
+    let counts = "--samples=500,200,100,32,8,4,1";
+    let (labels, report) = run_with(&[counts, "--lines=64,32,16,8,4,2,1"]);
+    let want: Vec<String> = [500, 200, 100, 32, 8, 4, 1]
+        .iter()
+        .map(|n| format!("{n} random points"))
+        .chain(
+            [64, 32, 16, 8, 4, 2, 1]
+                .iter()
+                .map(|l| format!("{l} lines")),
+        )
+        .collect();
+    assert_eq!(labels, want);
+    for (i, n) in [500.0, 200.0, 100.0, 32.0, 8.0, 4.0, 1.0]
+        .into_iter()
+        .enumerate()
+    {
+        assert_eq!(mean_points(&report, i), n, "{}", labels[i]);
+    }
+    assert_eq!(mean_points(&report, 7), 19_154.0, "64 of 64 lines");
+    assert!(mean_points(&report, 13) < mean_points(&report, 8));
+
+    // Table 4's grid and Table 5's range bias.
+    let (labels, report) = run_with(&["--samples", "500", "--pattern", "grid"]);
+    assert_eq!(labels, ["~500 grid points"]);
+    assert!(mean_points(&report, 0) <= 500.0);
+    let (labels, report) = run_with(&["--samples", "200", "--lines", "64", "--range", "0-20"]);
+    assert_eq!(
+        labels,
+        ["200 random points, range 0-20 m", "64 lines, range 0-20 m"]
+    );
+    assert!(mean_points(&report, 1) < 19_154.0, "far points cut");
 }
 
 #[test]
@@ -508,4 +537,97 @@ fn methods_without_weights_exit_2_and_bad_inputs_exit_1_naming_the_problem() {
         "{}",
         text(&o.stderr)
     );
+}
+
+#[test]
+fn compare_puts_model_foundation_and_nearest_side_by_side() {
+    let weights = workspace_root().join("weights/tiny.safetensors");
+    let (h5, weights) = (nyu_h5(), weights.to_str().expect("utf-8").to_string());
+    let h5 = h5.to_str().expect("utf-8");
+    let out = tempfile::tempdir().expect("tmp");
+    let base = [
+        "eval",
+        "--dataset",
+        "nyu",
+        "--root",
+        h5,
+        "--compare",
+        "--quiet",
+    ];
+    let args = [
+        &base[..],
+        &[
+            "--preset",
+            "tiny",
+            "--weights",
+            &weights,
+            "--samples",
+            "100",
+        ],
+        &["--out", out.path().to_str().expect("utf-8")],
+    ]
+    .concat();
+    let o = run(&args);
+    assert!(o.status.success(), "{args:?}: {}", text(&o.stderr));
+    let report: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(out.path().join("eval.json")).expect("eval.json"),
+    )
+    .expect("json");
+    assert_eq!(
+        report["methods"],
+        serde_json::json!(["model", "foundation", "nearest"])
+    );
+    let results = report["settings"][0]["results"]
+        .as_array()
+        .expect("results");
+    assert_eq!(results.len(), 3);
+    for r in results {
+        for k in METRICS {
+            let v = r["metrics"][k].as_f64().unwrap_or(f64::NAN);
+            assert!(v.is_finite() && v >= 0.0, "{}: {k} = {v}", r["method"]);
+        }
+    }
+    let stdout = text(&o.stdout);
+    for m in ["model", "foundation", "nearest"] {
+        assert!(stdout.contains(m), "{m} missing from the table:\n{stdout}");
+    }
+    // Without weights the model cannot run; --compare names the methods itself.
+    let o = run(&base);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o.stderr).contains("--weights"), "{}", text(&o.stderr));
+    let o = run(&[&base[..], &["--methods", "nearest"]].concat());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        text(&o.stderr).contains("cannot be used with"),
+        "{}",
+        text(&o.stderr)
+    );
+}
+
+#[test]
+fn every_flag_of_every_subcommand_has_a_help_line() {
+    for sub in ["eval", "infer", "bench", "finetune", "demo"] {
+        let missing = undocumented_flags(sub);
+        assert!(missing.is_empty(), "dprompt {sub}: no help for {missing:?}");
+    }
+}
+
+#[test]
+fn a_frame_whose_depth_does_not_fit_its_image_is_refused() {
+    let data = tempfile::tempdir().expect("tmp");
+    kitti_folder(data.path());
+    let root = data.path().to_str().expect("utf-8");
+    let folder = kitti_folder_args(root);
+    // A NYU image (640x480) beside the KITTI depth maps (1242x375).
+    let rgb = data.path().join("rgb/0000000005.png");
+    let nyu = dprompt_tests::layouts::nyu_unidepth().join("rgb.png");
+    std::fs::copy(&nyu, &rgb).expect("copy");
+    eval_refused(&folder, &["size mismatch", "640x480", "1242x375"]);
+    // The KITTI image back, and an 8-bit PNG where the 16-bit ground truth belongs.
+    kitti_folder(data.path());
+    let gt = data.path().join("gt/0000000005.png");
+    image::GrayImage::from_pixel(1242, 375, image::Luma([9u8]))
+        .save(&gt)
+        .expect("grey png");
+    eval_refused(&folder, &["16-bit", "0000000005.png"]);
 }
