@@ -64,3 +64,35 @@ fn forward_timed_equals_forward_bit_for_bit() {
     assert_eq!(bits(&plain.pred), bits(&timed.pred));
     assert!(times.prompt_encoder.is_zero() && times.propagation.is_zero());
 }
+
+/// `dprompt bench train` on the tiny preset runs real training steps through the binary and
+/// reports a finite, positive time per step and the child's peak memory.
+#[test]
+fn bench_train_reports_a_step_time_and_peak_memory_on_the_tiny_preset() {
+    use dprompt_tests::dprompt_cli::{output_text, run_dprompt};
+    let out = run_dprompt(&[
+        "bench",
+        "train",
+        "--preset",
+        "tiny",
+        "--reps",
+        "1",
+        "--threads",
+        "1",
+    ]);
+    let text = output_text(&out.stdout);
+    assert!(out.status.success(), "{text}{}", output_text(&out.stderr));
+    assert!(text.contains("64x96 (tiny preset"), "{text}");
+    let step: f64 = text
+        .lines()
+        .find(|l| l.trim_start().starts_with("one training step"))
+        .and_then(|l| l.split_whitespace().rev().nth(1))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("no step time in:\n{text}"));
+    assert!(step.is_finite() && step > 0.0, "{step}");
+    let peak = text
+        .lines()
+        .find(|l| l.trim_start().starts_with("peak RSS"))
+        .unwrap_or_else(|| panic!("no peak RSS in:\n{text}"));
+    assert!(peak.contains("GB"), "{peak}");
+}

@@ -19,6 +19,7 @@ mod model;
 mod msda;
 mod neck;
 mod rss;
+mod train;
 
 #[derive(Args)]
 pub struct BenchArgs {
@@ -45,8 +46,9 @@ pub struct BenchArgs {
     /// per run at KITTI size, so they get at most 3 repetitions).
     #[arg(long, value_enum, value_delimiter = ',', default_values_t = [ConvChoice::Fast, ConvChoice::Candle])]
     conv: Vec<ConvChoice>,
-    /// Model stage: the preset (default: NYU at 228x304, KITTI at 1216-wide sizes; without
-    /// --sizes, nyu runs 228x304 and kitti 240x1216 and 352x1216).
+    /// Model and train stages: the preset (default: NYU at 228x304, KITTI at 1216-wide sizes;
+    /// without --sizes, model runs nyu at 228x304, kitti at 240x1216 and 352x1216, tiny at
+    /// 64x96; train runs each preset at its training crop, tiny and nyu by default).
     #[arg(long, value_enum)]
     preset: Option<ModelPreset>,
     /// Worker threads (sets RAYON_NUM_THREADS, which sizes both rayon's global pool and
@@ -65,6 +67,8 @@ pub struct BenchArgs {
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, ValueEnum)]
 enum ModelPreset {
+    /// `DepthPromptConfig::tiny()` (train stage only).
+    Tiny,
     Nyu,
     Kitti,
 }
@@ -142,6 +146,10 @@ enum Stage {
     /// The whole model (forward_timed = forward): per-stage medians and peak RSS per size, vs
     /// PyTorch; --weights-dtype f16 times the f16-on-disk load path.
     Model,
+    /// One fine-tuning step (train-mode forward, reference loss, backward, Adam on the
+    /// reference's trainable set), batch 1, synthetic frame: seconds and peak RSS per size;
+    /// --preset tiny|nyu|kitti (default: tiny and nyu at their training crops).
+    Train,
 }
 
 pub fn run(args: &BenchArgs) -> Result<()> {
@@ -158,6 +166,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         Stage::Neck => neck::run(args),
         Stage::Foundation => foundation::run(args),
         Stage::Model => model::run(args),
+        Stage::Train => train::run(args),
     }
 }
 

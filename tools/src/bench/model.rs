@@ -44,6 +44,7 @@ fn pytorch(h: usize, w: usize) -> Option<([f64; 6], f64)> {
 
 fn preset_for(args: &BenchArgs, w: usize) -> Preset {
     match args.preset {
+        Some(ModelPreset::Tiny) => Preset::Tiny,
         Some(ModelPreset::Nyu) => Preset::Nyu,
         Some(ModelPreset::Kitti) => Preset::Kitti,
         None if w >= 1000 => Preset::Kitti,
@@ -59,6 +60,7 @@ fn sizes(args: &BenchArgs) -> Vec<String> {
         return args.sizes.clone();
     }
     let v: &[&str] = match args.preset {
+        Some(ModelPreset::Tiny) => &["64x96"],
         Some(ModelPreset::Nyu) => &["228x304"],
         Some(ModelPreset::Kitti) => &["240x1216", "352x1216"],
         None => &["228x304", "240x1216", "352x1216"],

@@ -1,0 +1,148 @@
+//! `dprompt bench train`: seconds per fine-tuning step and peak memory, batch 1, f32, per
+//! input size, for the official preset (NYU at NYU sizes, KITTI at 1216-wide ones) or the tiny
+//! one (`--preset tiny`).
+//!
+//! One step is what `dprompt finetune` does per optimizer step: the forward in train mode
+//! (BatchNorm batch statistics, seeded dropout), the reference loss, the backward pass and
+//! Adam's update of the reference's trainable set (the prompt branch plus the foundation's
+//! biases). The frame is one synthetic scene at the input size (a room for NYU and tiny, a
+//! street with its 64-line scan for KITTI), with the training sparsity (1..=500 random points,
+//! or 1..=64 scan lines) and no augmentation (data work, not training work). Random
+//! initialisation: the cost does not depend on the values. Each size runs in its own child
+//! process, so its peak RSS is its own (weights, optimizer moments and the autodiff graph).
+
+use std::time::Instant;
+
+use anyhow::{Context, Result};
+use candle_core::Device;
+use candle_dprompt::loss::loss;
+use candle_dprompt::synthetic::SceneKind;
+use candle_dprompt::tuning::{AugmentConfig, Crop, Trainer, TrainerConfig};
+use dprompt_tools::finetune::batch::{micro_batch, BatchRecipe, Sparsity};
+use dprompt_tools::finetune::data::synthetic_frame;
+use dprompt_tools::finetune::preset::{build_model, loss_config, ModelPreset as Preset};
+use dprompt_tools::finetune::vars::{build_trainable, InitFrom, DEPTH_HEAD_BIAS};
+
+use super::foundation::median;
+use super::{parse_size, rss, BenchArgs, ModelPreset};
+
+const SEED: u64 = 0;
+
+fn preset_for(args: &BenchArgs, w: usize) -> Preset {
+    match args.preset {
+        Some(ModelPreset::Tiny) => Preset::Tiny,
+        Some(ModelPreset::Nyu) => Preset::Nyu,
+        Some(ModelPreset::Kitti) => Preset::Kitti,
+        None if w >= 1000 => Preset::Kitti,
+        None => Preset::Nyu,
+    }
+}
+
+/// `--sizes` when given, else the preset's training crop (all three presets without one).
+fn sizes(args: &BenchArgs) -> Vec<String> {
+    if args.sizes != ["228x304", "240x1216"] {
+        return args.sizes.clone();
+    }
+    let crop = |p: Preset| {
+        let (h, w) = p.train_size();
+        format!("{h}x{w}")
+    };
+    match args.preset {
+        Some(ModelPreset::Tiny) => vec![crop(Preset::Tiny)],
+        Some(ModelPreset::Nyu) => vec![crop(Preset::Nyu)],
+        Some(ModelPreset::Kitti) => vec![crop(Preset::Kitti)],
+        None => vec![crop(Preset::Tiny), crop(Preset::Nyu)],
+    }
+}
+
+pub fn run(args: &BenchArgs) -> Result<()> {
+    let sizes = sizes(args);
+    if !rss::is_child() {
+        println!(
+            "train: one fine-tuning step per run (train-mode forward, reference loss, backward, \
+             Adam on the reference's trainable set), batch 1, f32, {} threads, synthetic frame, \
+             random init; median of {} steps after one warm-up step; one child process per \
+             size (its own peak RSS)",
+            candle_core::utils::get_num_threads(),
+            args.reps.max(1)
+        );
+        for size in &sizes {
+            rss::run_child(size, &[])?;
+        }
+        return Ok(());
+    }
+    let device = Device::Cpu;
+    for size in &sizes {
+        let (h, w) = parse_size(size)?;
+        let preset = preset_for(args, w);
+        let load0 = rss::load_average();
+        let t0 = Instant::now();
+        let init = InitFrom::Random {
+            seed: SEED,
+            constants: vec![(DEPTH_HEAD_BIAS.to_string(), 3.0)],
+        };
+        let built = build_trainable(&preset.config(), &init, &device, |c, vb| build_model(c, vb))
+            .context("building the model")?;
+        let mut trainer = Trainer::new(&built.varmap, TrainerConfig::default())?;
+        let trainable: usize = trainer
+            .adam()
+            .params()
+            .iter()
+            .map(|p| p.var.elem_count())
+            .sum();
+        let (kind, sparsity) = match preset {
+            Preset::Kitti => (SceneKind::Outdoor, Sparsity::Lines),
+            _ => (SceneKind::Indoor, Sparsity::Points),
+        };
+        let frames = vec![synthetic_frame(kind, (h, w), SEED)?];
+        let recipe = BatchRecipe {
+            augment: AugmentConfig {
+                crop: Crop::Center {
+                    height: h,
+                    width: w,
+                },
+                ..AugmentConfig::identity()
+            },
+            sparsity,
+            sp_max: 500,
+            seed: SEED,
+        };
+        let loss_cfg = loss_config(preset.max_depth());
+        let build_s = t0.elapsed().as_secs_f64();
+        let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
+        for step in 0..=args.reps.max(1) as u64 {
+            let mb = micro_batch(&frames, &[0], &recipe, step, 0, &device)?;
+            built.model.seed_dropout(SEED ^ step);
+            let t = Instant::now();
+            let out = built.model.forward_t(&mb.rgb, &mb.sparse, true)?;
+            let l = loss(&out.pred, &out.pred_init, &mb.gt, &loss_cfg)?;
+            let t_fwd = t.elapsed().as_secs_f64();
+            let t = Instant::now();
+            let report = trainer
+                .micro_step(&l)?
+                .context("no optimizer step was taken")?;
+            let t_bwd = t.elapsed().as_secs_f64();
+            anyhow::ensure!(report.loss.is_finite(), "non-finite loss {}", report.loss);
+            // Step 0 is the warm-up (first-touch allocations, lazily built weights).
+            if step > 0 {
+                fwd.push(t_fwd);
+                bwd.push(t_bwd);
+            }
+        }
+        let (f, b) = (median(fwd), median(bwd));
+        println!(
+            "\n{h}x{w} ({} preset, {trainable} trainable values): model built in {build_s:.1} s; \
+             load average {load0} (start) / {} (end)",
+            preset.name(),
+            rss::load_average()
+        );
+        println!("  forward + loss (train mode)   {f:>8.3} s");
+        println!("  backward + Adam update        {b:>8.3} s");
+        println!("  one training step             {:>8.3} s", f + b);
+        println!(
+            "  peak RSS                      {:>8}",
+            rss::gb(rss::peak_rss())
+        );
+    }
+    Ok(())
+}
