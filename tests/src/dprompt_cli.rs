@@ -48,19 +48,27 @@ pub fn path_arg(p: &Path) -> &str {
     p.to_str().expect("utf-8 path")
 }
 
-/// The flags and arguments of `dprompt <subcommand> --help` that have no help line: in clap's
-/// long help an option line (`  -x, --flag <V>`, `      --flag`, `  [ARG]`) is followed by
-/// its indented description, so an undocumented one is followed by a blank line or the next
-/// option.
+/// The flags and arguments of `dprompt <subcommand> --help` that have no help line
+/// ([`undocumented_in_help`]).
 pub fn undocumented_flags(subcommand: &str) -> Vec<String> {
     let o = run_dprompt(&[subcommand, "--help"]);
     assert!(o.status.success(), "dprompt {subcommand} --help failed");
-    let help = output_text(&o.stdout);
+    undocumented_in_help(
+        &output_text(&o.stdout),
+        &format!("dprompt {subcommand} --help"),
+    )
+}
+
+/// The options and arguments of a clap long help text (`what` printed it) that have no help
+/// line: in clap's long help an option line (`  -x, --flag <V>`, `      --flag`, `  [ARG]`,
+/// `  <ARG>`) is followed by its indented description, so an undocumented one is followed by
+/// a blank line or the next option. Fails when the text lists fewer than two options.
+pub fn undocumented_in_help(help: &str, what: &str) -> Vec<String> {
     let lines: Vec<&str> = help.lines().collect();
     let is_entry = |l: &str| {
         let body = l.trim_start();
         let indent = l.len() - body.len();
-        (2..=6).contains(&indent) && (body.starts_with('-') || body.starts_with('['))
+        (2..=6).contains(&indent) && body.starts_with(['-', '[', '<'])
     };
     let mut missing = Vec::new();
     let mut entries = 0;
@@ -74,9 +82,6 @@ pub fn undocumented_flags(subcommand: &str) -> Vec<String> {
             missing.push(line.trim().to_string());
         }
     }
-    assert!(
-        entries > 1,
-        "no option found in `dprompt {subcommand} --help`:\n{help}"
-    );
+    assert!(entries > 1, "no option found in `{what}`:\n{help}");
     missing
 }

@@ -5,7 +5,7 @@
 //! sparse points kept (NYU order: the last step re-imposes `confidence * depth`, so pixels
 //! are near, not equal), and eval tables with all three methods.
 //!
-//! The binary is the one cargo built beside this test (`target/<profile>/dprompt`).
+//! The binary is the one cargo built beside this test (`dprompt_tests::dprompt_cli`).
 
 use candle_core::{DType, Device, Tensor};
 use candle_dprompt::api::Preset;
@@ -13,46 +13,14 @@ use candle_dprompt::model::DepthPrompting;
 use candle_dprompt::sampling::random_points;
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::weights::recording::RecordingBackend;
-use dprompt_tests::data_dir;
+use dprompt_tests::dprompt_cli::{
+    dprompt_binary, output_text as text, path_arg as s, run_dprompt as run,
+};
+use dprompt_tests::layouts::{nyu_metric3d as nyu, put};
 use dprompt_tools::io::depth_png::{read_depth_png, write_depth_png, DepthEncoding};
 use dprompt_tools::io::npy::read_depth_npy;
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
-fn binary() -> PathBuf {
-    let exe = std::env::current_exe().expect("test exe");
-    let profile_dir = exe
-        .parent()
-        .and_then(Path::parent)
-        .expect("target/<profile>");
-    let bin = profile_dir.join(format!("dprompt{}", std::env::consts::EXE_SUFFIX));
-    assert!(
-        bin.is_file(),
-        "{} not built: run `cargo build -p tools` (with this test's profile)",
-        bin.display()
-    );
-    bin
-}
-
-fn run(args: &[&str]) -> Output {
-    Command::new(binary())
-        .args(args)
-        .output()
-        .expect("run dprompt")
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf-8 path")
-}
-
-fn nyu() -> PathBuf {
-    data_dir().join("nyuv2/YvanYin_Metric3D/data/nyu_demo")
-}
+use std::path::Path;
 
 /// Writes the procedural weights of every key the tiny model asks for (f32) to `path`.
 fn write_tiny_weights(path: &Path) {
@@ -161,13 +129,6 @@ fn infer_with_the_tiny_model_writes_every_output() {
     assert!(worst <= 0.5e-3 + 1e-6, "PNG vs npy: {worst}");
 }
 
-fn put(root: &Path, rel: &str, src: &Path) {
-    let dst = root.join(rel);
-    std::fs::create_dir_all(dst.parent().expect("parent")).expect("mkdir");
-    std::fs::copy(src, &dst)
-        .unwrap_or_else(|e| panic!("copy {} -> {}: {e}", src.display(), dst.display()));
-}
-
 #[test]
 fn eval_compares_nearest_model_and_foundation_on_real_frames() {
     let tmp = tempfile::tempdir().expect("tmp");
@@ -271,4 +232,75 @@ fn eval_compares_nearest_model_and_foundation_on_real_frames() {
             );
         }
     }
+}
+
+/// Runs `dprompt args...` with a pseudo-terminal as stdout and stderr (`script(1)`, as a person
+/// at a terminal would): returns whether it succeeded and everything it wrote there.
+fn run_on_a_terminal(args: &[&str]) -> (bool, String) {
+    let quote = |a: &str| format!("'{}'", a.replace('\'', r"'\''"));
+    let line = std::iter::once(s(dprompt_binary()))
+        .chain(args.iter().copied())
+        .map(quote)
+        .collect::<Vec<_>>()
+        .join(" ");
+    let o = std::process::Command::new("script")
+        .args(["-qec", &line, "/dev/null"])
+        .env("TERM", "xterm")
+        .output()
+        .expect("run script(1) from util-linux");
+    (o.status.success(), text(&o.stdout) + &text(&o.stderr))
+}
+
+#[test]
+fn one_pair_shows_the_weight_loading_and_its_steps_on_a_terminal_only() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let weights = tmp.path().join("w.safetensors");
+    write_tiny_weights(&weights);
+    let dense = read_depth_png(
+        &nyu().join("depth/sync_depth_00000.png"),
+        DepthEncoding::MILLIMETRES,
+    )
+    .expect("nyu depth");
+    let sp = tmp.path().join("sparse.png");
+    let sparse = random_points(&dense, 300, 5).expect("sample");
+    write_depth_png(&sp, &sparse, 1000.0).expect("sparse png");
+    let rgb = nyu().join("rgb/rgb_00000.jpg");
+    let out = tmp.path().join("out");
+    let mut args = vec![
+        "infer",
+        "--preset",
+        "tiny",
+        "--weights",
+        s(&weights),
+        "--rgb",
+        s(&rgb),
+        "--sparse",
+        s(&sp),
+        "--out",
+        s(&out),
+    ];
+    let shown = ["loading model weights", "infer (model)"];
+
+    let (ok, term) = run_on_a_terminal(&args);
+    assert!(ok, "{args:?} on a terminal failed:\n{term}");
+    for needle in shown {
+        assert!(term.contains(needle), "{needle:?} not shown:\n{term}");
+    }
+    // Captured (not a terminal): stderr stays clean.
+    let o = run(&args);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let err = text(&o.stderr);
+    assert!(
+        shown.iter().all(|n| !err.contains(n)),
+        "drawn off a terminal: {err}"
+    );
+    // --quiet hides it on a terminal too.
+    args.push("--quiet");
+    let (ok, term) = run_on_a_terminal(&args);
+    assert!(ok, "{args:?} on a terminal failed:\n{term}");
+    assert!(shown.iter().all(|n| !term.contains(n)), "--quiet: {term}");
+    assert!(
+        term.contains("1 files") || term.contains("files in"),
+        "{term}"
+    );
 }

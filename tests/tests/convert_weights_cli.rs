@@ -3,8 +3,9 @@
 //! hostile file refused with a message naming the file and the problem, under a 1 GiB
 //! address-space limit (so a huge allocation would abort instead of erroring).
 //!
-//! The binary is the one cargo built beside this test (`target/<profile>/convert-weights`);
-//! `cargo test --workspace` builds it, or `cargo build -p weights-convert` does.
+//! The binary is the one cargo built beside this test (`target/<profile>/convert-weights`,
+//! found by `dprompt_tests::dprompt_cli::built_binary`); `cargo test --workspace` builds it,
+//! or `cargo build -p weights-convert` does.
 
 mod common_checkpoints;
 
@@ -14,23 +15,14 @@ use std::process::{Command, Output};
 use std::sync::OnceLock;
 
 use common_checkpoints::*;
+use dprompt_tests::dprompt_cli::{built_binary, output_text as text, undocumented_in_help};
+use weights_convert::{Options, Stage};
 
+/// `target/<profile>/convert-weights`, checked to be the converter.
 fn binary() -> &'static Path {
     static BIN: OnceLock<PathBuf> = OnceLock::new();
     BIN.get_or_init(|| {
-        let exe = std::env::current_exe().expect("test exe");
-        // target/<profile>/deps/<test> -> target/<profile>/convert-weights
-        let profile_dir = exe
-            .parent()
-            .and_then(Path::parent)
-            .expect("target/<profile>");
-        let bin = profile_dir.join(format!("convert-weights{}", std::env::consts::EXE_SUFFIX));
-        assert!(
-            bin.is_file(),
-            "{} not built: run `cargo build -p weights-convert` (with this test's profile) \
-             or `cargo test --workspace`",
-            bin.display()
-        );
+        let bin = built_binary("convert-weights", "weights-convert");
         let v = Command::new(&bin)
             .arg("--version")
             .output()
@@ -50,10 +42,6 @@ fn run(args: &[&str]) -> Output {
         .args(args)
         .output()
         .expect("run convert-weights")
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
 }
 
 fn shape_text(s: &[usize]) -> String {
@@ -222,4 +210,70 @@ fn help_and_bad_arguments() {
     );
     let out = run(&["a.pth", "b.safetensors", "--kind", "vgg"]);
     assert_eq!(out.status.code(), Some(2));
+}
+
+#[test]
+fn every_flag_has_a_help_line() {
+    let out = run(&["--help"]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let help = text(&out.stdout);
+    let missing = undocumented_in_help(&help, "convert-weights --help");
+    assert!(missing.is_empty(), "no help line: {missing:?}\n{help}");
+    // The value lists of --kind, --dtype and --check describe each value too.
+    for value in ["- f16:", "- bf16:", "- nyu:", "- kitti:", "- resnet34:"] {
+        assert!(help.contains(value), "{value} has no description:\n{help}");
+    }
+}
+
+/// What `convert_observed` reports for a stage: `(done, total)` in call order.
+fn stage_calls(calls: &[(Stage, u64, u64)], stage: Stage) -> Vec<(u64, u64)> {
+    calls
+        .iter()
+        .filter(|c| c.0 == stage)
+        .map(|&(_, done, total)| (done, total))
+        .collect()
+}
+
+#[test]
+fn conversion_progress_covers_every_byte_hashed_and_written() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    for file in manifest() {
+        let out_path = dir.path().join("out.safetensors");
+        let mut calls = Vec::new();
+        let report = weights_convert::convert_observed(
+            &file.path(),
+            &out_path,
+            &Options::default(),
+            &mut |stage, done, total| calls.push((stage, done, total)),
+        )
+        .unwrap_or_else(|e| panic!("{}: {e}", file.name));
+        let input_len = std::fs::metadata(file.path()).expect("input").len();
+        let output_len = std::fs::metadata(&out_path).expect("output").len();
+        assert_eq!(report.bytes, output_len, "{}", file.name);
+        let first_writing = calls.iter().position(|c| c.0 == Stage::Writing);
+        let last_hashing = calls.iter().rposition(|c| c.0 == Stage::Hashing);
+        assert!(
+            last_hashing < first_writing,
+            "{}: hashing before writing",
+            file.name
+        );
+        for (stage, len) in [(Stage::Hashing, input_len), (Stage::Writing, output_len)] {
+            let c = stage_calls(&calls, stage);
+            assert!(!c.is_empty(), "{}: {stage:?} not reported", file.name);
+            assert!(c.iter().all(|&(_, t)| t == len), "{}: {stage:?}", file.name);
+            assert!(
+                c.windows(2).all(|w| w[0].0 <= w[1].0),
+                "{}: {stage:?} goes back: {c:?}",
+                file.name
+            );
+            assert_eq!(c.last().map(|l| l.0), Some(len), "{}: {stage:?}", file.name);
+        }
+        // One writing step per tensor, after the header.
+        assert_eq!(
+            stage_calls(&calls, Stage::Writing).len(),
+            report.written.len() + 1,
+            "{}",
+            file.name
+        );
+    }
 }

@@ -1,10 +1,12 @@
 //! `dprompt`: the command-line tool of candle-dprompt.
 //!
-//! `bench` times parts of the pipeline; `infer` and `eval` run a predictor (today the
-//! weight-free `nearest` baseline; `model` and `foundation` exit with status 2 until the model
-//! is wired in, see `dprompt_tools::predictor`); `finetune` trains (few-shot adaptation, or the
-//! tiny preset from scratch on synthetic scenes); `demo` runs the committed tiny weights on a
-//! synthetic scene they never saw.
+//! `bench` times parts of the pipeline; `infer` and `eval` run a predictor (`model`: Depth
+//! Prompting, `foundation`: its least-squares-aligned foundation prediction alone, both from
+//! the converted checkpoint of `--weights`; `nearest`: the weight-free baseline). A method
+//! that needs weights exits with status 2 when `--weights` is missing (see
+//! `dprompt_tools::predictor`); other errors exit with status 1. `finetune` trains (few-shot
+//! adaptation, or the tiny preset from scratch on synthetic scenes); `demo` runs the
+//! committed tiny weights on a synthetic scene they never saw.
 
 mod bench;
 #[global_allocator]
@@ -66,8 +68,13 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Eval(args) => {
             let report = exit_on(commands::eval::run(&args)).with_context(|| {
+                let raw_root = args
+                    .raw_root
+                    .as_ref()
+                    .map(|r| format!(" --raw-root {}", r.display()))
+                    .unwrap_or_default();
                 format!(
-                    "dprompt eval --dataset {} --root {}",
+                    "dprompt eval --dataset {} --root {}{raw_root}",
                     args.dataset.name(),
                     args.root.display()
                 )

@@ -10,6 +10,7 @@
 
 use crate::error::{Error, Result};
 use crate::io::rgb::RgbImage;
+use crate::progress::with_spinner;
 use candle_core::{DType, Device};
 use candle_dprompt::api::{DenseDepth, DepthCompleter};
 use candle_dprompt::baseline::nearest_fill;
@@ -131,6 +132,8 @@ pub struct PredictorOptions {
     pub preset: Preset,
     /// A checkpoint (`--weights`): converted safetensors or an official `.tar`/`.pth`.
     pub weights: Option<PathBuf>,
+    /// Show a spinner while the weights load (false: `--quiet`; hidden off a terminal anyway).
+    pub progress: bool,
 }
 
 /// Why [`make_predictor`] failed.
@@ -169,11 +172,18 @@ pub fn make_predictor(
         Method::Nearest => Ok(Box::new(NearestPredictor)),
         Method::Model | Method::Foundation => {
             let weights = require_weights(method, opts)?;
-            Ok(Box::new(ModelPredictor::load(
-                weights,
-                opts.preset,
-                method,
-            )?))
+            let size = std::fs::metadata(weights)
+                .map(|m| format!(", {:.2} GB", m.len() as f64 / 1e9))
+                .unwrap_or_default();
+            let what = format!(
+                "loading {} weights {}{size}",
+                method.name(),
+                weights.display()
+            );
+            let loaded = with_spinner(&what, opts.progress, || {
+                ModelPredictor::load(weights, opts.preset, method)
+            })?;
+            Ok(Box::new(loaded))
         }
     }
 }
@@ -272,6 +282,7 @@ mod tests {
         let opts = PredictorOptions {
             preset: Preset::Nyu,
             weights: None,
+            progress: false,
         };
         let p = make_predictor(Method::Nearest, &opts)
             .map_err(|e| Error::InvalidArgument(e.to_string()))?;

@@ -74,6 +74,19 @@ pub struct Report {
     pub metadata: BTreeMap<String, String>,
 }
 
+/// The long steps of a conversion, as [`convert_observed`] reports them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    /// The sha256 of the input (bytes of the input hashed).
+    Hashing,
+    /// The output file (bytes written, header included).
+    Writing,
+}
+
+/// Told `(stage, bytes done, bytes in all)` as a conversion goes; the last call of a stage
+/// has `done == total`.
+pub type Progress<'a> = &'a mut dyn FnMut(Stage, u64, u64);
+
 /// What a listing found.
 #[derive(Debug, Clone)]
 pub struct Listing {
@@ -124,7 +137,23 @@ impl Input {
 
 /// Lower-case hex sha256 of `data`.
 pub fn sha256_hex(data: &[u8]) -> String {
-    Sha256::digest(data)
+    sha256_hex_observed(data, &mut |_, _, _| {})
+}
+
+/// [`sha256_hex`], telling `progress` every 64 MiB hashed.
+fn sha256_hex_observed(data: &[u8], progress: Progress<'_>) -> String {
+    const CHUNK: usize = 64 << 20;
+    let total = data.len() as u64;
+    let mut hasher = Sha256::new();
+    let mut done = 0u64;
+    progress(Stage::Hashing, 0, total);
+    for chunk in data.chunks(CHUNK) {
+        hasher.update(chunk);
+        done += chunk.len() as u64;
+        progress(Stage::Hashing, done, total);
+    }
+    hasher
+        .finalize()
         .iter()
         .map(|b| format!("{b:02x}"))
         .collect()
@@ -199,6 +228,17 @@ fn dtype_label(d: Option<DType>) -> &'static str {
 
 /// Converts `input` to a safetensors file at `output` (see the module doc).
 pub fn convert(input: &Path, output: &Path, opts: &Options) -> Result<Report> {
+    convert_observed(input, output, opts, &mut |_, _, _| {})
+}
+
+/// [`convert`], telling `progress` how far the long steps (hashing the input, writing the
+/// output) are, for a progress bar.
+pub fn convert_observed(
+    input: &Path,
+    output: &Path,
+    opts: &Options,
+    progress: Progress<'_>,
+) -> Result<Report> {
     if let Some(d) = opts.dtype {
         if !matches!(d, DType::F32 | DType::F16 | DType::BF16) {
             return Err(Error::Unsupported {
@@ -208,7 +248,7 @@ pub fn convert(input: &Path, output: &Path, opts: &Options) -> Result<Report> {
     }
     let file = Input::open(input)?;
     let data = file.bytes();
-    let sha256 = sha256_hex(data);
+    let sha256 = sha256_hex_observed(data, progress);
     let ckpt = torch_format::read(data)?;
     let sd = state_dict::select(&ckpt, opts.state_dict_path.as_deref())?;
     let views = views(&ckpt, &sd)?;
@@ -265,7 +305,12 @@ pub fn convert(input: &Path, output: &Path, opts: &Options) -> Result<Report> {
     .map(|(k, v)| (k.to_string(), v))
     .collect();
 
-    let bytes = safetensors_out::write_atomic(output, &mut tensors, &metadata)?;
+    let bytes = safetensors_out::write_atomic_observed(
+        output,
+        &mut tensors,
+        &metadata,
+        &mut |done, all| progress(Stage::Writing, done, all),
+    )?;
     Ok(Report {
         output: output.to_path_buf(),
         format: ckpt.format.clone(),

@@ -16,7 +16,8 @@
 //! - [`kinds`]: `--kind depthprompting|depthformer|resnet34` mappings.
 //! - [`check`]: the official state_dict (embedded) and `--check`.
 //! - [`safetensors_out`]: deterministic, atomic output.
-//! - [`convert`]: [`convert()`](convert::convert) and [`list()`](convert::list).
+//! - [`convert`]: [`convert()`](convert::convert) (and [`convert_observed()`] with progress)
+//!   and [`list()`](convert::list).
 #![deny(clippy::unwrap_used)]
 
 pub mod check;
@@ -31,7 +32,10 @@ pub mod torch_format;
 pub mod zip;
 
 pub use check::Preset;
-pub use convert::{convert, list, Listing, Options, Report, TensorInfo, CONVERTER};
+pub use convert::{
+    convert, convert_observed, list, Listing, Options, Progress, Report, Stage, TensorInfo,
+    CONVERTER,
+};
 pub use error::{Error, Result};
 pub use kinds::Kind;
 pub use tensor::DType;

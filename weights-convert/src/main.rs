@@ -11,7 +11,8 @@ use std::process::ExitCode;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, ValueEnum};
-use weights_convert::{DType, Kind, Options, Preset};
+use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use weights_convert::{DType, Kind, Options, Preset, Stage};
 
 /// Convert a PyTorch checkpoint to safetensors without executing anything from it.
 #[derive(Debug, Parser)]
@@ -48,6 +49,10 @@ struct Cli {
     /// Where the state dict is, as keys joined by '/' (e.g. model/state_dict); default: found.
     #[arg(long, value_name = "PATH")]
     state_dict_key: Option<String>,
+
+    /// Hide the progress bar (it is hidden anyway when stderr is not a terminal).
+    #[arg(long)]
+    quiet: bool,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
@@ -62,15 +67,38 @@ enum KindArg {
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum DTypeArg {
+    /// 32-bit float.
     F32,
+    /// 16-bit float (IEEE half).
     F16,
+    /// bfloat16.
     Bf16,
 }
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 enum PresetArg {
+    /// The official NYUv2 model (Depthprompting_depthformer_nyu.tar).
     Nyu,
+    /// The official KITTI model (Depthprompting_depthformer_kitti.tar).
     Kitti,
+}
+
+/// A bar over the `total` bytes of a long step (hashing the input, writing the output) for
+/// checkpoints of a gigabyte; hidden when stderr is not a terminal or with `--quiet`.
+fn bytes_bar(total: u64, what: &'static str, quiet: bool) -> ProgressBar {
+    let target = if quiet {
+        ProgressDrawTarget::hidden()
+    } else {
+        ProgressDrawTarget::stderr()
+    };
+    let bar = ProgressBar::with_draw_target(Some(total), target);
+    if let Ok(style) = ProgressStyle::with_template(
+        "{msg} [{bar:40}] {bytes}/{total_bytes}, {bytes_per_sec}, eta {eta}",
+    ) {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_message(what);
+    bar
 }
 
 fn state_dict_path(cli: &Cli) -> Option<Vec<String>> {
@@ -150,7 +178,28 @@ fn run_convert(cli: &Cli) -> Result<()> {
         keep_derived: cli.keep_derived,
         state_dict_path: state_dict_path(cli),
     };
-    let r = weights_convert::convert(&cli.input, output, &opts)
+    // One bar per step, replaced when the next step starts.
+    let mut bar: Option<(Stage, ProgressBar)> = None;
+    let mut progress = |stage: Stage, done: u64, total: u64| {
+        if bar.as_ref().map(|b| b.0) != Some(stage) {
+            if let Some((_, old)) = bar.take() {
+                old.finish_and_clear();
+            }
+            let what = match stage {
+                Stage::Hashing => "hashing the input",
+                Stage::Writing => "writing the output",
+            };
+            bar = Some((stage, bytes_bar(total, what, cli.quiet)));
+        }
+        if let Some((_, b)) = &bar {
+            b.set_position(done);
+        }
+    };
+    let converted = weights_convert::convert_observed(&cli.input, output, &opts, &mut progress);
+    if let Some((_, b)) = bar {
+        b.finish_and_clear();
+    }
+    let r = converted
         .with_context(|| format!("converting {} to {}", cli.input.display(), output.display()))?;
     eprintln!(
         "read {} ({}, pickle protocol {}, sha256 {})",

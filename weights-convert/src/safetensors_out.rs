@@ -123,7 +123,19 @@ pub fn write_atomic(
     tensors: &mut [OutTensor<'_>],
     metadata: &BTreeMap<String, String>,
 ) -> Result<u64> {
+    write_atomic_observed(output, tensors, metadata, &mut |_, _| {})
+}
+
+/// [`write_atomic`], telling `progress(bytes written, file size)` after the header and after
+/// each tensor.
+pub fn write_atomic_observed(
+    output: &Path,
+    tensors: &mut [OutTensor<'_>],
+    metadata: &BTreeMap<String, String>,
+    progress: &mut dyn FnMut(u64, u64),
+) -> Result<u64> {
     let header = header(tensors, metadata);
+    let size = 8 + header.len() as u64 + tensors.iter().map(OutTensor::byte_len).sum::<u64>();
     let (file, mut guard) = create_temp(output)?;
     let werr = |source| Error::Write {
         path: guard.path.clone(),
@@ -134,9 +146,11 @@ pub fn write_atomic(
         w.write_all(&(header.len() as u64).to_le_bytes())?;
         w.write_all(&header)?;
         let mut total = 8 + header.len() as u64;
+        progress(total, size);
         for t in tensors.iter() {
             t.view.write_to(t.dtype, &mut w)?;
             total += t.byte_len();
+            progress(total, size);
         }
         w.flush()?;
         w.get_ref().sync_all()?;

@@ -12,6 +12,7 @@ use candle_dprompt::weights::procedural::ProceduralWeights;
 use std::time::Instant;
 
 use super::{parse_size, BenchArgs};
+use dprompt_tools::progress::starting;
 
 /// PyTorch 2.15 CPU times of `model.backbone(rgb)` (2 threads), from
 /// `reference/pytorch_cpu_timing.md` ("backbone alone"; noisy, about +-30%).
@@ -41,6 +42,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 pub fn run(args: &BenchArgs) -> Result<()> {
     let dev = Device::Cpu;
     let start = Instant::now();
+    starting("backbone: building the procedural Swin-L weights");
     let vb = ProceduralWeights::fixtures(1001).into_var_builder(DType::F32, &dev);
     let model = DepthFormerSwin::new(&SwinConfig::large_w7(), vb.pp("backbone"))?;
     println!(
@@ -53,6 +55,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     for size in &args.sizes {
         let (h, w) = parse_size(size)?;
         let rgb = Tensor::randn(0f32, 1.0, (1, 3, h, w), &dev)?;
+        starting(&format!(
+            "{h}x{w}: warm-up forward, then {} timed runs",
+            args.reps.max(1)
+        ));
         model.forward(&rgb)?;
         let (mut walls, mut cpus) = (Vec::new(), Vec::new());
         for _ in 0..args.reps.max(1) {

@@ -20,6 +20,7 @@ use std::time::Instant;
 
 use super::rss;
 use super::{parse_size, BenchArgs};
+use dprompt_tools::progress::starting;
 
 /// PyTorch 2.15 CPU seconds (2 threads) of (backbone, neck, self-attention, cross-attention,
 /// head + clamp + resize), from the staged official forward in reference/pytorch_cpu_timing.md.
@@ -59,6 +60,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     }
     let dev = Device::Cpu;
     let t0 = Instant::now();
+    starting("building the procedural DepthFormer weights");
     let vb = ProceduralWeights::fixtures(1001).into_var_builder(DType::F32, &dev);
     let model =
         DepthFormer::new(&DepthFormerConfig::official_nyu(), vb).context("building DepthFormer")?;
@@ -68,6 +70,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let (h, w) = parse_size(size)?;
         let load0 = rss::load_average();
         let rgb = Tensor::randn(0f32, 1.0, (1, 3, h, w), &dev)?;
+        starting(&format!(
+            "{h}x{w}: warm-up forward, then {} timed runs",
+            args.reps.max(1)
+        ));
         model.forward_all(&rgb, false)?;
         let (mut tb, mut tn, mut th, mut tt) = (vec![], vec![], vec![], vec![]);
         let mut shapes_seen = Vec::new();
@@ -114,6 +120,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             reference_points: &qrefs,
             spatial_shapes: &shapes,
         };
+        starting(&format!("{h}x{w}: the neck's two attentions alone"));
         model.neck.self_attn.forward(&self_in)?;
         model.neck.multi_att.forward(&cross_in)?;
         let (mut ts, mut tc) = (vec![], vec![]);

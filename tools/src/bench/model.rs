@@ -27,6 +27,7 @@ use std::time::Instant;
 use super::foundation::median;
 use super::rss;
 use super::{parse_size, BenchArgs, ModelPreset, WeightsDtype};
+use dprompt_tools::progress::starting;
 
 /// The env var that hands the children the weights file written by the parent.
 const WEIGHTS_ENV: &str = "DPROMPT_BENCH_WEIGHTS";
@@ -147,6 +148,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
                 wd.name()
             ));
             let t = Instant::now();
+            starting(&format!(
+                "writing the procedural weights as {} to {}",
+                wd.name(),
+                path.display()
+            ));
             write_weights(&path, wd.dtype())?;
             let bytes = std::fs::metadata(&path).map(|m| m.len()).ok();
             println!(
@@ -185,11 +191,17 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         let built;
         let model: &DepthPrompting = match std::env::var_os(WEIGHTS_ENV) {
             Some(path) => {
+                starting(&format!(
+                    "{h}x{w}: loading the weights file through DepthCompleter::load"
+                ));
                 completer = DepthCompleter::load(Some(Path::new(&path)), preset, &dev, dtype)
                     .context("loading the weights file")?;
                 completer.model()
             }
             None => {
+                starting(&format!(
+                    "{h}x{w}: building the {preset:?} model on procedural weights"
+                ));
                 let vb = ProceduralWeights::fixtures(SEED).into_var_builder(dtype, &dev);
                 built = DepthPrompting::new(&preset.config(), vb)?;
                 &built
@@ -204,10 +216,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             .to_dtype(DType::F32)?
             .sum_all()?
             .to_scalar::<f32>()?;
+        starting(&format!("{h}x{w}: warm-up forward"));
         model.forward_timed(&rgb, &dep, false)?;
         let rss_warm = rss::current_rss();
         let mut runs: Vec<ForwardTimes> = Vec::new();
         let mut walls = Vec::new();
+        starting(&format!("{h}x{w}: {} timed forwards", args.reps.max(1)));
         for _ in 0..args.reps.max(1) {
             let c = Instant::now();
             let (_, t) = model.forward_timed(&rgb, &dep, false)?;

@@ -14,6 +14,7 @@ use candle_dprompt::ops::deform_sampling::{
     ms_deform_attn, ms_deform_attn_reference, ms_deform_attn_softmax, SpatialShapes,
 };
 use candle_dprompt::weights::procedural::ProceduralWeights;
+use dprompt_tools::progress::starting;
 use std::time::Duration;
 
 /// The reference's backward keeps every gathered corner row alive (about 9 GB at 228x304):
@@ -133,15 +134,20 @@ pub(super) fn run(args: &BenchArgs) -> Result<()> {
                 },
             )
         };
+        starting(&format!("{h}x{w}: the core op, forward and backward"));
         let op_fwd = forward(ms_deform_attn, &weights, args.reps)?;
         let op_bwd = backward(ms_deform_attn, &weights, nq, args.reps)?;
         let softmax_fwd = forward(ms_deform_attn_softmax, &logits, args.reps)?;
         let softmax_bwd = backward(ms_deform_attn_softmax, &logits, nq, args.reps)?;
         let sub = REFERENCE_BWD_QUERIES.min(nq);
         let op_bwd_sub = backward(ms_deform_attn, &weights, sub, args.reps)?;
+        starting(&format!(
+            "{h}x{w}: the tensor-op reference (slow; at most 3 runs)"
+        ));
         let ref_fwd = forward(ms_deform_attn_reference, &weights, args.reps.min(3))?;
         let ref_bwd_sub = backward(ms_deform_attn_reference, &weights, sub, args.reps.min(3))?;
 
+        starting(&format!("{h}x{w}: the whole module, forward and backward"));
         let q_var = Var::from_tensor(&query)?;
         let v_var = Var::from_tensor(&src)?;
         let module_fwd = median_time(args.reps, || {

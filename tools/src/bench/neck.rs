@@ -15,6 +15,7 @@ use candle_dprompt::weights::procedural::ProceduralWeights;
 use std::time::{Duration, Instant};
 
 use super::{median_time, parse_size, BenchArgs};
+use dprompt_tools::progress::starting;
 
 /// PyTorch 2.15 CPU seconds (2 threads) of the neck, its self-attention and its
 /// cross-attention, from reference/pytorch_cpu_timing.md (staged runs of the whole model).
@@ -30,6 +31,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let dev = Device::Cpu;
     let cfg = NeckConfig::official();
     let start = Instant::now();
+    starting("neck: building the procedural HAHI weights");
     let vb = ProceduralWeights::fixtures(1001).into_var_builder(DType::F32, &dev);
     let neck = HahiNeck::new(&cfg, vb.pp("neck"))?;
     println!(
@@ -50,6 +52,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             .zip(cfg.in_channels)
             .map(|(&(fh, fw), c)| Tensor::randn(0f32, 1.0, (1, c, fh, fw), &dev))
             .collect::<candle_core::Result<Vec<_>>>()?;
+        starting(&format!(
+            "{h}x{w}: neck forward, then its two attentions alone"
+        ));
         let whole = median_time(args.reps, || {
             neck.forward_t(&feats, false)?;
             Ok(())

@@ -84,7 +84,7 @@ pub struct EvalArgs {
     /// Folder for eval.json and eval.csv.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Hide the progress bar.
+    /// Hide the progress display (bar, spinners).
     #[arg(long)]
     pub quiet: bool,
 }
@@ -196,6 +196,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport, CommandError> {
     let opts = PredictorOptions {
         preset,
         weights: args.weights.clone(),
+        progress: !args.quiet,
     };
     let predictors: Vec<Box<dyn Predictor>> = methods
         .iter()

@@ -62,7 +62,7 @@ pub struct InferArgs {
     /// Also write the aligned foundation prediction (model only).
     #[arg(long)]
     pub save_foundation: bool,
-    /// Hide the progress bar.
+    /// Hide the progress display (bar, spinners).
     #[arg(long)]
     pub quiet: bool,
 }
@@ -85,6 +85,7 @@ pub fn run(args: &InferArgs) -> Result<Vec<InferOutput>, CommandError> {
         &PredictorOptions {
             preset: args.preset,
             weights: args.weights.clone(),
+            progress: !args.quiet,
         },
     )?;
     let depth_scale = args.depth_scale.unwrap_or(args.preset.depth_scale());

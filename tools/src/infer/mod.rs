@@ -9,7 +9,7 @@ pub mod outputs;
 
 use crate::error::Result;
 use crate::predictor::Predictor;
-use crate::progress::frames_bar;
+use crate::progress::{frames_bar, steps_spinner};
 use candle_dprompt::sampling::Intrinsics;
 use inputs::{pair_folders, read_input, SparseOptions};
 use outputs::{write_outputs, OutputOptions};
@@ -60,32 +60,43 @@ pub fn job_pairs(job: &InferJob) -> Result<Vec<(PathBuf, PathBuf)>> {
     }
 }
 
-/// Runs `predictor` on every pair of `job`; `progress`: a bar for batches.
+/// Runs `predictor` on every pair of `job`. `progress`: a bar over the pairs of a batch, a
+/// spinner naming the step (read, predict, write) for a single pair.
 pub fn run_infer(
     job: &InferJob,
     predictor: &dyn Predictor,
     progress: bool,
 ) -> Result<Vec<InferOutput>> {
     let pairs = job_pairs(job)?;
-    let bar = frames_bar(pairs.len(), &format!("infer ({})", predictor.name()));
-    if !progress || pairs.len() < 2 {
-        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
-    }
+    let what = format!("infer ({})", predictor.name());
+    let bar = if pairs.len() == 1 {
+        steps_spinner(&what, progress)
+    } else {
+        let bar = frames_bar(pairs.len(), &what);
+        if !progress {
+            bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+        }
+        bar
+    };
     let mut outs = Vec::with_capacity(pairs.len());
     for (rgb_path, sparse_path) in &pairs {
-        outs.push(infer_one(job, predictor, rgb_path, sparse_path)?);
+        let step = |s: &str| bar.set_message(format!("{what}: {s}"));
+        outs.push(infer_one(job, predictor, rgb_path, sparse_path, &step)?);
         bar.inc(1);
     }
     bar.finish_and_clear();
     Ok(outs)
 }
 
+/// One pair; `step` is told each step as it starts.
 fn infer_one(
     job: &InferJob,
     predictor: &dyn Predictor,
     rgb_path: &Path,
     sparse_path: &Path,
+    step: &dyn Fn(&str),
 ) -> Result<InferOutput> {
+    step("reading the inputs");
     let input = read_input(rgb_path, sparse_path, &job.sparse_options)?;
     let ply = if job.ply {
         Some(job.intrinsics.or(input.intrinsics).ok_or_else(|| {
@@ -97,6 +108,7 @@ fn infer_one(
     } else {
         None
     };
+    step(&format!("running {} on {}", predictor.name(), input.stem));
     let pred = predictor.predict(&input.rgb, &input.sparse)?;
     let opts = OutputOptions {
         depth_scale: job.sparse_options.depth_scale,
@@ -104,6 +116,7 @@ fn infer_one(
         save_confidence: job.save_confidence,
         save_foundation: job.save_foundation,
     };
+    step("writing the outputs");
     let files = write_outputs(&job.out, &input.stem, &input.rgb, &pred, &opts)?;
     let d = pred.depth.data();
     Ok(InferOutput {
