@@ -20,7 +20,7 @@ use dprompt_tests::layouts::{nyu_metric3d as nyu, put};
 use dprompt_tools::io::depth_png::{read_depth_png, write_depth_png, DepthEncoding};
 use dprompt_tools::io::npy::read_depth_npy;
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Writes the procedural weights of every key the tiny model asks for (f32) to `path`.
 fn write_tiny_weights(path: &Path) {
@@ -51,40 +51,78 @@ fn finite_map(path: &Path, (w, h): (usize, usize)) -> Vec<f32> {
     m.data().to_vec()
 }
 
+/// One NYUv2 pair for the tiny model in a temporary folder: procedural weights, the frame's
+/// RGB and 300 of its ground-truth points as a mm PNG.
+struct TinyPair {
+    tmp: tempfile::TempDir,
+    weights: PathBuf,
+    rgb: PathBuf,
+    sparse: PathBuf,
+    /// (W, H) of the frame.
+    size: (usize, usize),
+}
+
+impl TinyPair {
+    fn new() -> Self {
+        let tmp = tempfile::tempdir().expect("tmp");
+        let weights = tmp.path().join(Preset::Tiny.file_name());
+        write_tiny_weights(&weights);
+        let dense = read_depth_png(
+            &nyu().join("depth/sync_depth_00000.png"),
+            DepthEncoding::MILLIMETRES,
+        )
+        .expect("nyu depth");
+        let sparse = tmp.path().join("sparse.png");
+        let points = random_points(&dense, 300, 5).expect("sample");
+        write_depth_png(&sparse, &points, 1000.0).expect("sparse png");
+        Self {
+            weights,
+            rgb: nyu().join("rgb/rgb_00000.jpg"),
+            sparse,
+            size: (dense.width(), dense.height()),
+            tmp,
+        }
+    }
+
+    fn out(&self) -> PathBuf {
+        self.tmp.path().join("out")
+    }
+
+    /// `infer --preset tiny --weights .. --rgb .. --sparse .. --out OUT`, then `extra`.
+    fn infer_args<'a>(&'a self, out: &'a Path, extra: &[&'a str]) -> Vec<&'a str> {
+        let mut args = vec![
+            "infer",
+            "--preset",
+            "tiny",
+            "--weights",
+            s(&self.weights),
+            "--rgb",
+            s(&self.rgb),
+            "--sparse",
+            s(&self.sparse),
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        args
+    }
+}
+
 #[test]
 fn infer_with_the_tiny_model_writes_every_output() {
-    let tmp = tempfile::tempdir().expect("tmp");
-    let weights = tmp.path().join(Preset::Tiny.file_name());
-    write_tiny_weights(&weights);
-    let dense = read_depth_png(
-        &nyu().join("depth/sync_depth_00000.png"),
-        DepthEncoding::MILLIMETRES,
-    )
-    .expect("nyu depth");
-    let (w, h) = (dense.width(), dense.height());
-    let sparse = random_points(&dense, 300, 5).expect("sample");
-    let sp = tmp.path().join("sparse.png");
-    write_depth_png(&sp, &sparse, 1000.0).expect("sparse png");
-    let out = tmp.path().join("out");
-    let rgb = nyu().join("rgb/rgb_00000.jpg");
-    let args = [
-        "infer",
-        "--preset",
-        "tiny",
-        "--method",
-        "model",
-        "--weights",
-        s(&weights),
-        "--rgb",
-        s(&rgb),
-        "--sparse",
-        s(&sp),
-        "--out",
-        s(&out),
-        "--save-foundation",
-        "--save-confidence",
-        "--quiet",
-    ];
+    let pair = TinyPair::new();
+    let (w, h) = pair.size;
+    let out = pair.out();
+    let args = pair.infer_args(
+        &out,
+        &[
+            "--method",
+            "model",
+            "--save-foundation",
+            "--save-confidence",
+            "--quiet",
+        ],
+    );
     let o = run(&args);
     assert!(
         o.status.success(),
@@ -253,32 +291,9 @@ fn run_on_a_terminal(args: &[&str]) -> (bool, String) {
 
 #[test]
 fn one_pair_shows_the_weight_loading_and_its_steps_on_a_terminal_only() {
-    let tmp = tempfile::tempdir().expect("tmp");
-    let weights = tmp.path().join("w.safetensors");
-    write_tiny_weights(&weights);
-    let dense = read_depth_png(
-        &nyu().join("depth/sync_depth_00000.png"),
-        DepthEncoding::MILLIMETRES,
-    )
-    .expect("nyu depth");
-    let sp = tmp.path().join("sparse.png");
-    let sparse = random_points(&dense, 300, 5).expect("sample");
-    write_depth_png(&sp, &sparse, 1000.0).expect("sparse png");
-    let rgb = nyu().join("rgb/rgb_00000.jpg");
-    let out = tmp.path().join("out");
-    let mut args = vec![
-        "infer",
-        "--preset",
-        "tiny",
-        "--weights",
-        s(&weights),
-        "--rgb",
-        s(&rgb),
-        "--sparse",
-        s(&sp),
-        "--out",
-        s(&out),
-    ];
+    let pair = TinyPair::new();
+    let out = pair.out();
+    let mut args = pair.infer_args(&out, &[]);
     let shown = ["loading model weights", "infer (model)"];
 
     let (ok, term) = run_on_a_terminal(&args);
