@@ -16,8 +16,8 @@
 //! - [`kinds`]: `--kind depthprompting|depthformer|resnet34` mappings.
 //! - [`check`]: the official state_dict (embedded) and `--check`.
 //! - [`safetensors_out`]: deterministic, atomic output.
-//! - [`convert`]: [`convert()`](convert::convert) (and [`convert_observed()`] with progress)
-//!   and [`list()`](convert::list).
+//! - [`convert`](mod@convert): [`convert()`](convert::convert) (and [`convert_observed()`]
+//!   with progress) and [`list()`](convert::list).
 #![deny(clippy::unwrap_used)]
 
 pub mod check;

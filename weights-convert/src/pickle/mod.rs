@@ -2,7 +2,8 @@
 //! as `torch.save` writes them, FRAME included) and never executes anything.
 //!
 //! Globals come from a fixed allowlist ([`Global`]); any other name, whatever the opcode that
-//! brings it (GLOBAL, STACK_GLOBAL, INST), is refused with [`Error::ForbiddenGlobal`] naming it.
+//! brings it (GLOBAL, STACK_GLOBAL, INST), is refused with
+//! [`Error::ForbiddenGlobal`](crate::Error::ForbiddenGlobal) naming it.
 //! The allowed callables are interpreted here, in Rust: `OrderedDict()` makes a dictionary,
 //! `_rebuild_tensor_v2(...)` records a [`TensorDecl`], numpy scalars stay inert data.
 //!
