@@ -4,9 +4,10 @@
 //! Methods ([`Method`]): `nearest` (weight-free nearest-neighbour fill,
 //! `candle_dprompt::baseline`), `model` (Depth Prompting) and `foundation` (the foundation
 //! model's relative depth, least-squares aligned to the sparse points). [`make_predictor`] builds
-//! one; the last two load a converted checkpoint through `candle_dprompt::api::DepthCompleter`
-//! ([`ModelPredictor`]), and give [`PredictorError::Unavailable`] without `--weights` (the binary
-//! exits with status 2 on it).
+//! one, [`make_predictors`] several; the last two load a converted checkpoint through
+//! `candle_dprompt::api::DepthCompleter` ([`ModelPredictor`], one load shared by both, under a
+//! spinner), and give [`PredictorError::Unavailable`] without `--weights` (the binary exits
+//! with status 2 on it).
 
 use crate::error::{Error, Result};
 use crate::io::rgb::RgbImage;
@@ -16,6 +17,7 @@ use candle_dprompt::api::{DenseDepth, DepthCompleter};
 use candle_dprompt::baseline::nearest_fill;
 use candle_dprompt::sampling::DepthMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// One prediction at the input's size, in metres.
 #[derive(Debug, Clone, PartialEq)]
@@ -168,31 +170,64 @@ pub fn make_predictor(
     method: Method,
     opts: &PredictorOptions,
 ) -> std::result::Result<Box<dyn Predictor>, PredictorError> {
-    match method {
-        Method::Nearest => Ok(Box::new(NearestPredictor)),
-        Method::Model | Method::Foundation => {
-            let weights = require_weights(method, opts)?;
-            let size = std::fs::metadata(weights)
-                .map(|m| format!(", {:.2} GB", m.len() as f64 / 1e9))
-                .unwrap_or_default();
-            let what = format!(
-                "loading {} weights {}{size}",
-                method.name(),
-                weights.display()
-            );
-            let loaded = with_spinner(&what, opts.progress, || {
-                ModelPredictor::load(weights, opts.preset, method)
-            })?;
-            Ok(Box::new(loaded))
+    let mut one = make_predictors(&[method], opts)?;
+    one.pop().ok_or_else(|| PredictorError::Unavailable {
+        method: method.name(),
+        why: "no predictor was built".into(),
+    })
+}
+
+/// Builds the predictors of `methods`, in order; `model` and `foundation` share one loaded
+/// checkpoint (`--compare` loads the 1.3 GB file once), under a spinner while it loads.
+pub fn make_predictors(
+    methods: &[Method],
+    opts: &PredictorOptions,
+) -> std::result::Result<Vec<Box<dyn Predictor>>, PredictorError> {
+    build_predictors(methods, opts, |method, weights| {
+        let size = std::fs::metadata(weights)
+            .map(|m| format!(", {:.2} GB", m.len() as f64 / 1e9))
+            .unwrap_or_default();
+        let what = format!(
+            "loading {} weights {}{size}",
+            method.name(),
+            weights.display()
+        );
+        with_spinner(&what, opts.progress, || {
+            ModelPredictor::load(weights, opts.preset, method)
+        })
+    })
+}
+
+/// [`make_predictors`] with the checkpoint loaded by `load` (called at most once).
+fn build_predictors(
+    methods: &[Method],
+    opts: &PredictorOptions,
+    mut load: impl FnMut(Method, &Path) -> Result<ModelPredictor>,
+) -> std::result::Result<Vec<Box<dyn Predictor>>, PredictorError> {
+    let mut loaded: Option<ModelPredictor> = None;
+    let mut out: Vec<Box<dyn Predictor>> = Vec::with_capacity(methods.len());
+    for &method in methods {
+        if method == Method::Nearest {
+            out.push(Box::new(NearestPredictor));
+            continue;
         }
+        let shared = match &loaded {
+            Some(p) => p.with_method(method),
+            None => {
+                let p = load(method, require_weights(method, opts)?)?;
+                loaded.insert(p).with_method(method)
+            }
+        };
+        out.push(Box::new(shared));
     }
+    Ok(out)
 }
 
 /// Depth Prompting through the library API (`Method::Model`), or its least-squares-aligned
 /// foundation prediction alone (`Method::Foundation`).
 #[derive(Debug)]
 pub struct ModelPredictor {
-    completer: DepthCompleter,
+    completer: Arc<DepthCompleter>,
     method: Method,
 }
 
@@ -216,12 +251,28 @@ impl ModelPredictor {
         }
         let completer =
             DepthCompleter::load(Some(weights), preset.api_preset(), &Device::Cpu, DType::F32)?;
-        Ok(Self { completer, method })
+        Ok(Self::from_completer(completer, method))
     }
 
     /// Wraps a completer built elsewhere (another foundation, the tiny preset, ...).
     pub fn from_completer(completer: DepthCompleter, method: Method) -> Self {
-        Self { completer, method }
+        Self {
+            completer: Arc::new(completer),
+            method,
+        }
+    }
+
+    /// The same loaded model run as `method` (model or foundation); nothing is copied.
+    pub fn with_method(&self, method: Method) -> Self {
+        Self {
+            completer: Arc::clone(&self.completer),
+            method,
+        }
+    }
+
+    /// Whether `self` and `other` run the same loaded model.
+    pub fn shares_model_with(&self, other: &ModelPredictor) -> bool {
+        Arc::ptr_eq(&self.completer, &other.completer)
     }
 
     fn run(&self, rgb: &RgbImage, sparse: &DepthMap) -> Result<DenseDepth> {
@@ -307,6 +358,61 @@ mod tests {
                 Ok(_) => panic!("{m:?} built without weights"),
             }
         }
+        Ok(())
+    }
+
+    /// The tiny model on procedural weights, as `method`.
+    fn tiny(method: Method) -> Result<ModelPredictor> {
+        let preset = Preset::Tiny.api_preset();
+        let vb = candle_dprompt::weights::procedural::ProceduralWeights::fixtures(1)
+            .into_var_builder(DType::F32, &Device::Cpu);
+        let model = candle_dprompt::model::DepthPrompting::new(&preset.config(), vb)?;
+        let completer =
+            DepthCompleter::from_model(model, preset.input_spec(), &Device::Cpu, DType::F32)?;
+        Ok(ModelPredictor::from_completer(completer, method))
+    }
+
+    #[test]
+    fn model_and_foundation_share_one_loaded_checkpoint() -> Result<()> {
+        let opts = PredictorOptions {
+            preset: Preset::Tiny,
+            weights: Some(PathBuf::from("tiny.safetensors")),
+            progress: false,
+        };
+        let mut loads = Vec::new();
+        let methods = [Method::Model, Method::Nearest, Method::Foundation];
+        let built = build_predictors(&methods, &opts, |m, path| {
+            loads.push((m, path.to_path_buf()));
+            tiny(m)
+        })
+        .map_err(|e| Error::InvalidArgument(e.to_string()))?;
+        assert_eq!(loads, [(Method::Model, PathBuf::from("tiny.safetensors"))]);
+        let names: Vec<&str> = built.iter().map(|p| p.name()).collect();
+        assert_eq!(names, ["model", "nearest", "foundation"]);
+        // The shared model gives each method its own output: the foundation run is the
+        // model's aligned foundation prediction.
+        let rgb = RgbImage::new(8, 6, (0..144).map(|i| (i * 7 % 251) as u8).collect())?;
+        let mut sparse = vec![0.0; 48];
+        for (i, v) in sparse.iter_mut().enumerate().step_by(5) {
+            *v = 1.0 + i as f32 / 10.0;
+        }
+        let sparse = DepthMap::new(8, 6, sparse)?;
+        let model = built[0].predict(&rgb, &sparse)?;
+        let foundation = built[2].predict(&rgb, &sparse)?;
+        assert_eq!(model.foundation.as_ref(), Some(&foundation.depth));
+        assert!(foundation.foundation.is_none() && foundation.confidence.is_none());
+        // Without weights nothing is loaded and the method says what it needs.
+        let none = PredictorOptions {
+            weights: None,
+            ..opts
+        };
+        let refused = build_predictors(&[Method::Nearest, Method::Foundation], &none, |_, _| {
+            panic!("loaded without weights")
+        });
+        assert!(matches!(refused, Err(PredictorError::Unavailable { .. })));
+        let a = tiny(Method::Model)?;
+        assert!(a.with_method(Method::Foundation).shares_model_with(&a));
+        assert!(!tiny(Method::Model)?.shares_model_with(&a));
         Ok(())
     }
 }

@@ -13,7 +13,7 @@ use crate::eval::runner::select_frames;
 use crate::eval::settings::parse_counts;
 use crate::eval::{run_eval, EvalPlan, EvalReport, PointPattern, RangeBias, Setting, Sparsity};
 use crate::io::velodyne::PixelRounding;
-use crate::predictor::{make_predictor, Method, Predictor, PredictorOptions, Preset};
+use crate::predictor::{make_predictors, Method, Predictor, PredictorOptions, Preset};
 use std::path::PathBuf;
 
 /// Evaluate methods on a dataset with the paper's test protocols.
@@ -198,10 +198,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport, CommandError> {
         weights: args.weights.clone(),
         progress: !args.quiet,
     };
-    let predictors: Vec<Box<dyn Predictor>> = methods
-        .iter()
-        .map(|&m| make_predictor(m, &opts))
-        .collect::<Result<_, _>>()?;
+    let predictors: Vec<Box<dyn Predictor>> = make_predictors(&methods, &opts)?;
     let open = OpenOptions {
         folder_scale: args.depth_scale,
         kitti_train_val: kitti_train_val(args)?,
