@@ -123,41 +123,37 @@ struct StepContext<'a, T> {
 }
 
 impl<T: Real> StepContext<'_, T> {
-    /// Row `y` of sample `b` of one step into `dst`, reading `input` (rows `first..`).
-    fn row(&self, b: usize, y: usize, input: &[T], first: usize, dst: &mut [T]) {
+    /// Row `y` of sample `b` of one step into `dst`, reading `src`: rows `first..` of the
+    /// step's input, zero-padded to `w + 2r` values each (see [`stencil::gather_row_padded`]).
+    fn row(&self, b: usize, y: usize, src: &[T], first: usize, dst: &mut [T]) {
         let (d, w) = (self.d, self.d.w);
         let at = b * d.plane() + y * w;
         dst.copy_from_slice(&self.anchor[at..at + w]);
         let g = &self.guide[b * d.taps() * d.plane() + y * w..];
-        stencil::gather_row(d, dst, g, d.plane(), input, first, y);
+        stencil::gather_row_padded(d, dst, g, d.plane(), src, first, y);
         if self.after {
             rows::reimpose_in_place(dst, &self.imposed[at..at + w], &self.keep[at..at + w]);
         }
     }
 
-    /// One step over all rows: `input` -> `out` (both (B, H, W)).
-    fn one_step(&self, input: &[T], out: &mut [T]) {
-        let d = self.d;
-        out.par_chunks_mut(d.w).enumerate().for_each(|(row, dst)| {
-            let (b, y) = (row / d.h, row % d.h);
-            self.row(b, y, &input[b * d.plane()..][..d.plane()], 0, dst);
-        });
-    }
-
-    /// `outs.len()` (= S) steps, `input` -> `outs[0]` -> .. -> `outs[S-1]`, in one pass over the
-    /// guide: each band of rows computes step j on itself plus an (S-j)*r-row halo (redundantly
-    /// with its neighbours), step j+1 running r rows behind step j, so that the later steps
-    /// find their guide rows still in L2. Every row is computed by the same kernel as in
-    /// [`Self::one_step`], so the result is bit-identical to S single steps.
-    fn multi_steps(&self, input: &[T], outs: &mut [&mut [T]], bands: usize) {
+    /// `outs.len()` (= S >= 1) steps from `prev` (the last output, (B, H, W)), `prev` ->
+    /// `outs[0]` -> .. -> `outs[S-1]`, in one pass over the guide: each band of rows computes
+    /// step j on itself plus an (S-j)*r-row halo (redundantly with its neighbours), step j+1
+    /// running r rows behind step j, so that the later steps find their guide rows still in
+    /// L2. Each band reads its own zero-padded copy of the rows of `prev` it needs (re-imposed
+    /// there for reimpose-then-propagate) and keeps each intermediate step in a padded buffer
+    /// of its own; every row is computed by the same kernel, so the result does not depend on
+    /// S or the bands.
+    fn multi_steps(&self, prev: &[T], outs: &mut [&mut [T]], bands: usize) {
         let (d, w, r) = (self.d, self.d.w, self.d.k / 2);
+        let pitch = w + 2 * r;
         let steps = outs.len();
-        let band_h = d.h.div_ceil(bands.clamp(1, d.h.max(1)));
-        // tasks[b * bands + band][j]: the rows of band `band` of sample b in output j.
-        let mut tasks: Vec<(usize, usize, Vec<&mut [T]>)> = Vec::new();
-        if d.plane() == 0 {
+        if d.plane() == 0 || steps == 0 {
             return;
         }
+        let band_h = d.h.div_ceil(bands.clamp(1, d.h));
+        // tasks[b * bands + band][j]: the rows of band `band` of sample b in output j.
+        let mut tasks: Vec<(usize, usize, Vec<&mut [T]>)> = Vec::new();
         // Bands never cross a sample: each plane is split per sample first.
         let mut per_out: Vec<_> = outs
             .iter_mut()
@@ -171,26 +167,43 @@ impl<T: Real> StepContext<'_, T> {
         let per_sample = d.h.div_ceil(band_h);
         for b in 0..d.b {
             for band in 0..per_sample {
-                let rows = per_out.iter_mut().map(|it| it.next().unwrap()).collect();
+                let rows = per_out.iter_mut().flat_map(|it| it.next()).collect();
                 tasks.push((b, band, rows));
             }
         }
         tasks.into_par_iter().for_each(|(b, band, mut own)| {
-            let input_b = &input[b * d.plane()..][..d.plane()];
             let (y0, y1) = (band * band_h, (band * band_h + band_h).min(d.h));
             // Rows of step j (0-based): y0 - (S-1-j) r .. y1 + (S-1-j) r, clipped.
             let span = |j: usize| {
                 let halo = (steps - 1 - j) * r;
                 (y0.saturating_sub(halo), (y1 + halo).min(d.h))
             };
-            // feeds[j]: step j's rows (re-imposed where the next step reads them so), j < S-1.
+            // The rows of the step's input that step 0 reads, padded.
+            let (lo0, hi0) = span(0);
+            let (first, last) = (lo0.saturating_sub(r), (hi0 + r).min(d.h));
+            let mut base = vec![T::zero(); (last - first) * pitch];
+            for (yy, row) in (first..last).zip(base.chunks_exact_mut(pitch)) {
+                let at = b * d.plane() + yy * w;
+                let row = &mut row[r..r + w];
+                if self.after {
+                    row.copy_from_slice(&prev[at..at + w]);
+                } else {
+                    reimpose(
+                        row,
+                        &self.imposed[at..at + w],
+                        &self.keep[at..at + w],
+                        &prev[at..at + w],
+                    );
+                }
+            }
+            // feeds[j]: step j's rows, padded (re-imposed where the next step reads them so),
+            // j < S-1.
             let mut feeds: Vec<(usize, Vec<T>)> = (0..steps - 1)
                 .map(|j| {
                     let (lo, hi) = span(j);
-                    (lo, vec![T::zero(); (hi - lo) * w])
+                    (lo, vec![T::zero(); (hi - lo) * pitch])
                 })
                 .collect();
-            let (lo0, hi0) = span(0);
             for i in lo0..hi0 + (steps - 1) * r {
                 for j in 0..steps {
                     let Some(p) = i.checked_sub(j * r) else {
@@ -201,17 +214,17 @@ impl<T: Real> StepContext<'_, T> {
                         continue;
                     }
                     let (done, rest) = feeds.split_at_mut(j);
-                    let (src, first): (&[T], usize) = match done.last() {
-                        Some((first, f)) => (f, *first),
-                        None => (input_b, 0),
+                    let (src, src_first): (&[T], usize) = match done.last() {
+                        Some((f_first, f)) => (f, *f_first),
+                        None => (&base, first),
                     };
                     if j + 1 == steps {
-                        self.row(b, p, src, first, &mut own[j][(p - y0) * w..][..w]);
+                        self.row(b, p, src, src_first, &mut own[j][(p - y0) * w..][..w]);
                         continue;
                     }
                     let (flo, feed) = &mut rest[0];
-                    let row = &mut feed[(p - *flo) * w..][..w];
-                    self.row(b, p, src, first, row);
+                    let row = &mut feed[(p - *flo) * pitch + r..][..w];
+                    self.row(b, p, src, src_first, row);
                     if (y0..y1).contains(&p) {
                         own[j][(p - y0) * w..][..w].copy_from_slice(row);
                     }
@@ -254,27 +267,14 @@ impl FusedPropagation {
         };
         let mut out = vec![T::zero(); (self.steps + 1) * n];
         out[..n].copy_from_slice(depth0);
-        let mut scratch = vec![T::zero(); n];
+        let (depth, bands) = blocking::<T>(d);
         let mut s = 1;
         while s <= self.steps {
             let (done, rest) = out.split_at_mut(s * n);
-            let prev = &done[(s - 1) * n..];
-            let input: &[T] = if ctx.after {
-                prev
-            } else {
-                reimpose(&mut scratch, &imposed, &keep, prev);
-                &scratch
-            };
-            let (depth, bands) = blocking::<T>(d);
             let depth = depth.min(self.steps + 1 - s);
-            if depth == 1 {
-                ctx.one_step(input, &mut rest[..n]);
-                s += 1;
-            } else {
-                let mut outs: Vec<&mut [T]> = rest[..depth * n].chunks_mut(n).collect();
-                ctx.multi_steps(input, &mut outs, bands);
-                s += depth;
-            }
+            let mut outs: Vec<&mut [T]> = rest[..depth * n].chunks_mut(n).collect();
+            ctx.multi_steps(&done[(s - 1) * n..], &mut outs, bands);
+            s += depth;
         }
         out
     }

@@ -174,6 +174,87 @@ fn gather_tiles<T: Real, const TILE: usize, const FUSED: bool>(
 }
 
 kernel! {
+    /// [`gather_row`] from a zero-padded source: `src` holds rows `first..` of the input plane,
+    /// each `w + 2r` values long with the row in the middle and `r` zeros either side. Every
+    /// column then takes the tiled path: a tap that reads outside the row reads a zero and adds
+    /// exactly zero, so the values are those of [`gather_row`] (in the same order), without its
+    /// clipped per-tap edge path.
+    fn gather_row_padded => gather_row_padded_impl(
+        d: Dims,
+        out: &mut [T],
+        g: &[T],
+        tap_stride: usize,
+        src: &[T],
+        first: usize,
+        y: usize,
+    )
+}
+
+#[inline(always)]
+fn gather_row_padded_impl<T: Real, const TILE: usize, const FUSED: bool>(
+    d: Dims,
+    out: &mut [T],
+    g: &[T],
+    tap_stride: usize,
+    src: &[T],
+    first: usize,
+    y: usize,
+) {
+    let a = (d, g, tap_stride, src, first, y);
+    // Then tiles of every narrower power of two, so that a row of any width takes at most one
+    // of each (W = 304 in f32: 4 x 64 + 32 + 16).
+    let x = padded_tiles::<T, TILE, FUSED>(a, out, 0);
+    let x = if TILE > 32 {
+        padded_tiles::<T, 32, FUSED>(a, out, x)
+    } else {
+        x
+    };
+    let x = padded_tiles::<T, 16, FUSED>(a, out, x);
+    let x = padded_tiles::<T, 8, FUSED>(a, out, x);
+    let x = padded_tiles::<T, 4, FUSED>(a, out, x);
+    let x = padded_tiles::<T, 2, FUSED>(a, out, x);
+    padded_tiles::<T, 1, FUSED>(a, out, x);
+}
+
+/// The read-only arguments of [`padded_tiles`]: `(d, g, tap_stride, src, first, y)` as in
+/// [`gather_row_padded`].
+type PaddedArgs<'a, T> = (Dims, &'a [T], usize, &'a [T], usize, usize);
+
+/// Tiles of [`gather_row_padded`] from column `x0` while a whole tile fits in the row; returns
+/// where it stopped.
+#[inline(always)]
+fn padded_tiles<T: Real, const TILE: usize, const FUSED: bool>(
+    (d, g, tap_stride, src, first, y): PaddedArgs<'_, T>,
+    out: &mut [T],
+    mut x0: usize,
+) -> usize {
+    let (w, r, c) = (d.w, d.k / 2, d.centre());
+    let pitch = w + 2 * r;
+    while x0 + TILE <= w {
+        let mut acc = [T::zero(); TILE];
+        acc.copy_from_slice(&out[x0..x0 + TILE]);
+        for dy in 0..d.k {
+            let Some(yy) = d.source_row(y, dy) else {
+                continue;
+            };
+            // Padded column x0 + dx is input column x0 + dx - r.
+            let src_row = &src[(yy - first) * pitch + x0..][..TILE + 2 * r];
+            let g_dy = &g[dy * d.k * tap_stride + x0..];
+            for dx in 0..d.k {
+                if dy * d.k + dx == c {
+                    continue;
+                }
+                let g = &g_dy[dx * tap_stride..][..TILE];
+                fma_slice::<T, FUSED>(&mut acc, g, &src_row[dx..dx + TILE]);
+            }
+        }
+        out[x0..x0 + TILE].copy_from_slice(&acc);
+        x0 += TILE;
+    }
+    x0
+}
+
+kernel! {
     /// Transposed row (the gradient reaching a step's input):
     /// `out[xx] = sum_{t != c} q[y, x] * g_t[y, x]` with `y = yy + r - dy`, `x = xx + r - dx`,
     /// over the taps whose source lies inside the image. `q_b`: (H, W); `guide_b`: (k*k, H, W).
