@@ -11,7 +11,7 @@
 //! sits in L1. The per-step op instead allocates, writes and sums one guide-sized gradient per
 //! step, which on these VMs costs more in page faults than in arithmetic.
 
-use super::{check_inputs, contiguous, rows, run3, stencil, Dims, Kernel3, Real};
+use super::{check_inputs, rows, run3, stencil, Dims, Kernel3, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
@@ -300,43 +300,53 @@ impl FusedPropagation {
         let n = d.b * d.plane();
         let (taps, w, steps) = (d.taps(), d.w, self.steps);
         let (imposed, keep) = split_pack(d, pack);
-        // q_s and the input of step s, for s = 1..=T, kept for the final guide pass.
+        let ptr = self.order == PropagationOrder::PropagateThenReimpose;
+        // q_s and the input of step s, for s = 1..=T, kept for the final guide pass. The inputs
+        // of propagate-then-reimpose are the outputs d_{s-1} themselves: read from `res`, and
+        // `inputs` is only the scratch row the per-row preparation writes nothing into.
         let mut qs = vec![T::zero(); steps * n];
-        let mut inputs = vec![T::zero(); steps * n];
+        let mut inputs = vec![T::zero(); if ptr { 0 } else { steps * n }];
         let mut grad_imposed = vec![T::zero(); n];
         let mut lam = grad[steps * n..(steps + 1) * n].to_vec();
         let mut pt = vec![T::zero(); n];
-        let ptr = self.order == PropagationOrder::PropagateThenReimpose;
         // What step s needs before its transposed pass, on the rows at `at..at + len`: q_s and
         // input_s from lam_s (and, propagate-then-reimpose, the sum of the lam_s). Row-local, so
         // each row task does it for the next step right after its own transposed row.
         let prepare =
             |at: usize, lam: &[T], q: &mut [T], input: &mut [T], gi: &mut [T], s: usize| {
                 let len = lam.len();
-                let prev = &res[(s - 1) * n + at..][..len];
                 if ptr {
                     rows::mul(q, &keep[at..at + len], lam);
                     gi.iter_mut().zip(lam).for_each(|(g, &l)| *g += l);
-                    input.copy_from_slice(prev);
                 } else {
+                    let prev = &res[(s - 1) * n + at..][..len];
                     q.copy_from_slice(lam);
                     reimpose(input, &imposed[at..at + len], &keep[at..at + len], prev);
                 }
             };
+        // The input rows the preparation writes: nothing to write for propagate-then-reimpose.
+        let mut no_inputs = vec![T::zero(); if ptr && steps > 0 { n } else { 0 }];
         if steps > 0 {
-            let (q, input) = (&mut qs[(steps - 1) * n..], &mut inputs[(steps - 1) * n..]);
+            let q = &mut qs[(steps - 1) * n..];
+            let input = match ptr {
+                true => &mut no_inputs[..],
+                false => &mut inputs[(steps - 1) * n..],
+            };
             prepare(0, &lam, q, input, &mut grad_imposed, steps);
         }
         let mut spare = vec![T::zero(); if steps > 0 { 2 * n } else { 0 }];
         for s in (1..=steps).rev() {
             let (q_done, q_rest) = qs.split_at_mut((s - 1) * n);
-            let (in_done, _) = inputs.split_at_mut((s - 1) * n);
             let q: &[T] = &q_rest[..n];
-            let (q_next, in_next) = if s > 1 {
-                (&mut q_done[(s - 2) * n..], &mut in_done[(s - 2) * n..])
-            } else {
-                let (a, b) = spare.split_at_mut(n);
-                (a, b)
+            let (spare_q, spare_in) = spare.split_at_mut(n);
+            let q_next = match s > 1 {
+                true => &mut q_done[(s - 2) * n..],
+                false => spare_q,
+            };
+            let in_next = match (ptr, s > 1) {
+                (true, _) => &mut no_inputs[..],
+                (false, true) => &mut inputs[(s - 2) * n..(s - 1) * n],
+                (false, false) => spare_in,
             };
             let grad_prev = &grad[(s - 1) * n..s * n];
             let tasks = pt
@@ -400,7 +410,10 @@ impl FusedPropagation {
                 // Every row is written before it is read: fresh pages are then mapped once, not
                 // mapped to the zero page and copied on write.
                 let q_b = &qs[b * d.plane()..];
-                let in_b = &inputs[b * d.plane()..];
+                let in_b = match ptr {
+                    true => &res[b * d.plane()..],
+                    false => &inputs[b * d.plane()..],
+                };
                 stencil::guide_grad_row(d, tap_rows, q_b, in_b, n, steps, y);
                 rows::mul(
                     tap_rows[d.centre()],
@@ -452,17 +465,29 @@ impl FusedPropagation {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Tensor, Tensor, Tensor)> {
-        let flat = |t: &Tensor| t.flatten_all().and_then(|t| t.to_vec1::<T>());
-        let (depth0_v, pack_v, res_v, grad_v) =
-            (flat(depth0)?, flat(pack)?, flat(res)?, flat(grad)?);
-        let (storage, layout) = guide.storage_and_layout();
-        let Storage::Cpu(cpu) = &*storage else {
-            bail!("propagation: the fused loop runs on the CPU only");
+        // Borrowed in place where contiguous (the guide, the op's own output): the backward
+        // then allocates nothing beyond what it returns and its per-step planes.
+        let tensors = [guide, depth0, pack, res, grad].map(|t| t.contiguous());
+        let [guide_t, depth0_t, pack_t, res_t, grad_t] = tensors;
+        let tensors = [guide_t?, depth0_t?, pack_t?, res_t?, grad_t?];
+        let guards = tensors.each_ref().map(|t| t.storage_and_layout());
+        let mut slices: Vec<&[T]> = Vec::with_capacity(guards.len());
+        for (storage, layout) in &guards {
+            let Storage::Cpu(cpu) = &**storage else {
+                bail!("propagation: the fused loop runs on the CPU only");
+            };
+            let Some((start, end)) = layout.contiguous_offsets() else {
+                bail!("propagation: expected a contiguous layout after contiguous()");
+            };
+            slices.push(&cpu.as_slice::<T>()?[start..end]);
+        }
+        let d = self.dims(guards[0].1)?;
+        let &[guide_v, depth0_v, pack_v, res_v, grad_v] = &slices[..] else {
+            bail!("propagation: expected five inputs to the backward");
         };
-        let d = self.dims(layout)?;
-        let guide_v = contiguous(cpu.as_slice::<T>()?, layout)?;
-        let (gg, gd0, gp) = self.backward(d, &guide_v, &depth0_v, &pack_v, &res_v, &grad_v);
-        drop(storage);
+        let (gg, gd0, gp) = self.backward(d, guide_v, depth0_v, pack_v, res_v, grad_v);
+        drop(slices);
+        drop(guards);
         let dev = guide.device();
         Ok((
             Tensor::from_vec(gg, guide.dims(), dev)?,

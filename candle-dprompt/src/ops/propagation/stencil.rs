@@ -269,43 +269,59 @@ fn scatter_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
     guide_b: &[T],
     yy: usize,
 ) {
-    let (w, c) = (d.w, d.centre());
+    let (w, r, c) = (d.w, d.k / 2, d.centre());
     // Tap row dy of output row yy reads row y = yy + r - dy, i.e. source_row(yy, k-1-dy).
     let rows = |dy: usize| d.source_row(yy, d.k - 1 - dy);
     let (lo, end) = interior(d);
-    let hi = scatter_tiles::<T, TILE, FUSED>(d, out, q_b, guide_b, yy, lo, end);
-    let hi = scatter_tiles::<T, SMALL_TILE, FUSED>(d, out, q_b, guide_b, yy, hi, end);
-    for (a, b) in [(0, lo), (hi, w)] {
-        if a >= b {
-            continue;
-        }
-        out[a..b].fill(T::zero());
+    // Tiles of every narrower power of two after the widest, so that the interior takes at
+    // most one of each (W = 304 in f32: 4 x 64 + 32 + 8).
+    let a = (d, q_b, guide_b, yy, end);
+    let hi = scatter_tiles::<T, TILE, FUSED>(a, out, lo);
+    let hi = if TILE > 32 {
+        scatter_tiles::<T, 32, FUSED>(a, out, hi)
+    } else {
+        hi
+    };
+    let hi = scatter_tiles::<T, 16, FUSED>(a, out, hi);
+    let hi = scatter_tiles::<T, 8, FUSED>(a, out, hi);
+    let hi = scatter_tiles::<T, 4, FUSED>(a, out, hi);
+    // The edges, one column at a time: per column, the taps in the same order as the tiles.
+    for xx in (0..lo).chain(hi..w) {
+        let mut acc = T::zero();
         for dy in 0..d.k {
             let Some(y) = rows(dy) else {
                 continue;
             };
-            let q_row = &q_b[y * w..][..w];
-            for dx in (0..d.k).filter(|&dx| dy * d.k + dx != c) {
-                // Output column xx reads column xx + r - dx: tap k-1-dx of the forward.
-                if let Some((l, h, s)) = clipped(d, d.k - 1 - dx, a, b) {
-                    let g = &guide_b[(dy * d.k + dx) * d.plane() + y * w..][s..s + (h - l)];
-                    fma_slice::<T, FUSED>(&mut out[l..h], &q_row[s..s + (h - l)], g);
+            for dx in 0..d.k {
+                // Output column xx reads column xx + r - dx, if inside the row.
+                let Some(x) = (xx + r).checked_sub(dx).filter(|&x| x < w) else {
+                    continue;
+                };
+                let t = dy * d.k + dx;
+                if t == c {
+                    continue;
                 }
+                let (q, g) = (q_b[y * w + x], guide_b[t * d.plane() + y * w + x]);
+                acc = if FUSED {
+                    q.mul_add_fused(g, acc)
+                } else {
+                    acc + q * g
+                };
             }
         }
+        out[xx] = acc;
     }
 }
+
+/// The read-only arguments of [`scatter_tiles`]: `(d, q_b, guide_b, yy, end)`.
+type ScatterArgs<'a, T> = (Dims, &'a [T], &'a [T], usize, usize);
 
 /// Interior tiles of [`scatter_row`] from `x0` while a whole tile fits before `end`.
 #[inline(always)]
 fn scatter_tiles<T: Real, const TILE: usize, const FUSED: bool>(
-    d: Dims,
+    (d, q_b, guide_b, yy, end): ScatterArgs<'_, T>,
     out: &mut [T],
-    q_b: &[T],
-    guide_b: &[T],
-    yy: usize,
     mut x0: usize,
-    end: usize,
 ) -> usize {
     let (w, r, c) = (d.w, d.k / 2, d.centre());
     while x0 + TILE <= end {
