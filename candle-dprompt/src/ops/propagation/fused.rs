@@ -242,6 +242,197 @@ impl<T: Real> StepContext<'_, T> {
     }
 }
 
+/// What the backward's transposed steps read; `n` = B*H*W.
+struct Transposed<'a, T> {
+    d: Dims,
+    n: usize,
+    guide: &'a [T],
+    res: &'a [T],
+    grad: &'a [T],
+    imposed: &'a [T],
+    keep: &'a [T],
+    /// Propagate-then-reimpose.
+    ptr: bool,
+}
+
+/// The rows of one band that a task of [`Transposed::steps_down`] owns: per step j of the
+/// block, those of the q and input planes it prepares (`None` where there is none), and
+/// those of `lam` and of the `imposed` gradient.
+struct OwnRows<'a, T> {
+    q: Vec<&'a mut [T]>,
+    input: Vec<&'a mut [T]>,
+    lam: &'a mut [T],
+    grad_imposed: &'a mut [T],
+}
+
+impl<T: Real> Transposed<'_, T> {
+    /// What step s needs before its transposed pass, on the flat rows `at..at + lam.len()`:
+    /// q_s from lam_s; for reimpose-then-propagate, input_s (where given); for
+    /// propagate-then-reimpose, lam_s added into the `imposed` gradient (where given).
+    fn prepare(
+        &self,
+        at: usize,
+        lam: &[T],
+        q: &mut [T],
+        input: Option<&mut [T]>,
+        grad_imposed: Option<&mut [T]>,
+        s: usize,
+    ) {
+        let (len, n) = (lam.len(), self.n);
+        let keep = &self.keep[at..at + len];
+        if self.ptr {
+            rows::mul(&mut q[..len], keep, lam);
+            if let Some(gi) = grad_imposed {
+                gi.iter_mut().zip(lam).for_each(|(g, &l)| *g += l);
+            }
+        } else {
+            q[..len].copy_from_slice(lam);
+            if let Some(input) = input {
+                let prev = &self.res[(s - 1) * n + at..][..len];
+                reimpose(&mut input[..len], &self.imposed[at..at + len], keep, prev);
+            }
+        }
+    }
+
+    /// The transposed steps s, s-1, .., s-depth+1 (q_s prepared in `qs`) in one pass over the
+    /// guide, blocked like [`StepContext::multi_steps`]: each band runs step j (= s - j) on
+    /// itself plus a (depth-1-j)*r-row halo, r rows behind step j-1, keeping the q rows of the
+    /// halo in buffers of its own. Per row: pt = P^T(q), lam_{s-1} = grad_{s-1} + pt (times
+    /// `keep` for reimpose-then-propagate, whose `imposed` gradient takes pt), then q_{s-1}
+    /// (and input_{s-1}) prepared from it. Each output row sees the same operations in the
+    /// same order as one step at a time.
+    #[allow(clippy::too_many_arguments)]
+    fn steps_down(
+        &self,
+        s: usize,
+        depth: usize,
+        bands: usize,
+        qs: &mut [T],
+        inputs: &mut [T],
+        lam: &mut [T],
+        grad_imposed: &mut [T],
+    ) {
+        let (d, n, w, r) = (self.d, self.n, self.d.w, self.d.k / 2);
+        let plane = d.plane();
+        if plane == 0 || depth == 0 {
+            return;
+        }
+        let band_h = d.h.div_ceil(bands.clamp(1, d.h));
+        let per_sample = d.h.div_ceil(band_h);
+        fn by_band<T>(buf: &mut [T], plane: usize, rows: usize) -> std::vec::IntoIter<&mut [T]> {
+            buf.chunks_mut(plane)
+                .flat_map(|sample| sample.chunks_mut(rows))
+                .collect::<Vec<_>>()
+                .into_iter()
+        }
+        let by_band = |buf| by_band(buf, plane, band_h * w);
+        // Plane s-2-j of qs (and inputs) is what step j prepares; q_s itself is read only.
+        let (written, top) = qs.split_at_mut((s - 1) * n);
+        let q_top = &top[..n];
+        let mut q_planes: Vec<_> = written
+            .chunks_mut(n)
+            .rev()
+            .take(depth)
+            .map(by_band)
+            .collect();
+        let mut in_planes: Vec<_> = match self.ptr {
+            true => Vec::new(),
+            false => inputs[..(s - 1) * n]
+                .chunks_mut(n)
+                .rev()
+                .take(depth)
+                .map(by_band)
+                .collect(),
+        };
+        let (mut lam_rows, mut gi_rows) = (by_band(lam), by_band(grad_imposed));
+        let mut tasks = Vec::with_capacity(d.b * per_sample);
+        for b in 0..d.b {
+            for band in 0..per_sample {
+                let (Some(lam), Some(grad_imposed)) = (lam_rows.next(), gi_rows.next()) else {
+                    return;
+                };
+                let own = OwnRows {
+                    q: q_planes.iter_mut().flat_map(|it| it.next()).collect(),
+                    input: in_planes.iter_mut().flat_map(|it| it.next()).collect(),
+                    lam,
+                    grad_imposed,
+                };
+                tasks.push((b, band, own));
+            }
+        }
+        tasks.into_par_iter().for_each(|(b, band, mut own)| {
+            let guide_b = &self.guide[b * d.taps() * plane..][..d.taps() * plane];
+            let q_top_b = &q_top[b * plane..][..plane];
+            let (y0, y1) = (band * band_h, (band * band_h + band_h).min(d.h));
+            let span = |j: usize| {
+                let halo = (depth - 1 - j) * r;
+                (y0.saturating_sub(halo), (y1 + halo).min(d.h))
+            };
+            // feeds[j]: q_{s-j-1} on step j's rows, which step j+1 reads, j < depth-1.
+            let mut feeds: Vec<(usize, Vec<T>)> = (0..depth - 1)
+                .map(|j| {
+                    let (lo, hi) = span(j);
+                    (lo, vec![T::zero(); (hi - lo) * w])
+                })
+                .collect();
+            let (mut pt, mut lam_new) = (vec![T::zero(); w], vec![T::zero(); w]);
+            let (lo0, hi0) = span(0);
+            for i in lo0..hi0 + (depth - 1) * r {
+                for j in 0..depth {
+                    let Some(p) = i.checked_sub(j * r) else {
+                        break;
+                    };
+                    let (lo, hi) = span(j);
+                    if p < lo || p >= hi {
+                        continue;
+                    }
+                    let sigma = s - j;
+                    let (done, rest) = feeds.split_at_mut(j);
+                    let (q_src, first): (&[T], usize) = match done.last() {
+                        Some((first, f)) => (f, *first),
+                        None => (q_top_b, 0),
+                    };
+                    stencil::scatter_row(d, &mut pt, q_src, first, guide_b, p);
+                    let at = b * plane + p * w;
+                    let g = &self.grad[(sigma - 1) * n + at..][..w];
+                    let owned = (y0..y1).contains(&p).then_some((p - y0) * w);
+                    if self.ptr {
+                        for ((l, &g), &p) in lam_new.iter_mut().zip(g).zip(&pt) {
+                            *l = g + p;
+                        }
+                    } else {
+                        if let Some(o) = owned {
+                            let gi = &mut own.grad_imposed[o..o + w];
+                            gi.iter_mut().zip(&pt).for_each(|(g, &p)| *g += p);
+                        }
+                        lam_new.copy_from_slice(g);
+                        rows::fma(&mut lam_new, &self.keep[at..at + w], &pt);
+                    }
+                    let Some(o) = owned else {
+                        // A halo row: only the q rows the next step of this block reads.
+                        if let Some((flo, feed)) = rest.first_mut() {
+                            let q = &mut feed[(p - *flo) * w..][..w];
+                            self.prepare(at, &lam_new, q, None, None, sigma - 1);
+                        }
+                        continue;
+                    };
+                    own.lam[o..o + w].copy_from_slice(&lam_new);
+                    if sigma == 1 {
+                        continue;
+                    }
+                    let input = own.input.get_mut(j).map(|i| &mut i[o..o + w]);
+                    let gi = Some(&mut own.grad_imposed[o..o + w]);
+                    let q_own = &mut own.q[j][o..o + w];
+                    self.prepare(at, &lam_new, q_own, input, gi, sigma - 1);
+                    if let Some((flo, feed)) = rest.first_mut() {
+                        feed[(p - *flo) * w..][..w].copy_from_slice(q_own);
+                    }
+                }
+            }
+        });
+    }
+}
+
 impl FusedPropagation {
     fn forward<T: Real>(&self, d: Dims, guide: &[T], depth0: &[T], pack: &[T]) -> Vec<T> {
         let n = d.b * d.plane();
@@ -302,82 +493,41 @@ impl FusedPropagation {
         let (imposed, keep) = split_pack(d, pack);
         let ptr = self.order == PropagationOrder::PropagateThenReimpose;
         // q_s and the input of step s, for s = 1..=T, kept for the final guide pass. The inputs
-        // of propagate-then-reimpose are the outputs d_{s-1} themselves: read from `res`, and
-        // `inputs` is only the scratch row the per-row preparation writes nothing into.
+        // of propagate-then-reimpose are the outputs d_{s-1} themselves: read from `res`.
         let mut qs = vec![T::zero(); steps * n];
         let mut inputs = vec![T::zero(); if ptr { 0 } else { steps * n }];
         let mut grad_imposed = vec![T::zero(); n];
         let mut lam = grad[steps * n..(steps + 1) * n].to_vec();
-        let mut pt = vec![T::zero(); n];
-        // What step s needs before its transposed pass, on the rows at `at..at + len`: q_s and
-        // input_s from lam_s (and, propagate-then-reimpose, the sum of the lam_s). Row-local, so
-        // each row task does it for the next step right after its own transposed row.
-        let prepare =
-            |at: usize, lam: &[T], q: &mut [T], input: &mut [T], gi: &mut [T], s: usize| {
-                let len = lam.len();
-                if ptr {
-                    rows::mul(q, &keep[at..at + len], lam);
-                    gi.iter_mut().zip(lam).for_each(|(g, &l)| *g += l);
-                } else {
-                    let prev = &res[(s - 1) * n + at..][..len];
-                    q.copy_from_slice(lam);
-                    reimpose(input, &imposed[at..at + len], &keep[at..at + len], prev);
-                }
-            };
-        // The input rows the preparation writes: nothing to write for propagate-then-reimpose.
-        let mut no_inputs = vec![T::zero(); if ptr && steps > 0 { n } else { 0 }];
+        let tr = Transposed {
+            d,
+            n,
+            guide,
+            res,
+            grad,
+            imposed: &imposed,
+            keep: &keep,
+            ptr,
+        };
         if steps > 0 {
             let q = &mut qs[(steps - 1) * n..];
-            let input = match ptr {
-                true => &mut no_inputs[..],
-                false => &mut inputs[(steps - 1) * n..],
-            };
-            prepare(0, &lam, q, input, &mut grad_imposed, steps);
+            let input = (!ptr).then(|| &mut inputs[(steps - 1) * n..]);
+            tr.prepare(0, &lam, q, input, Some(&mut grad_imposed), steps);
         }
-        let mut spare = vec![T::zero(); if steps > 0 { 2 * n } else { 0 }];
-        for s in (1..=steps).rev() {
-            let (q_done, q_rest) = qs.split_at_mut((s - 1) * n);
-            let q: &[T] = &q_rest[..n];
-            let (spare_q, spare_in) = spare.split_at_mut(n);
-            let q_next = match s > 1 {
-                true => &mut q_done[(s - 2) * n..],
-                false => spare_q,
-            };
-            let in_next = match (ptr, s > 1) {
-                (true, _) => &mut no_inputs[..],
-                (false, true) => &mut inputs[(s - 2) * n..(s - 1) * n],
-                (false, false) => spare_in,
-            };
-            let grad_prev = &grad[(s - 1) * n..s * n];
-            let tasks = pt
-                .par_chunks_mut(w)
-                .zip(lam.par_chunks_mut(w))
-                .zip(grad_imposed.par_chunks_mut(w))
-                .zip(q_next.par_chunks_mut(w).zip(in_next.par_chunks_mut(w)));
-            tasks
-                .enumerate()
-                .for_each(|(row, (((pt_row, lam_row), gi_row), (q_row, in_row)))| {
-                    let (b, yy) = (row / d.h, row % d.h);
-                    let at = row * w;
-                    // pt = P^T q, gathered per destination row: the one pass over the guide per
-                    // step.
-                    let guide_b = &guide[b * taps * d.plane()..][..taps * d.plane()];
-                    let q_b = &q[b * d.plane()..][..d.plane()];
-                    stencil::scatter_row(d, pt_row, q_b, guide_b, yy);
-                    let g = &grad_prev[at..at + w];
-                    if ptr {
-                        for ((l, &g), &p) in lam_row.iter_mut().zip(g).zip(&*pt_row) {
-                            *l = g + p;
-                        }
-                    } else {
-                        gi_row.iter_mut().zip(&*pt_row).for_each(|(g, &p)| *g += p);
-                        lam_row.copy_from_slice(g);
-                        rows::fma(lam_row, &keep[at..at + w], pt_row);
-                    }
-                    if s > 1 {
-                        prepare(at, lam_row, q_row, in_row, gi_row, s - 1);
-                    }
-                });
+        // Steps s, s-1, .. in blocks of `depth` per pass over the guide, as the forward.
+        let (depth, bands) = blocking::<T>(d);
+        let mut s = steps;
+        while s > 0 {
+            let depth = depth.min(s);
+            tr.steps_down(
+                s,
+                depth,
+                bands,
+                &mut qs,
+                &mut inputs,
+                &mut lam,
+                &mut grad_imposed,
+            );
+            s -= depth;
         }
         if steps == 0 {
             lam.copy_from_slice(&grad[..n]);

@@ -257,8 +257,16 @@ fn padded_tiles<T: Real, const TILE: usize, const FUSED: bool>(
 kernel! {
     /// Transposed row (the gradient reaching a step's input):
     /// `out[xx] = sum_{t != c} q[y, x] * g_t[y, x]` with `y = yy + r - dy`, `x = xx + r - dx`,
-    /// over the taps whose source lies inside the image. `q_b`: (H, W); `guide_b`: (k*k, H, W).
-    fn scatter_row => scatter_row_impl(d: Dims, out: &mut [T], q_b: &[T], guide_b: &[T], yy: usize)
+    /// over the taps whose source lies inside the image. `q_b`: rows `first..` of an (H, W)
+    /// plane (every row within r of yy); `guide_b`: (k*k, H, W).
+    fn scatter_row => scatter_row_impl(
+        d: Dims,
+        out: &mut [T],
+        q_b: &[T],
+        first: usize,
+        guide_b: &[T],
+        yy: usize,
+    )
 }
 
 #[inline(always)]
@@ -266,6 +274,7 @@ fn scatter_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
     d: Dims,
     out: &mut [T],
     q_b: &[T],
+    first: usize,
     guide_b: &[T],
     yy: usize,
 ) {
@@ -275,7 +284,7 @@ fn scatter_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
     let (lo, end) = interior(d);
     // Tiles of every narrower power of two after the widest, so that the interior takes at
     // most one of each (W = 304 in f32: 4 x 64 + 32 + 8).
-    let a = (d, q_b, guide_b, yy, end);
+    let a = (d, q_b, first, guide_b, yy, end);
     let hi = scatter_tiles::<T, TILE, FUSED>(a, out, lo);
     let hi = if TILE > 32 {
         scatter_tiles::<T, 32, FUSED>(a, out, hi)
@@ -301,7 +310,7 @@ fn scatter_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
                 if t == c {
                     continue;
                 }
-                let (q, g) = (q_b[y * w + x], guide_b[t * d.plane() + y * w + x]);
+                let (q, g) = (q_b[(y - first) * w + x], guide_b[t * d.plane() + y * w + x]);
                 acc = if FUSED {
                     q.mul_add_fused(g, acc)
                 } else {
@@ -313,13 +322,13 @@ fn scatter_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
     }
 }
 
-/// The read-only arguments of [`scatter_tiles`]: `(d, q_b, guide_b, yy, end)`.
-type ScatterArgs<'a, T> = (Dims, &'a [T], &'a [T], usize, usize);
+/// The read-only arguments of [`scatter_tiles`]: `(d, q_b, first, guide_b, yy, end)`.
+type ScatterArgs<'a, T> = (Dims, &'a [T], usize, &'a [T], usize, usize);
 
 /// Interior tiles of [`scatter_row`] from `x0` while a whole tile fits before `end`.
 #[inline(always)]
 fn scatter_tiles<T: Real, const TILE: usize, const FUSED: bool>(
-    (d, q_b, guide_b, yy, end): ScatterArgs<'_, T>,
+    (d, q_b, first, guide_b, yy, end): ScatterArgs<'_, T>,
     out: &mut [T],
     mut x0: usize,
 ) -> usize {
@@ -330,7 +339,7 @@ fn scatter_tiles<T: Real, const TILE: usize, const FUSED: bool>(
             let Some(y) = d.source_row(yy, d.k - 1 - dy) else {
                 continue;
             };
-            let q_row = &q_b[y * w..][..w];
+            let q_row = &q_b[(y - first) * w..][..w];
             for dx in (0..d.k).filter(|&dx| dy * d.k + dx != c) {
                 let x = x0 + r - dx;
                 let g = &guide_b[(dy * d.k + dx) * d.plane() + y * w..][x..x + TILE];
