@@ -702,3 +702,117 @@ impl CustomOp3 for FusedPropagation {
         Ok((Some(g), Some(d0), Some(p)))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::propagation::step_reference;
+    use candle_core::{DType, Device, Var};
+
+    fn random(shape: &[usize], seed: u64, lo: f64, hi: f64) -> Tensor {
+        // A tiny LCG keeps these unit tests free of RNG crates and reproducible.
+        let n: usize = shape.iter().product();
+        let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        let v: Vec<f64> = (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                lo + (hi - lo) * ((s >> 11) as f64 / (1u64 << 53) as f64)
+            })
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).expect("test tensor")
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        a.sub(b)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.flatten_all())
+            .and_then(|d| d.max(0))
+            .and_then(|d| d.to_scalar::<f64>())
+            .expect("max diff")
+    }
+
+    /// The outputs and the gradients of guide, depth0 and imposed of a loss on every
+    /// intermediate, through the fused op (`fused`) or the tensor-op reference steps.
+    fn run(
+        (b, k, h, w, steps): (usize, usize, usize, usize, usize),
+        order: PropagationOrder,
+        fused: bool,
+    ) -> Vec<Tensor> {
+        let vars = [
+            random(&[b, k * k, h, w], 1, -0.3, 0.3),
+            random(&[b, 1, h, w], 2, 0.5, 8.0),
+            random(&[b, 1, h, w], 3, 0.0, 4.0),
+        ]
+        .map(|t| Var::from_tensor(&t).expect("var"));
+        let [g, d0, imposed] = vars.each_ref().map(|v| v.as_tensor());
+        let keep = random(&[b, 1, h, w], 4, 0.0, 1.0)
+            .ge(0.3)
+            .and_then(|m| m.to_dtype(DType::F64))
+            .expect("keep");
+        let out = if fused {
+            propagate(g, d0, imposed, &keep, k, steps, order).expect("fused")
+        } else {
+            let reimpose = |x: &Tensor| imposed.add(&keep.mul(x)?);
+            let mut d = d0.clone();
+            let mut all = vec![d.clone()];
+            for _ in 0..steps {
+                d = match order {
+                    PropagationOrder::PropagateThenReimpose => {
+                        reimpose(&step_reference(g, &d, d0, k).expect("step")).expect("re")
+                    }
+                    PropagationOrder::ReimposeThenPropagate => {
+                        step_reference(g, &reimpose(&d).expect("re"), d0, k).expect("step")
+                    }
+                };
+                all.push(d.clone());
+            }
+            Tensor::stack(&all, 0).expect("stack")
+        };
+        let weights = random(out.dims(), 5, -1.0, 1.0);
+        let grads = out
+            .mul(&weights)
+            .and_then(|l| l.sum_all())
+            .and_then(|l| l.backward())
+            .expect("backward");
+        let mut res = vec![out];
+        res.extend(vars.iter().map(|v| grads.get(v).expect("grad").clone()));
+        res
+    }
+
+    fn in_pool<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool")
+            .install(f)
+    }
+
+    #[test]
+    fn blocked_passes_match_reference_and_do_not_depend_on_the_bands() {
+        // k = 9 in f64: W = 16 takes three steps per pass over the guide, W = 240 two (its
+        // guide rows no longer fit the L2 budget); T = 5 leaves a shorter last block, and the
+        // thread counts give 1, 2 or 3 bands (2 or 3 in the two-step case) per sample.
+        for size in [(2, 9, 13, 16, 5), (2, 9, 35, 240, 5), (1, 3, 7, 5, 4)] {
+            for order in [
+                PropagationOrder::PropagateThenReimpose,
+                PropagationOrder::ReimposeThenPropagate,
+            ] {
+                let expected = run(size, order, false);
+                let one = in_pool(1, || run(size, order, true));
+                for (i, (a, e)) in one.iter().zip(&expected).enumerate() {
+                    let diff = max_diff(a, e);
+                    assert!(diff < 1e-10, "{size:?} {order:?} item {i}: {diff}");
+                }
+                for threads in [2, 3] {
+                    let many = in_pool(threads, || run(size, order, true));
+                    for (i, (a, e)) in many.iter().zip(&one).enumerate() {
+                        let diff = max_diff(a, e);
+                        assert_eq!(diff, 0.0, "{size:?} {order:?} {threads} threads item {i}");
+                    }
+                }
+            }
+        }
+    }
+}
