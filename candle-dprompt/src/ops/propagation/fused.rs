@@ -92,6 +92,17 @@ fn blocking<T: Real>(d: Dims) -> (usize, usize) {
     }
 }
 
+/// Temporal blocking of the backward: the forward's where it takes three steps per pass; else
+/// one step per pass, in four bands per thread for balance. (At KITTI widths, 240x1216, the
+/// two-step transposed pass measured slower than one step: CPU min 454-457 vs 405-421 ms per
+/// backward, 2 threads, as its guide rows in flight no longer fit L2.)
+fn backward_blocking<T: Real>(d: Dims) -> (usize, usize) {
+    match blocking::<T>(d) {
+        (depth, bands) if depth >= 3 => (depth, bands),
+        _ => (1, 4 * rayon::current_num_threads()),
+    }
+}
+
 /// The sparse pack (B, 2, H, W) split into flat (B, H, W) `imposed` and `keep`.
 fn split_pack<T: Real>(d: Dims, pack: &[T]) -> (Vec<T>, Vec<T>) {
     let plane = d.plane();
@@ -514,7 +525,7 @@ impl FusedPropagation {
             tr.prepare(0, &lam, q, input, Some(&mut grad_imposed), steps);
         }
         // Steps s, s-1, .. in blocks of `depth` per pass over the guide, as the forward.
-        let (depth, bands) = blocking::<T>(d);
+        let (depth, bands) = backward_blocking::<T>(d);
         let mut s = steps;
         while s > 0 {
             let depth = depth.min(s);
@@ -791,9 +802,10 @@ mod tests {
 
     #[test]
     fn blocked_passes_match_reference_and_do_not_depend_on_the_bands() {
-        // k = 9 in f64: W = 16 takes three steps per pass over the guide, W = 240 two (its
-        // guide rows no longer fit the L2 budget); T = 5 leaves a shorter last block, and the
-        // thread counts give 1, 2 or 3 bands (2 or 3 in the two-step case) per sample.
+        // k = 9 in f64: W = 16 takes three steps per pass over the guide both ways, W = 240
+        // two in the forward and one in the backward (its guide rows no longer fit the L2
+        // budget); T = 5 leaves a shorter last block, and the thread counts give 1, 2 or 3
+        // bands per sample (2 or 3 in the two-step forward, 4 to 12 in the one-step backward).
         for size in [(2, 9, 13, 16, 5), (2, 9, 35, 240, 5), (1, 3, 7, 5, 4)] {
             for order in [
                 PropagationOrder::PropagateThenReimpose,
