@@ -11,7 +11,7 @@
 //! sits in L1. The per-step op instead allocates, writes and sums one guide-sized gradient per
 //! step, which on these VMs costs more in page faults than in arithmetic.
 
-use super::{check_inputs, rows, run3, stencil, Dims, Kernel3, Real};
+use super::{check_inputs, rows, run3, stencil, zeros_par, Dims, Kernel3, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
@@ -467,7 +467,7 @@ impl FusedPropagation {
             keep: &keep,
             after: self.order == PropagationOrder::PropagateThenReimpose,
         };
-        let mut out = vec![T::zero(); (self.steps + 1) * n];
+        let mut out = zeros_par((self.steps + 1) * n);
         out[..n].copy_from_slice(depth0);
         let (depth, bands) = blocking::<T>(d);
         let mut s = 1;
@@ -505,8 +505,8 @@ impl FusedPropagation {
         let ptr = self.order == PropagationOrder::PropagateThenReimpose;
         // q_s and the input of step s, for s = 1..=T, kept for the final guide pass. The inputs
         // of propagate-then-reimpose are the outputs d_{s-1} themselves: read from `res`.
-        let mut qs = vec![T::zero(); steps * n];
-        let mut inputs = vec![T::zero(); if ptr { 0 } else { steps * n }];
+        let mut qs = zeros_par(steps * n);
+        let mut inputs = zeros_par(if ptr { 0 } else { steps * n });
         let mut grad_imposed = vec![T::zero(); n];
         let mut lam = grad[steps * n..(steps + 1) * n].to_vec();
         let tr = Transposed {
@@ -553,7 +553,7 @@ impl FusedPropagation {
 
         // The guide gradient, one output row (b, y) per task: its k*k tap rows (about 100 KB at
         // W = 304) stay in L2 while all T steps are accumulated into them.
-        let mut grad_guide = vec![T::zero(); d.b * taps * d.plane()];
+        let mut grad_guide = zeros_par(d.b * taps * d.plane());
         let mut by_row: Vec<Vec<&mut [T]>> =
             (0..d.b * d.h).map(|_| Vec::with_capacity(taps)).collect();
         for (bt, plane) in grad_guide.chunks_exact_mut(d.plane()).enumerate() {
@@ -568,8 +568,6 @@ impl FusedPropagation {
             .for_each(|(row, tap_rows)| {
                 let (b, y) = (row / d.h, row % d.h);
                 let at = row * w;
-                // Every row is written before it is read: fresh pages are then mapped once, not
-                // mapped to the zero page and copied on write.
                 let q_b = &qs[b * d.plane()..];
                 let in_b = match ptr {
                     true => &res[b * d.plane()..],

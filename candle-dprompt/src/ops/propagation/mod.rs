@@ -45,6 +45,16 @@ impl Real for f64 {
     }
 }
 
+/// `len` zeros, written by the rayon threads in parallel: a large buffer's fresh pages are then
+/// faulted in (and, when the allocator reuses memory, cleared) on every core at once instead
+/// of serially in the calling thread before the kernels start.
+pub(super) fn zeros_par<T: Real>(len: usize) -> Vec<T> {
+    use rayon::prelude::*;
+    let mut v = Vec::with_capacity(len);
+    v.par_extend(rayon::iter::repeat_n(T::zero(), len));
+    v
+}
+
 /// Problem size shared by the kernels.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Dims {
