@@ -309,6 +309,19 @@ fn propagation(args: &BenchArgs) -> Result<()> {
         } else {
             None
         };
+        // What candle's backward pass itself spends on the guide's gradient (the store's
+        // zeros_like plus add, at every op node), inside the backward times above.
+        let accumulate = if fused_times.is_some() {
+            Some(median_time(args.reps, || {
+                guide
+                    .zeros_like()?
+                    .add(&guide)
+                    .map(drop)
+                    .map_err(Into::into)
+            })?)
+        } else {
+            None
+        };
         let reference = if want(Impl::Reference) {
             Some(median_time(args.reps.min(3), || {
                 chain(step_reference, &guide, &depth0).map(drop)
@@ -340,6 +353,13 @@ fn propagation(args: &BenchArgs) -> Result<()> {
         }
         if let Some(t) = fused_times {
             report("fused loop (with re-imposition)", t);
+        }
+        if let Some(acc) = accumulate {
+            println!(
+                "  {:<38} of the backward: candle's accumulation of the guide gradient (zeros_like + add) {:.1} ms",
+                "",
+                ms(acc)
+            );
         }
         if let Some(r) = reference {
             println!(
