@@ -1,12 +1,13 @@
 //! The T-step propagation loop of depth_prompt_main.py:187-197 as one `CustomOp3`.
 //!
 //! Forward: one pass over the guide per two or three steps (temporal blocking, see
-//! [`StepContext::multi_steps`]), with the re-imposition `d <- imposed + keep * d` applied
-//! inside the row kernel.
-//! Backward: one reverse sweep over the steps reads the guide once per step (the gradient
-//! reaching each step's input; each row task also does that row's elementwise updates for the
-//! next step, so no serial pass over the planes remains); the guide gradient
-//! `sum_s q_s * tap_t(input_s)` is then
+//! [`StepContext::multi_steps`]), each band reading zero-padded copies of its input rows so
+//! that every column takes the tiled kernel, with the re-imposition `d <- imposed + keep * d`
+//! applied inside the row kernel.
+//! Backward: one reverse sweep over the steps, blocked the same way where the forward takes
+//! three steps per pass ([`Transposed::steps_down`]): the gradient reaching each step's input,
+//! with each row's elementwise updates for the next step done right after it, so no serial
+//! pass over the planes remains; the guide gradient `sum_s q_s * tap_t(input_s)` is then
 //! written in a single pass at the end, each of its rows accumulated over all steps while it
 //! sits in L1. The per-step op instead allocates, writes and sums one guide-sized gradient per
 //! step, which on these VMs costs more in page faults than in arithmetic.
