@@ -1,17 +1,18 @@
 //! The T-step propagation loop of depth_prompt_main.py:187-197 as one `CustomOp3`.
 //!
 //! Forward: one pass over the guide per two or three steps (temporal blocking, see
-//! [`StepContext::multi_steps`]), with the re-imposition `d <- imposed + keep * d` applied
-//! inside the row kernel.
-//! Backward: one reverse sweep over the steps reads the guide once per step (the gradient
-//! reaching each step's input; each row task also does that row's elementwise updates for the
-//! next step, so no serial pass over the planes remains); the guide gradient
-//! `sum_s q_s * tap_t(input_s)` is then
+//! [`StepContext::multi_steps`]), each band reading zero-padded copies of its input rows so
+//! that every column takes the tiled kernel, with the re-imposition `d <- imposed + keep * d`
+//! applied inside the row kernel.
+//! Backward: one reverse sweep over the steps, blocked the same way where the forward takes
+//! three steps per pass ([`Transposed::steps_down`]): the gradient reaching each step's input,
+//! with each row's elementwise updates for the next step done right after it, so no serial
+//! pass over the planes remains; the guide gradient `sum_s q_s * tap_t(input_s)` is then
 //! written in a single pass at the end, each of its rows accumulated over all steps while it
 //! sits in L1. The per-step op instead allocates, writes and sums one guide-sized gradient per
 //! step, which on these VMs costs more in page faults than in arithmetic.
 
-use super::{check_inputs, contiguous, rows, run3, stencil, Dims, Kernel3, Real};
+use super::{check_inputs, rows, run3, stencil, zeros_par, Dims, Kernel3, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 
@@ -92,6 +93,17 @@ fn blocking<T: Real>(d: Dims) -> (usize, usize) {
     }
 }
 
+/// Temporal blocking of the backward: the forward's where it takes three steps per pass; else
+/// one step per pass, in four bands per thread for balance. (At KITTI widths, 240x1216, the
+/// two-step transposed pass measured slower than one step: CPU min 454-457 vs 405-421 ms per
+/// backward, 2 threads, as its guide rows in flight no longer fit L2.)
+fn backward_blocking<T: Real>(d: Dims) -> (usize, usize) {
+    match blocking::<T>(d) {
+        (depth, bands) if depth >= 3 => (depth, bands),
+        _ => (1, 4 * rayon::current_num_threads()),
+    }
+}
+
 /// The sparse pack (B, 2, H, W) split into flat (B, H, W) `imposed` and `keep`.
 fn split_pack<T: Real>(d: Dims, pack: &[T]) -> (Vec<T>, Vec<T>) {
     let plane = d.plane();
@@ -123,41 +135,37 @@ struct StepContext<'a, T> {
 }
 
 impl<T: Real> StepContext<'_, T> {
-    /// Row `y` of sample `b` of one step into `dst`, reading `input` (rows `first..`).
-    fn row(&self, b: usize, y: usize, input: &[T], first: usize, dst: &mut [T]) {
+    /// Row `y` of sample `b` of one step into `dst`, reading `src`: rows `first..` of the
+    /// step's input, zero-padded to `w + 2r` values each (see [`stencil::gather_row_padded`]).
+    fn row(&self, b: usize, y: usize, src: &[T], first: usize, dst: &mut [T]) {
         let (d, w) = (self.d, self.d.w);
         let at = b * d.plane() + y * w;
         dst.copy_from_slice(&self.anchor[at..at + w]);
         let g = &self.guide[b * d.taps() * d.plane() + y * w..];
-        stencil::gather_row(d, dst, g, d.plane(), input, first, y);
+        stencil::gather_row_padded(d, dst, g, d.plane(), src, first, y);
         if self.after {
             rows::reimpose_in_place(dst, &self.imposed[at..at + w], &self.keep[at..at + w]);
         }
     }
 
-    /// One step over all rows: `input` -> `out` (both (B, H, W)).
-    fn one_step(&self, input: &[T], out: &mut [T]) {
-        let d = self.d;
-        out.par_chunks_mut(d.w).enumerate().for_each(|(row, dst)| {
-            let (b, y) = (row / d.h, row % d.h);
-            self.row(b, y, &input[b * d.plane()..][..d.plane()], 0, dst);
-        });
-    }
-
-    /// `outs.len()` (= S) steps, `input` -> `outs[0]` -> .. -> `outs[S-1]`, in one pass over the
-    /// guide: each band of rows computes step j on itself plus an (S-j)*r-row halo (redundantly
-    /// with its neighbours), step j+1 running r rows behind step j, so that the later steps
-    /// find their guide rows still in L2. Every row is computed by the same kernel as in
-    /// [`Self::one_step`], so the result is bit-identical to S single steps.
-    fn multi_steps(&self, input: &[T], outs: &mut [&mut [T]], bands: usize) {
+    /// `outs.len()` (= S >= 1) steps from `prev` (the last output, (B, H, W)), `prev` ->
+    /// `outs[0]` -> .. -> `outs[S-1]`, in one pass over the guide: each band of rows computes
+    /// step j on itself plus an (S-j)*r-row halo (redundantly with its neighbours), step j+1
+    /// running r rows behind step j, so that the later steps find their guide rows still in
+    /// L2. Each band reads its own zero-padded copy of the rows of `prev` it needs (re-imposed
+    /// there for reimpose-then-propagate) and keeps each intermediate step in a padded buffer
+    /// of its own; every row is computed by the same kernel, so the result does not depend on
+    /// S or the bands.
+    fn multi_steps(&self, prev: &[T], outs: &mut [&mut [T]], bands: usize) {
         let (d, w, r) = (self.d, self.d.w, self.d.k / 2);
+        let pitch = w + 2 * r;
         let steps = outs.len();
-        let band_h = d.h.div_ceil(bands.clamp(1, d.h.max(1)));
-        // tasks[b * bands + band][j]: the rows of band `band` of sample b in output j.
-        let mut tasks: Vec<(usize, usize, Vec<&mut [T]>)> = Vec::new();
-        if d.plane() == 0 {
+        if d.plane() == 0 || steps == 0 {
             return;
         }
+        let band_h = d.h.div_ceil(bands.clamp(1, d.h));
+        // tasks[b * bands + band][j]: the rows of band `band` of sample b in output j.
+        let mut tasks: Vec<(usize, usize, Vec<&mut [T]>)> = Vec::new();
         // Bands never cross a sample: each plane is split per sample first.
         let mut per_out: Vec<_> = outs
             .iter_mut()
@@ -171,26 +179,43 @@ impl<T: Real> StepContext<'_, T> {
         let per_sample = d.h.div_ceil(band_h);
         for b in 0..d.b {
             for band in 0..per_sample {
-                let rows = per_out.iter_mut().map(|it| it.next().unwrap()).collect();
+                let rows = per_out.iter_mut().flat_map(|it| it.next()).collect();
                 tasks.push((b, band, rows));
             }
         }
         tasks.into_par_iter().for_each(|(b, band, mut own)| {
-            let input_b = &input[b * d.plane()..][..d.plane()];
             let (y0, y1) = (band * band_h, (band * band_h + band_h).min(d.h));
             // Rows of step j (0-based): y0 - (S-1-j) r .. y1 + (S-1-j) r, clipped.
             let span = |j: usize| {
                 let halo = (steps - 1 - j) * r;
                 (y0.saturating_sub(halo), (y1 + halo).min(d.h))
             };
-            // feeds[j]: step j's rows (re-imposed where the next step reads them so), j < S-1.
+            // The rows of the step's input that step 0 reads, padded.
+            let (lo0, hi0) = span(0);
+            let (first, last) = (lo0.saturating_sub(r), (hi0 + r).min(d.h));
+            let mut base = vec![T::zero(); (last - first) * pitch];
+            for (yy, row) in (first..last).zip(base.chunks_exact_mut(pitch)) {
+                let at = b * d.plane() + yy * w;
+                let row = &mut row[r..r + w];
+                if self.after {
+                    row.copy_from_slice(&prev[at..at + w]);
+                } else {
+                    reimpose(
+                        row,
+                        &self.imposed[at..at + w],
+                        &self.keep[at..at + w],
+                        &prev[at..at + w],
+                    );
+                }
+            }
+            // feeds[j]: step j's rows, padded (re-imposed where the next step reads them so),
+            // j < S-1.
             let mut feeds: Vec<(usize, Vec<T>)> = (0..steps - 1)
                 .map(|j| {
                     let (lo, hi) = span(j);
-                    (lo, vec![T::zero(); (hi - lo) * w])
+                    (lo, vec![T::zero(); (hi - lo) * pitch])
                 })
                 .collect();
-            let (lo0, hi0) = span(0);
             for i in lo0..hi0 + (steps - 1) * r {
                 for j in 0..steps {
                     let Some(p) = i.checked_sub(j * r) else {
@@ -201,17 +226,17 @@ impl<T: Real> StepContext<'_, T> {
                         continue;
                     }
                     let (done, rest) = feeds.split_at_mut(j);
-                    let (src, first): (&[T], usize) = match done.last() {
-                        Some((first, f)) => (f, *first),
-                        None => (input_b, 0),
+                    let (src, src_first): (&[T], usize) = match done.last() {
+                        Some((f_first, f)) => (f, *f_first),
+                        None => (&base, first),
                     };
                     if j + 1 == steps {
-                        self.row(b, p, src, first, &mut own[j][(p - y0) * w..][..w]);
+                        self.row(b, p, src, src_first, &mut own[j][(p - y0) * w..][..w]);
                         continue;
                     }
                     let (flo, feed) = &mut rest[0];
-                    let row = &mut feed[(p - *flo) * w..][..w];
-                    self.row(b, p, src, first, row);
+                    let row = &mut feed[(p - *flo) * pitch + r..][..w];
+                    self.row(b, p, src, src_first, row);
                     if (y0..y1).contains(&p) {
                         own[j][(p - y0) * w..][..w].copy_from_slice(row);
                     }
@@ -222,6 +247,197 @@ impl<T: Real> StepContext<'_, T> {
                             &self.imposed[at..at + w],
                             &self.keep[at..at + w],
                         );
+                    }
+                }
+            }
+        });
+    }
+}
+
+/// What the backward's transposed steps read; `n` = B*H*W.
+struct Transposed<'a, T> {
+    d: Dims,
+    n: usize,
+    guide: &'a [T],
+    res: &'a [T],
+    grad: &'a [T],
+    imposed: &'a [T],
+    keep: &'a [T],
+    /// Propagate-then-reimpose.
+    ptr: bool,
+}
+
+/// The rows of one band that a task of [`Transposed::steps_down`] owns: per step j of the
+/// block, those of the q and input planes it prepares (`None` where there is none), and
+/// those of `lam` and of the `imposed` gradient.
+struct OwnRows<'a, T> {
+    q: Vec<&'a mut [T]>,
+    input: Vec<&'a mut [T]>,
+    lam: &'a mut [T],
+    grad_imposed: &'a mut [T],
+}
+
+impl<T: Real> Transposed<'_, T> {
+    /// What step s needs before its transposed pass, on the flat rows `at..at + lam.len()`:
+    /// q_s from lam_s; for reimpose-then-propagate, input_s (where given); for
+    /// propagate-then-reimpose, lam_s added into the `imposed` gradient (where given).
+    fn prepare(
+        &self,
+        at: usize,
+        lam: &[T],
+        q: &mut [T],
+        input: Option<&mut [T]>,
+        grad_imposed: Option<&mut [T]>,
+        s: usize,
+    ) {
+        let (len, n) = (lam.len(), self.n);
+        let keep = &self.keep[at..at + len];
+        if self.ptr {
+            rows::mul(&mut q[..len], keep, lam);
+            if let Some(gi) = grad_imposed {
+                gi.iter_mut().zip(lam).for_each(|(g, &l)| *g += l);
+            }
+        } else {
+            q[..len].copy_from_slice(lam);
+            if let Some(input) = input {
+                let prev = &self.res[(s - 1) * n + at..][..len];
+                reimpose(&mut input[..len], &self.imposed[at..at + len], keep, prev);
+            }
+        }
+    }
+
+    /// The transposed steps s, s-1, .., s-depth+1 (q_s prepared in `qs`) in one pass over the
+    /// guide, blocked like [`StepContext::multi_steps`]: each band runs step j (= s - j) on
+    /// itself plus a (depth-1-j)*r-row halo, r rows behind step j-1, keeping the q rows of the
+    /// halo in buffers of its own. Per row: pt = P^T(q), lam_{s-1} = grad_{s-1} + pt (times
+    /// `keep` for reimpose-then-propagate, whose `imposed` gradient takes pt), then q_{s-1}
+    /// (and input_{s-1}) prepared from it. Each output row sees the same operations in the
+    /// same order as one step at a time.
+    #[allow(clippy::too_many_arguments)]
+    fn steps_down(
+        &self,
+        s: usize,
+        depth: usize,
+        bands: usize,
+        qs: &mut [T],
+        inputs: &mut [T],
+        lam: &mut [T],
+        grad_imposed: &mut [T],
+    ) {
+        let (d, n, w, r) = (self.d, self.n, self.d.w, self.d.k / 2);
+        let plane = d.plane();
+        if plane == 0 || depth == 0 {
+            return;
+        }
+        let band_h = d.h.div_ceil(bands.clamp(1, d.h));
+        let per_sample = d.h.div_ceil(band_h);
+        fn by_band<T>(buf: &mut [T], plane: usize, rows: usize) -> std::vec::IntoIter<&mut [T]> {
+            buf.chunks_mut(plane)
+                .flat_map(|sample| sample.chunks_mut(rows))
+                .collect::<Vec<_>>()
+                .into_iter()
+        }
+        let by_band = |buf| by_band(buf, plane, band_h * w);
+        // Plane s-2-j of qs (and inputs) is what step j prepares; q_s itself is read only.
+        let (written, top) = qs.split_at_mut((s - 1) * n);
+        let q_top = &top[..n];
+        let mut q_planes: Vec<_> = written
+            .chunks_mut(n)
+            .rev()
+            .take(depth)
+            .map(by_band)
+            .collect();
+        let mut in_planes: Vec<_> = match self.ptr {
+            true => Vec::new(),
+            false => inputs[..(s - 1) * n]
+                .chunks_mut(n)
+                .rev()
+                .take(depth)
+                .map(by_band)
+                .collect(),
+        };
+        let (mut lam_rows, mut gi_rows) = (by_band(lam), by_band(grad_imposed));
+        let mut tasks = Vec::with_capacity(d.b * per_sample);
+        for b in 0..d.b {
+            for band in 0..per_sample {
+                let (Some(lam), Some(grad_imposed)) = (lam_rows.next(), gi_rows.next()) else {
+                    return;
+                };
+                let own = OwnRows {
+                    q: q_planes.iter_mut().flat_map(|it| it.next()).collect(),
+                    input: in_planes.iter_mut().flat_map(|it| it.next()).collect(),
+                    lam,
+                    grad_imposed,
+                };
+                tasks.push((b, band, own));
+            }
+        }
+        tasks.into_par_iter().for_each(|(b, band, mut own)| {
+            let guide_b = &self.guide[b * d.taps() * plane..][..d.taps() * plane];
+            let q_top_b = &q_top[b * plane..][..plane];
+            let (y0, y1) = (band * band_h, (band * band_h + band_h).min(d.h));
+            let span = |j: usize| {
+                let halo = (depth - 1 - j) * r;
+                (y0.saturating_sub(halo), (y1 + halo).min(d.h))
+            };
+            // feeds[j]: q_{s-j-1} on step j's rows, which step j+1 reads, j < depth-1.
+            let mut feeds: Vec<(usize, Vec<T>)> = (0..depth - 1)
+                .map(|j| {
+                    let (lo, hi) = span(j);
+                    (lo, vec![T::zero(); (hi - lo) * w])
+                })
+                .collect();
+            let (mut pt, mut lam_new) = (vec![T::zero(); w], vec![T::zero(); w]);
+            let (lo0, hi0) = span(0);
+            for i in lo0..hi0 + (depth - 1) * r {
+                for j in 0..depth {
+                    let Some(p) = i.checked_sub(j * r) else {
+                        break;
+                    };
+                    let (lo, hi) = span(j);
+                    if p < lo || p >= hi {
+                        continue;
+                    }
+                    let sigma = s - j;
+                    let (done, rest) = feeds.split_at_mut(j);
+                    let (q_src, first): (&[T], usize) = match done.last() {
+                        Some((first, f)) => (f, *first),
+                        None => (q_top_b, 0),
+                    };
+                    stencil::scatter_row(d, &mut pt, q_src, first, guide_b, p);
+                    let at = b * plane + p * w;
+                    let g = &self.grad[(sigma - 1) * n + at..][..w];
+                    let owned = (y0..y1).contains(&p).then_some((p - y0) * w);
+                    if self.ptr {
+                        for ((l, &g), &p) in lam_new.iter_mut().zip(g).zip(&pt) {
+                            *l = g + p;
+                        }
+                    } else {
+                        if let Some(o) = owned {
+                            let gi = &mut own.grad_imposed[o..o + w];
+                            gi.iter_mut().zip(&pt).for_each(|(g, &p)| *g += p);
+                        }
+                        lam_new.copy_from_slice(g);
+                        rows::fma(&mut lam_new, &self.keep[at..at + w], &pt);
+                    }
+                    let Some(o) = owned else {
+                        // A halo row: only the q rows the next step of this block reads.
+                        if let Some((flo, feed)) = rest.first_mut() {
+                            let q = &mut feed[(p - *flo) * w..][..w];
+                            self.prepare(at, &lam_new, q, None, None, sigma - 1);
+                        }
+                        continue;
+                    };
+                    own.lam[o..o + w].copy_from_slice(&lam_new);
+                    if sigma == 1 {
+                        continue;
+                    }
+                    let input = own.input.get_mut(j).map(|i| &mut i[o..o + w]);
+                    let gi = Some(&mut own.grad_imposed[o..o + w]);
+                    let q_own = &mut own.q[j][o..o + w];
+                    self.prepare(at, &lam_new, q_own, input, gi, sigma - 1);
+                    if let Some((flo, feed)) = rest.first_mut() {
+                        feed[(p - *flo) * w..][..w].copy_from_slice(q_own);
                     }
                 }
             }
@@ -252,29 +468,16 @@ impl FusedPropagation {
             keep: &keep,
             after: self.order == PropagationOrder::PropagateThenReimpose,
         };
-        let mut out = vec![T::zero(); (self.steps + 1) * n];
+        let mut out = zeros_par((self.steps + 1) * n);
         out[..n].copy_from_slice(depth0);
-        let mut scratch = vec![T::zero(); n];
+        let (depth, bands) = blocking::<T>(d);
         let mut s = 1;
         while s <= self.steps {
             let (done, rest) = out.split_at_mut(s * n);
-            let prev = &done[(s - 1) * n..];
-            let input: &[T] = if ctx.after {
-                prev
-            } else {
-                reimpose(&mut scratch, &imposed, &keep, prev);
-                &scratch
-            };
-            let (depth, bands) = blocking::<T>(d);
             let depth = depth.min(self.steps + 1 - s);
-            if depth == 1 {
-                ctx.one_step(input, &mut rest[..n]);
-                s += 1;
-            } else {
-                let mut outs: Vec<&mut [T]> = rest[..depth * n].chunks_mut(n).collect();
-                ctx.multi_steps(input, &mut outs, bands);
-                s += depth;
-            }
+            let mut outs: Vec<&mut [T]> = rest[..depth * n].chunks_mut(n).collect();
+            ctx.multi_steps(&done[(s - 1) * n..], &mut outs, bands);
+            s += depth;
         }
         out
     }
@@ -300,74 +503,43 @@ impl FusedPropagation {
         let n = d.b * d.plane();
         let (taps, w, steps) = (d.taps(), d.w, self.steps);
         let (imposed, keep) = split_pack(d, pack);
-        // q_s and the input of step s, for s = 1..=T, kept for the final guide pass.
-        let mut qs = vec![T::zero(); steps * n];
-        let mut inputs = vec![T::zero(); steps * n];
+        let ptr = self.order == PropagationOrder::PropagateThenReimpose;
+        // q_s and the input of step s, for s = 1..=T, kept for the final guide pass. The inputs
+        // of propagate-then-reimpose are the outputs d_{s-1} themselves: read from `res`.
+        let mut qs = zeros_par(steps * n);
+        let mut inputs = zeros_par(if ptr { 0 } else { steps * n });
         let mut grad_imposed = vec![T::zero(); n];
         let mut lam = grad[steps * n..(steps + 1) * n].to_vec();
-        let mut pt = vec![T::zero(); n];
-        let ptr = self.order == PropagationOrder::PropagateThenReimpose;
-        // What step s needs before its transposed pass, on the rows at `at..at + len`: q_s and
-        // input_s from lam_s (and, propagate-then-reimpose, the sum of the lam_s). Row-local, so
-        // each row task does it for the next step right after its own transposed row.
-        let prepare =
-            |at: usize, lam: &[T], q: &mut [T], input: &mut [T], gi: &mut [T], s: usize| {
-                let len = lam.len();
-                let prev = &res[(s - 1) * n + at..][..len];
-                if ptr {
-                    rows::mul(q, &keep[at..at + len], lam);
-                    gi.iter_mut().zip(lam).for_each(|(g, &l)| *g += l);
-                    input.copy_from_slice(prev);
-                } else {
-                    q.copy_from_slice(lam);
-                    reimpose(input, &imposed[at..at + len], &keep[at..at + len], prev);
-                }
-            };
+        let tr = Transposed {
+            d,
+            n,
+            guide,
+            res,
+            grad,
+            imposed: &imposed,
+            keep: &keep,
+            ptr,
+        };
         if steps > 0 {
-            let (q, input) = (&mut qs[(steps - 1) * n..], &mut inputs[(steps - 1) * n..]);
-            prepare(0, &lam, q, input, &mut grad_imposed, steps);
+            let q = &mut qs[(steps - 1) * n..];
+            let input = (!ptr).then(|| &mut inputs[(steps - 1) * n..]);
+            tr.prepare(0, &lam, q, input, Some(&mut grad_imposed), steps);
         }
-        let mut spare = vec![T::zero(); if steps > 0 { 2 * n } else { 0 }];
-        for s in (1..=steps).rev() {
-            let (q_done, q_rest) = qs.split_at_mut((s - 1) * n);
-            let (in_done, _) = inputs.split_at_mut((s - 1) * n);
-            let q: &[T] = &q_rest[..n];
-            let (q_next, in_next) = if s > 1 {
-                (&mut q_done[(s - 2) * n..], &mut in_done[(s - 2) * n..])
-            } else {
-                let (a, b) = spare.split_at_mut(n);
-                (a, b)
-            };
-            let grad_prev = &grad[(s - 1) * n..s * n];
-            let tasks = pt
-                .par_chunks_mut(w)
-                .zip(lam.par_chunks_mut(w))
-                .zip(grad_imposed.par_chunks_mut(w))
-                .zip(q_next.par_chunks_mut(w).zip(in_next.par_chunks_mut(w)));
-            tasks
-                .enumerate()
-                .for_each(|(row, (((pt_row, lam_row), gi_row), (q_row, in_row)))| {
-                    let (b, yy) = (row / d.h, row % d.h);
-                    let at = row * w;
-                    // pt = P^T q, gathered per destination row: the one pass over the guide per
-                    // step.
-                    let guide_b = &guide[b * taps * d.plane()..][..taps * d.plane()];
-                    let q_b = &q[b * d.plane()..][..d.plane()];
-                    stencil::scatter_row(d, pt_row, q_b, guide_b, yy);
-                    let g = &grad_prev[at..at + w];
-                    if ptr {
-                        for ((l, &g), &p) in lam_row.iter_mut().zip(g).zip(&*pt_row) {
-                            *l = g + p;
-                        }
-                    } else {
-                        gi_row.iter_mut().zip(&*pt_row).for_each(|(g, &p)| *g += p);
-                        lam_row.copy_from_slice(g);
-                        rows::fma(lam_row, &keep[at..at + w], pt_row);
-                    }
-                    if s > 1 {
-                        prepare(at, lam_row, q_row, in_row, gi_row, s - 1);
-                    }
-                });
+        // Steps s, s-1, .. in blocks of `depth` per pass over the guide, as the forward.
+        let (depth, bands) = backward_blocking::<T>(d);
+        let mut s = steps;
+        while s > 0 {
+            let depth = depth.min(s);
+            tr.steps_down(
+                s,
+                depth,
+                bands,
+                &mut qs,
+                &mut inputs,
+                &mut lam,
+                &mut grad_imposed,
+            );
+            s -= depth;
         }
         if steps == 0 {
             lam.copy_from_slice(&grad[..n]);
@@ -382,7 +554,7 @@ impl FusedPropagation {
 
         // The guide gradient, one output row (b, y) per task: its k*k tap rows (about 100 KB at
         // W = 304) stay in L2 while all T steps are accumulated into them.
-        let mut grad_guide = vec![T::zero(); d.b * taps * d.plane()];
+        let mut grad_guide = zeros_par(d.b * taps * d.plane());
         let mut by_row: Vec<Vec<&mut [T]>> =
             (0..d.b * d.h).map(|_| Vec::with_capacity(taps)).collect();
         for (bt, plane) in grad_guide.chunks_exact_mut(d.plane()).enumerate() {
@@ -397,10 +569,11 @@ impl FusedPropagation {
             .for_each(|(row, tap_rows)| {
                 let (b, y) = (row / d.h, row % d.h);
                 let at = row * w;
-                // Every row is written before it is read: fresh pages are then mapped once, not
-                // mapped to the zero page and copied on write.
                 let q_b = &qs[b * d.plane()..];
-                let in_b = &inputs[b * d.plane()..];
+                let in_b = match ptr {
+                    true => &res[b * d.plane()..],
+                    false => &inputs[b * d.plane()..],
+                };
                 stencil::guide_grad_row(d, tap_rows, q_b, in_b, n, steps, y);
                 rows::mul(
                     tap_rows[d.centre()],
@@ -452,17 +625,29 @@ impl FusedPropagation {
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Tensor, Tensor, Tensor)> {
-        let flat = |t: &Tensor| t.flatten_all().and_then(|t| t.to_vec1::<T>());
-        let (depth0_v, pack_v, res_v, grad_v) =
-            (flat(depth0)?, flat(pack)?, flat(res)?, flat(grad)?);
-        let (storage, layout) = guide.storage_and_layout();
-        let Storage::Cpu(cpu) = &*storage else {
-            bail!("propagation: the fused loop runs on the CPU only");
+        // Borrowed in place where contiguous (the guide, the op's own output): the backward
+        // then allocates nothing beyond what it returns and its per-step planes.
+        let tensors = [guide, depth0, pack, res, grad].map(|t| t.contiguous());
+        let [guide_t, depth0_t, pack_t, res_t, grad_t] = tensors;
+        let tensors = [guide_t?, depth0_t?, pack_t?, res_t?, grad_t?];
+        let guards = tensors.each_ref().map(|t| t.storage_and_layout());
+        let mut slices: Vec<&[T]> = Vec::with_capacity(guards.len());
+        for (storage, layout) in &guards {
+            let Storage::Cpu(cpu) = &**storage else {
+                bail!("propagation: the fused loop runs on the CPU only");
+            };
+            let Some((start, end)) = layout.contiguous_offsets() else {
+                bail!("propagation: expected a contiguous layout after contiguous()");
+            };
+            slices.push(&cpu.as_slice::<T>()?[start..end]);
+        }
+        let d = self.dims(guards[0].1)?;
+        let &[guide_v, depth0_v, pack_v, res_v, grad_v] = &slices[..] else {
+            bail!("propagation: expected five inputs to the backward");
         };
-        let d = self.dims(layout)?;
-        let guide_v = contiguous(cpu.as_slice::<T>()?, layout)?;
-        let (gg, gd0, gp) = self.backward(d, &guide_v, &depth0_v, &pack_v, &res_v, &grad_v);
-        drop(storage);
+        let (gg, gd0, gp) = self.backward(d, guide_v, depth0_v, pack_v, res_v, grad_v);
+        drop(slices);
+        drop(guards);
         let dev = guide.device();
         Ok((
             Tensor::from_vec(gg, guide.dims(), dev)?,
@@ -525,5 +710,120 @@ impl CustomOp3 for FusedPropagation {
             dt => bail!("propagation: unsupported dtype {dt:?}"),
         };
         Ok((Some(g), Some(d0), Some(p)))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::propagation::step_reference;
+    use candle_core::{DType, Device, Var};
+
+    fn random(shape: &[usize], seed: u64, lo: f64, hi: f64) -> Tensor {
+        // A tiny LCG keeps these unit tests free of RNG crates and reproducible.
+        let n: usize = shape.iter().product();
+        let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+        let v: Vec<f64> = (0..n)
+            .map(|_| {
+                s = s
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                lo + (hi - lo) * ((s >> 11) as f64 / (1u64 << 53) as f64)
+            })
+            .collect();
+        Tensor::from_vec(v, shape, &Device::Cpu).expect("test tensor")
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        a.sub(b)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.flatten_all())
+            .and_then(|d| d.max(0))
+            .and_then(|d| d.to_scalar::<f64>())
+            .expect("max diff")
+    }
+
+    /// The outputs and the gradients of guide, depth0 and imposed of a loss on every
+    /// intermediate, through the fused op (`fused`) or the tensor-op reference steps.
+    fn run(
+        (b, k, h, w, steps): (usize, usize, usize, usize, usize),
+        order: PropagationOrder,
+        fused: bool,
+    ) -> Vec<Tensor> {
+        let vars = [
+            random(&[b, k * k, h, w], 1, -0.3, 0.3),
+            random(&[b, 1, h, w], 2, 0.5, 8.0),
+            random(&[b, 1, h, w], 3, 0.0, 4.0),
+        ]
+        .map(|t| Var::from_tensor(&t).expect("var"));
+        let [g, d0, imposed] = vars.each_ref().map(|v| v.as_tensor());
+        let keep = random(&[b, 1, h, w], 4, 0.0, 1.0)
+            .ge(0.3)
+            .and_then(|m| m.to_dtype(DType::F64))
+            .expect("keep");
+        let out = if fused {
+            propagate(g, d0, imposed, &keep, k, steps, order).expect("fused")
+        } else {
+            let reimpose = |x: &Tensor| imposed.add(&keep.mul(x)?);
+            let mut d = d0.clone();
+            let mut all = vec![d.clone()];
+            for _ in 0..steps {
+                d = match order {
+                    PropagationOrder::PropagateThenReimpose => {
+                        reimpose(&step_reference(g, &d, d0, k).expect("step")).expect("re")
+                    }
+                    PropagationOrder::ReimposeThenPropagate => {
+                        step_reference(g, &reimpose(&d).expect("re"), d0, k).expect("step")
+                    }
+                };
+                all.push(d.clone());
+            }
+            Tensor::stack(&all, 0).expect("stack")
+        };
+        let weights = random(out.dims(), 5, -1.0, 1.0);
+        let grads = out
+            .mul(&weights)
+            .and_then(|l| l.sum_all())
+            .and_then(|l| l.backward())
+            .expect("backward");
+        let mut res = vec![out];
+        res.extend(vars.iter().map(|v| grads.get(v).expect("grad").clone()));
+        res
+    }
+
+    fn in_pool<R: Send>(threads: usize, f: impl FnOnce() -> R + Send) -> R {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .expect("pool")
+            .install(f)
+    }
+
+    #[test]
+    fn blocked_passes_match_reference_and_do_not_depend_on_the_bands() {
+        // k = 9 in f64: W = 16 takes three steps per pass over the guide both ways, W = 240
+        // two in the forward and one in the backward (its guide rows no longer fit the L2
+        // budget); T = 5 leaves a shorter last block, and the thread counts give 1, 2 or 3
+        // bands per sample (2 or 3 in the two-step forward, 4 to 12 in the one-step backward).
+        for size in [(2, 9, 13, 16, 5), (2, 9, 35, 240, 5), (1, 3, 7, 5, 4)] {
+            for order in [
+                PropagationOrder::PropagateThenReimpose,
+                PropagationOrder::ReimposeThenPropagate,
+            ] {
+                let expected = run(size, order, false);
+                let one = in_pool(1, || run(size, order, true));
+                for (i, (a, e)) in one.iter().zip(&expected).enumerate() {
+                    let diff = max_diff(a, e);
+                    assert!(diff < 1e-10, "{size:?} {order:?} item {i}: {diff}");
+                }
+                for threads in [2, 3] {
+                    let many = in_pool(threads, || run(size, order, true));
+                    for (i, (a, e)) in many.iter().zip(&one).enumerate() {
+                        let diff = max_diff(a, e);
+                        assert_eq!(diff, 0.0, "{size:?} {order:?} {threads} threads item {i}");
+                    }
+                }
+            }
+        }
     }
 }

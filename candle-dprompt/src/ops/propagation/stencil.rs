@@ -174,10 +174,99 @@ fn gather_tiles<T: Real, const TILE: usize, const FUSED: bool>(
 }
 
 kernel! {
+    /// [`gather_row`] from a zero-padded source: `src` holds rows `first..` of the input plane,
+    /// each `w + 2r` values long with the row in the middle and `r` zeros either side. Every
+    /// column then takes the tiled path: a tap that reads outside the row reads a zero and adds
+    /// exactly zero, so the values are those of [`gather_row`] (in the same order), without its
+    /// clipped per-tap edge path.
+    fn gather_row_padded => gather_row_padded_impl(
+        d: Dims,
+        out: &mut [T],
+        g: &[T],
+        tap_stride: usize,
+        src: &[T],
+        first: usize,
+        y: usize,
+    )
+}
+
+#[inline(always)]
+fn gather_row_padded_impl<T: Real, const TILE: usize, const FUSED: bool>(
+    d: Dims,
+    out: &mut [T],
+    g: &[T],
+    tap_stride: usize,
+    src: &[T],
+    first: usize,
+    y: usize,
+) {
+    let a = (d, g, tap_stride, src, first, y);
+    // Then tiles of every narrower power of two, so that a row of any width takes at most one
+    // of each (W = 304 in f32: 4 x 64 + 32 + 16).
+    let x = padded_tiles::<T, TILE, FUSED>(a, out, 0);
+    let x = if TILE > 32 {
+        padded_tiles::<T, 32, FUSED>(a, out, x)
+    } else {
+        x
+    };
+    let x = padded_tiles::<T, 16, FUSED>(a, out, x);
+    let x = padded_tiles::<T, 8, FUSED>(a, out, x);
+    let x = padded_tiles::<T, 4, FUSED>(a, out, x);
+    let x = padded_tiles::<T, 2, FUSED>(a, out, x);
+    padded_tiles::<T, 1, FUSED>(a, out, x);
+}
+
+/// The read-only arguments of [`padded_tiles`]: `(d, g, tap_stride, src, first, y)` as in
+/// [`gather_row_padded`].
+type PaddedArgs<'a, T> = (Dims, &'a [T], usize, &'a [T], usize, usize);
+
+/// Tiles of [`gather_row_padded`] from column `x0` while a whole tile fits in the row; returns
+/// where it stopped.
+#[inline(always)]
+fn padded_tiles<T: Real, const TILE: usize, const FUSED: bool>(
+    (d, g, tap_stride, src, first, y): PaddedArgs<'_, T>,
+    out: &mut [T],
+    mut x0: usize,
+) -> usize {
+    let (w, r, c) = (d.w, d.k / 2, d.centre());
+    let pitch = w + 2 * r;
+    while x0 + TILE <= w {
+        let mut acc = [T::zero(); TILE];
+        acc.copy_from_slice(&out[x0..x0 + TILE]);
+        for dy in 0..d.k {
+            let Some(yy) = d.source_row(y, dy) else {
+                continue;
+            };
+            // Padded column x0 + dx is input column x0 + dx - r.
+            let src_row = &src[(yy - first) * pitch + x0..][..TILE + 2 * r];
+            let g_dy = &g[dy * d.k * tap_stride + x0..];
+            for dx in 0..d.k {
+                if dy * d.k + dx == c {
+                    continue;
+                }
+                let g = &g_dy[dx * tap_stride..][..TILE];
+                fma_slice::<T, FUSED>(&mut acc, g, &src_row[dx..dx + TILE]);
+            }
+        }
+        out[x0..x0 + TILE].copy_from_slice(&acc);
+        x0 += TILE;
+    }
+    x0
+}
+
+kernel! {
     /// Transposed row (the gradient reaching a step's input):
     /// `out[xx] = sum_{t != c} q[y, x] * g_t[y, x]` with `y = yy + r - dy`, `x = xx + r - dx`,
-    /// over the taps whose source lies inside the image. `q_b`: (H, W); `guide_b`: (k*k, H, W).
-    fn scatter_row => scatter_row_impl(d: Dims, out: &mut [T], q_b: &[T], guide_b: &[T], yy: usize)
+    /// over the taps whose source lies inside the image. `q_b`: rows `first..` of an (H, W)
+    /// plane (every row within r of yy); `guide_b`: (k*k, H, W).
+    fn scatter_row => scatter_row_impl(
+        d: Dims,
+        out: &mut [T],
+        q_b: &[T],
+        first: usize,
+        guide_b: &[T],
+        yy: usize,
+    )
 }
 
 #[inline(always)]
@@ -185,46 +274,63 @@ fn scatter_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
     d: Dims,
     out: &mut [T],
     q_b: &[T],
+    first: usize,
     guide_b: &[T],
     yy: usize,
 ) {
-    let (w, c) = (d.w, d.centre());
+    let (w, r, c) = (d.w, d.k / 2, d.centre());
     // Tap row dy of output row yy reads row y = yy + r - dy, i.e. source_row(yy, k-1-dy).
     let rows = |dy: usize| d.source_row(yy, d.k - 1 - dy);
     let (lo, end) = interior(d);
-    let hi = scatter_tiles::<T, TILE, FUSED>(d, out, q_b, guide_b, yy, lo, end);
-    let hi = scatter_tiles::<T, SMALL_TILE, FUSED>(d, out, q_b, guide_b, yy, hi, end);
-    for (a, b) in [(0, lo), (hi, w)] {
-        if a >= b {
-            continue;
-        }
-        out[a..b].fill(T::zero());
+    // Tiles of every narrower power of two after the widest, so that the interior takes at
+    // most one of each (W = 304 in f32: 4 x 64 + 32 + 8).
+    let a = (d, q_b, first, guide_b, yy, end);
+    let hi = scatter_tiles::<T, TILE, FUSED>(a, out, lo);
+    let hi = if TILE > 32 {
+        scatter_tiles::<T, 32, FUSED>(a, out, hi)
+    } else {
+        hi
+    };
+    let hi = scatter_tiles::<T, 16, FUSED>(a, out, hi);
+    let hi = scatter_tiles::<T, 8, FUSED>(a, out, hi);
+    let hi = scatter_tiles::<T, 4, FUSED>(a, out, hi);
+    // The edges, one column at a time: per column, the taps in the same order as the tiles.
+    for xx in (0..lo).chain(hi..w) {
+        let mut acc = T::zero();
         for dy in 0..d.k {
             let Some(y) = rows(dy) else {
                 continue;
             };
-            let q_row = &q_b[y * w..][..w];
-            for dx in (0..d.k).filter(|&dx| dy * d.k + dx != c) {
-                // Output column xx reads column xx + r - dx: tap k-1-dx of the forward.
-                if let Some((l, h, s)) = clipped(d, d.k - 1 - dx, a, b) {
-                    let g = &guide_b[(dy * d.k + dx) * d.plane() + y * w..][s..s + (h - l)];
-                    fma_slice::<T, FUSED>(&mut out[l..h], &q_row[s..s + (h - l)], g);
+            for dx in 0..d.k {
+                // Output column xx reads column xx + r - dx, if inside the row.
+                let Some(x) = (xx + r).checked_sub(dx).filter(|&x| x < w) else {
+                    continue;
+                };
+                let t = dy * d.k + dx;
+                if t == c {
+                    continue;
                 }
+                let (q, g) = (q_b[(y - first) * w + x], guide_b[t * d.plane() + y * w + x]);
+                acc = if FUSED {
+                    q.mul_add_fused(g, acc)
+                } else {
+                    acc + q * g
+                };
             }
         }
+        out[xx] = acc;
     }
 }
+
+/// The read-only arguments of [`scatter_tiles`]: `(d, q_b, first, guide_b, yy, end)`.
+type ScatterArgs<'a, T> = (Dims, &'a [T], usize, &'a [T], usize, usize);
 
 /// Interior tiles of [`scatter_row`] from `x0` while a whole tile fits before `end`.
 #[inline(always)]
 fn scatter_tiles<T: Real, const TILE: usize, const FUSED: bool>(
-    d: Dims,
+    (d, q_b, first, guide_b, yy, end): ScatterArgs<'_, T>,
     out: &mut [T],
-    q_b: &[T],
-    guide_b: &[T],
-    yy: usize,
     mut x0: usize,
-    end: usize,
 ) -> usize {
     let (w, r, c) = (d.w, d.k / 2, d.centre());
     while x0 + TILE <= end {
@@ -233,7 +339,7 @@ fn scatter_tiles<T: Real, const TILE: usize, const FUSED: bool>(
             let Some(y) = d.source_row(yy, d.k - 1 - dy) else {
                 continue;
             };
-            let q_row = &q_b[y * w..][..w];
+            let q_row = &q_b[(y - first) * w..][..w];
             for dx in (0..d.k).filter(|&dx| dy * d.k + dx != c) {
                 let x = x0 + r - dx;
                 let g = &guide_b[(dy * d.k + dx) * d.plane() + y * w..][x..x + TILE];
