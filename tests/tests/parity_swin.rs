@@ -9,7 +9,10 @@
 //!   `reference/state_dict_nyu.tsv`, minus `num_batches_tracked` and the
 //!   `relative_position_index` buffers (computed, not loaded);
 //! - gradients: every bias variable of a tiny backbone gets a nonzero gradient, and a few
-//!   entries agree with central finite differences in f64.
+//!   entries agree with central finite differences in f64;
+//! - stochastic depth (train mode): a block against the hand computation from its branches
+//!   and its drawn factors, rate 0 equal to eval, the backbone reproducible per seed and
+//!   different across seeds, gradients against finite differences under a fixed seed.
 //!
 //! Every shape, size and config comes from the files, so another fixture set
 //! (`DPROMPT_FIXTURES`) runs unchanged.
@@ -18,8 +21,9 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use candle_core::{DType, Device, Shape, Tensor};
+use candle_core::{DType, Device, Module, Shape, Tensor};
 use candle_dprompt::foundation::depthformer::swin::block::{BlockConfig, SwinBlock};
+use candle_dprompt::foundation::depthformer::swin::drop_path::drop_path_rates;
 use candle_dprompt::foundation::depthformer::swin::patch_merging::PatchMerging;
 use candle_dprompt::foundation::depthformer::swin::window::relative_position_index;
 use candle_dprompt::foundation::depthformer::swin::{DepthFormerSwin, SwinConfig};
@@ -68,6 +72,7 @@ fn swin_blocks_and_patch_merging_match_fixtures() -> candle_core::Result<()> {
             window_size: f.meta_usize("window_size"),
             shift: false,
             ln_eps: 1e-5,
+            drop_path_rate: 0.0,
         };
         let vb = stored_var_builder(&f);
         let plain = SwinBlock::new(cfg, vb.pp("block_noshift"))?;
@@ -403,5 +408,190 @@ fn every_bias_gets_a_gradient_and_finite_differences_agree() -> candle_core::Res
             "{name}[{idx}]: autodiff {g} vs finite difference {fd}"
         );
     }
+    Ok(())
+}
+
+/// A tiny-width block (C 8, 2 heads, window 3, shifted) over procedural f64 weights.
+fn procedural_block(rate: f64) -> candle_core::Result<SwinBlock> {
+    let cfg = BlockConfig {
+        embed_dims: 8,
+        num_heads: 2,
+        feedforward_channels: 16,
+        window_size: 3,
+        shift: true,
+        ln_eps: 1e-5,
+        drop_path_rate: rate,
+    };
+    let vb = VarBuilder::from_backend(
+        Box::new(ProceduralWeights::fixtures(3)),
+        DType::F64,
+        Device::Cpu,
+    );
+    SwinBlock::new(cfg, vb.pp("block"))
+}
+
+fn sample(t: &Tensor, i: usize) -> Vec<f64> {
+    to_vec_f64(&t.get(i).expect("sample"))
+}
+
+#[test]
+fn block_drop_path_matches_the_hand_computation() -> candle_core::Result<()> {
+    let (b, hw, p) = (8, (4, 5), 0.5);
+    let x = uniform("x", &[b, hw.0 * hw.1, 8], 1.0)?;
+    // Rate 0: train mode is the eval forward, bit for bit.
+    let plain = procedural_block(0.0)?;
+    let eval = plain.forward(&x, hw)?;
+    assert_eq!(
+        to_vec_f64(&plain.forward_t(&x, hw, true)?),
+        to_vec_f64(&eval)
+    );
+
+    let block = procedural_block(p)?;
+    assert_eq!(to_vec_f64(&block.forward(&x, hw)?), to_vec_f64(&eval));
+    // A seed whose two draws (attention, then FFN) each drop some samples and keep others.
+    let mixed = |f: &[f64]| f.contains(&0.0) && f.iter().any(|&v| v > 0.0);
+    let (seed, fa, ff) = (0..64u64)
+        .find_map(|s| {
+            block.drop_path.reseed(s);
+            let fa = block.drop_path.draw(b).ok()?;
+            let ff = block.drop_path.draw(b).ok()?;
+            (mixed(&fa) && mixed(&ff)).then_some((s, fa, ff))
+        })
+        .expect("a seed with mixed draws");
+    block.drop_path.reseed(seed);
+    let out = block.forward_t(&x, hw, true)?;
+
+    // By hand, sample by sample: x1 = x + fa * attn(norm1 x), out = x1 + ff * ffn(norm2 x1).
+    let scale = 1.0 / (1.0 - p);
+    let attn = block.attn.forward(&block.norm1.forward(&x)?, hw)?;
+    for i in 0..b {
+        let xi = x.get(i)?;
+        let ai = attn.get(i)?;
+        let x1 = (&xi + (&ai * fa[i])?)?;
+        let fi = block
+            .ffn
+            .forward(&block.norm2.forward(&x1.unsqueeze(0)?)?)?
+            .get(0)?;
+        let want = (&x1 + (&fi * ff[i])?)?;
+        let got = sample(&out, i);
+        let err = got
+            .iter()
+            .zip(to_vec_f64(&want))
+            .fold(0f64, |m, (g, w)| m.max((g - w).abs()));
+        assert!(err <= 1e-12, "sample {i}: max err {err:.2e}");
+        // A dropped branch adds exactly nothing.
+        if fa[i] == 0.0 {
+            assert_eq!(to_vec_f64(&x1), to_vec_f64(&xi), "sample {i}: attention");
+        }
+        if ff[i] == 0.0 {
+            assert_eq!(got, to_vec_f64(&x1), "sample {i}: FFN");
+        }
+        for f in [fa[i], ff[i]] {
+            assert!(f == 0.0 || f == scale, "factor {f}");
+        }
+    }
+    println!("seed {seed}: attention factors {fa:?}, FFN factors {ff:?}");
+    // The same seed draws the same masks; the eval forward ignores them.
+    block.drop_path.reseed(seed);
+    assert_eq!(
+        to_vec_f64(&block.forward_t(&x, hw, true)?),
+        to_vec_f64(&out)
+    );
+    assert_eq!(to_vec_f64(&block.forward(&x, hw)?), to_vec_f64(&eval));
+    Ok(())
+}
+
+#[test]
+fn backbone_drop_path_is_seeded_and_differentiable() -> candle_core::Result<()> {
+    let dev = Device::Cpu;
+    let cfg = SwinConfig {
+        drop_path_rate: 0.5,
+        ..SwinConfig::tiny()
+    };
+    let rates = drop_path_rates(cfg.drop_path_rate, &cfg.depths);
+    let vars = Arc::new(Mutex::new(BTreeMap::new()));
+    let backend = BiasVars {
+        inner: ProceduralWeights::fixtures(7),
+        vars: vars.clone(),
+    };
+    let vb = VarBuilder::from_backend(Box::new(backend), DType::F64, dev.clone());
+    let model = DepthFormerSwin::new(&cfg, vb.pp("backbone"))?;
+    let probs: Vec<f64> = model
+        .stages
+        .iter()
+        .flat_map(|s| s.blocks.iter().map(|b| b.drop_path.prob()))
+        .collect();
+    assert_eq!(
+        probs,
+        rates.concat(),
+        "per-block rates, linear over all blocks"
+    );
+    assert_eq!(probs[0], 0.0);
+    assert_eq!(*probs.last().expect("blocks"), 0.5);
+
+    let vars = vars.lock().expect("lock").clone();
+    let rgb = uniform("rgb", &[4, 3, 26, 38], 2.0)?;
+    let run = |seed: u64| -> candle_core::Result<Vec<Tensor>> {
+        model.seed_drop_path(seed);
+        model.forward_t(&rgb, true)
+    };
+    let flat = |o: &[Tensor]| o.iter().flat_map(to_vec_f64).collect::<Vec<f64>>();
+    let a = flat(&run(1)?);
+    assert_eq!(a, flat(&run(1)?), "same seed, same output");
+    assert_ne!(a, flat(&run(2)?), "another seed, other masks");
+    // The stem (output 0) has no drop path: equal across seeds.
+    assert_eq!(to_vec_f64(&run(1)?[0]), to_vec_f64(&run(2)?[0]));
+
+    // Gradients under a fixed seed: the loss is a fixed function of the weights.
+    let seed = 1;
+    let outs = run(seed)?;
+    let projs: Vec<Tensor> = outs
+        .iter()
+        .enumerate()
+        .map(|(i, o)| uniform(&format!("proj{i}"), o.dims(), 1.0))
+        .collect::<candle_core::Result<_>>()?;
+    let loss = |outs: &[Tensor]| -> candle_core::Result<Tensor> {
+        let mut acc = Tensor::zeros((), DType::F64, &dev)?;
+        for (o, p) in outs.iter().zip(&projs) {
+            acc = (acc + (o * p)?.sum_all()?)?;
+        }
+        Ok(acc)
+    };
+    let grads = loss(&outs)?.backward()?;
+    let probes = [
+        ("backbone.stages.0.blocks.1.attn.w_msa.qkv.bias", 2 * 8 + 3),
+        ("backbone.stages.1.blocks.1.ffn.layers.0.0.bias", 5),
+        ("backbone.stages.2.blocks.0.norm1.bias", 2),
+        ("backbone.stages.3.blocks.1.ffn.layers.1.bias", 7),
+        ("backbone.patch_embed.norm.bias", 1),
+    ];
+    let eps = 1e-5;
+    let mut nonzero = 0;
+    for (name, idx) in probes {
+        let v = vars.get(name).unwrap_or_else(|| panic!("no var {name}"));
+        let g = to_vec_f64(grads.get(v.as_tensor()).expect("grad"))[idx];
+        let orig = v.as_tensor().flatten_all()?.to_vec1::<f64>()?;
+        let at = |delta: f64| -> candle_core::Result<f64> {
+            let mut p = orig.clone();
+            p[idx] += delta;
+            v.set(&Tensor::from_vec(p, v.as_tensor().shape(), &dev)?)?;
+            loss(&run(seed)?)?.to_scalar::<f64>()
+        };
+        let fd = (at(eps)? - at(-eps)?) / (2.0 * eps);
+        v.set(&Tensor::from_vec(orig, v.as_tensor().shape(), &dev)?)?;
+        let err = (fd - g).abs() / (1e-6 + g.abs());
+        println!("{name}[{idx}]: autodiff {g:.10e}, finite diff {fd:.10e}, rel err {err:.2e}");
+        assert!(
+            err < 1e-5,
+            "{name}[{idx}]: autodiff {g} vs finite difference {fd}"
+        );
+        if g.abs() > 1e-8 {
+            nonzero += 1;
+        }
+    }
+    assert!(
+        nonzero >= 3,
+        "only {nonzero} probes with a nonzero gradient"
+    );
     Ok(())
 }

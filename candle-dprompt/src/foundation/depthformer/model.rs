@@ -53,7 +53,7 @@ impl DepthFormerConfig {
 
     /// A small foundation of the same topology for fast tests (fine-tuning on 64x64 inputs):
     /// [`SwinConfig::tiny`] (embed 8, window 3, stem 8 channels: maps of 8, 8, 16, 32, 64
-    /// channels), a neck with the same channels and a 64-wide transformer (8 heads of 8), a
+    /// channels; drop path rate 0.1), a neck with the same channels and a 64-wide transformer (8 heads of 8), a
     /// head with the same channels. Depth range as NYU.
     pub fn tiny() -> Self {
         let backbone = SwinConfig::tiny();
@@ -174,12 +174,13 @@ pub struct DepthFormerOutput {
 }
 
 impl Foundation for DepthFormer {
-    /// The neck's two deformable attentions are the only random parts (dropout 0.1); each gets
-    /// its own stream from `seed`.
+    /// The random parts in train mode: the neck's two deformable attentions (dropout 0.1) and
+    /// the backbone's stochastic depth; each gets its own stream from `seed`.
     fn seed_dropout(&self, seed: u64) {
         let mix = |k: u64| seed ^ k.wrapping_mul(0x9e37_79b9_7f4a_7c15);
         self.neck.self_attn.seed_dropout(mix(1));
         self.neck.multi_att.seed_dropout(mix(2));
+        self.backbone.seed_drop_path(mix(3));
     }
 
     /// rgb (B, 3, H, W) -> depth (B, 1, ceil(H/2), ceil(W/2)) and the five neck maps.

@@ -1,13 +1,15 @@
 //! Port of `DepthFormerSwin` (model/ours/mde_encoder_swin.py:532-911) as the DepthFormer
 //! checkpoints configure it: conv stem, patch embedding, four Swin stages with PatchMerging
 //! between them, and the per-stage output norms `norm0..norm3`, applied to each stage's output
-//! **before** its downsampling.
+//! **before** its downsampling. In train mode the blocks drop their residual branches
+//! (stochastic depth, `drop_path_rate` linear over all blocks).
 
 use candle_core::{bail, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::block::BlockConfig;
 use super::config::SwinConfig;
+use super::drop_path::{block_seed, drop_path_rates};
 use super::layer_norm::{layer_norm, LayerNorm};
 use super::patch_embed::PatchEmbed;
 use super::stage::SwinStage;
@@ -43,7 +45,8 @@ impl DepthFormerSwin {
         )?;
         let mut stages = Vec::with_capacity(4);
         let mut norms = Vec::with_capacity(4);
-        for i in 0..4 {
+        let rates = drop_path_rates(cfg.drop_path_rate, &cfg.depths);
+        for (i, rates) in rates.iter().enumerate() {
             let c = cfg.stage_channels(i);
             let block = BlockConfig {
                 embed_dims: c,
@@ -52,13 +55,9 @@ impl DepthFormerSwin {
                 window_size: cfg.window_size,
                 shift: false,
                 ln_eps: cfg.ln_eps,
+                drop_path_rate: 0.0,
             };
-            stages.push(SwinStage::new(
-                cfg.depths[i],
-                block,
-                i < 3,
-                vb.pp("stages").pp(i),
-            )?);
+            stages.push(SwinStage::new(block, rates, i < 3, vb.pp("stages").pp(i))?);
             norms.push(layer_norm(c, cfg.ln_eps, vb.pp(format!("norm{i}")))?);
         }
         Ok(Self {
@@ -80,17 +79,25 @@ impl DepthFormerSwin {
         self.forward_t(x, false)
     }
 
+    /// Restarts the drop-path stream of every block, block `k` (counted over all stages)
+    /// from a seed derived from `seed` and `k`.
+    pub fn seed_drop_path(&self, seed: u64) {
+        let blocks = self.stages.iter().flat_map(|s| &s.blocks);
+        for (k, block) in blocks.enumerate() {
+            block.drop_path.reseed(block_seed(seed, k));
+        }
+    }
+
     /// As [`Self::forward`]; `train` makes the stem's BatchNorm use and update batch
-    /// statistics (the reference trains with the frozen stem BN in train mode). The stages
-    /// run the same in both modes: the reference's stochastic depth in train mode
-    /// (`drop_path_rate` 0.3, mde_encoder_swin.py:636) is not ported, so fine-tuning here is
-    /// deterministic where the reference drops residual branches at random.
+    /// statistics (the reference trains with the frozen stem BN in train mode: main.py:224
+    /// calls `model.train()` on the whole model) and turns on the blocks' stochastic depth
+    /// (`cfg.drop_path_rate`; draws from the streams [`Self::seed_drop_path`] seeds).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
         let mut outs = Vec::with_capacity(5);
         outs.push(self.stem.forward_t(x, train)?);
         let (mut x, mut hw) = self.patch_embed.forward(x)?;
         for (stage, norm) in self.stages.iter().zip(&self.norms) {
-            let s = stage.forward(&x, hw)?;
+            let s = stage.forward_t(&x, hw, train)?;
             let (b, _, c) = s.out.dims3()?;
             let (h, w) = s.out_hw;
             outs.push(

@@ -1,9 +1,11 @@
 //! Port of `SwinBlock` (model/ours/mde_encoder_swin.py:369-448) and its mmcv 1.3.13 `FFN`
-//! (mmcv/cnn/bricks/transformer.py): `x = x + attn(norm1(x)); x = x + ffn(norm2(x))`.
+//! (mmcv/cnn/bricks/transformer.py): `x = x + attn(norm1(x)); x = x + ffn(norm2(x))`, each
+//! branch through `DropPath` (stochastic depth, train mode only; [`super::drop_path`]).
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use super::drop_path::DropPath;
 use super::fused_ops::{add, gelu_erf};
 use super::layer_norm::{layer_norm, LayerNorm};
 use super::linear::{linear_layer, Linear};
@@ -44,6 +46,9 @@ pub struct SwinBlock {
     pub attn: ShiftWindowMsa,
     pub norm2: LayerNorm,
     pub ffn: Ffn,
+    /// The `dropout_layer` of `attn` and of `ffn`: one probability, one stream, drawn for the
+    /// attention branch first.
+    pub drop_path: DropPath,
 }
 
 /// The shapes of one block.
@@ -56,6 +61,8 @@ pub struct BlockConfig {
     /// Shifted windows (shift `window_size / 2`) when true.
     pub shift: bool,
     pub ln_eps: f64,
+    /// Stochastic depth: the probability of dropping each residual branch in train mode.
+    pub drop_path_rate: f64,
 }
 
 impl SwinBlock {
@@ -68,12 +75,21 @@ impl SwinBlock {
             attn: ShiftWindowMsa::new(c, cfg.num_heads, cfg.window_size, shift, vb.pp("attn"))?,
             norm2: layer_norm(c, cfg.ln_eps, vb.pp("norm2"))?,
             ffn: Ffn::new(c, cfg.feedforward_channels, vb.pp("ffn"))?,
+            drop_path: DropPath::new(cfg.drop_path_rate)?,
         })
     }
 
-    /// x: `(B, H*W, C)`, `hw = (H, W)` -> `(B, H*W, C)`.
+    /// x: `(B, H*W, C)`, `hw = (H, W)` -> `(B, H*W, C)`; eval mode.
     pub fn forward(&self, x: &Tensor, hw: (usize, usize)) -> Result<Tensor> {
-        let x = add(&self.attn.forward(&self.norm1.forward(x)?, hw)?, x)?;
-        add(&self.ffn.forward(&self.norm2.forward(&x)?)?, &x)
+        self.forward_t(x, hw, false)
+    }
+
+    /// As [`Self::forward`]; `train` drops each residual branch per sample (the eval ops are
+    /// the same ops, so eval output is unchanged by the drop path).
+    pub fn forward_t(&self, x: &Tensor, hw: (usize, usize), train: bool) -> Result<Tensor> {
+        let attn = self.attn.forward(&self.norm1.forward(x)?, hw)?;
+        let x = add(&self.drop_path.forward_t(&attn, train)?, x)?;
+        let ffn = self.ffn.forward(&self.norm2.forward(&x)?)?;
+        add(&self.drop_path.forward_t(&ffn, train)?, &x)
     }
 }

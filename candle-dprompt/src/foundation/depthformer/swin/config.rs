@@ -28,6 +28,9 @@ pub struct SwinConfig {
     pub ln_eps: f64,
     /// Epsilon of the stem BatchNorm (PyTorch default 1e-5).
     pub bn_eps: f64,
+    /// Stochastic depth in train mode: the last block's drop probability; block `k` of the
+    /// `n` blocks drops with `drop_path_rate * k / (n - 1)` (0.3, mde_encoder_swin.py:636).
+    pub drop_path_rate: f64,
 }
 
 impl Default for SwinConfig {
@@ -52,6 +55,7 @@ impl SwinConfig {
             stem_channels: 64,
             ln_eps: 1e-5,
             bn_eps: 1e-5,
+            drop_path_rate: 0.3,
         }
     }
 
@@ -66,8 +70,12 @@ impl SwinConfig {
         }
     }
 
-    /// A tiny architecture for gradient tests: embed 8, heads [1, 2, 2, 4], window 3 (shift
-    /// 1), mlp ratio 2, stem 8 channels.
+    /// A tiny architecture for gradient tests and the tiny preset: embed 8, heads
+    /// [1, 2, 2, 4], window 3 (shift 1), mlp ratio 2, stem 8 channels, drop path rate 0.1.
+    /// The rate follows Swin's scaling of stochastic depth with depth (0.2 for the 12 blocks
+    /// of Swin-T, 0.3 for the 24 of Swin-S and Swin-L): 8 blocks of width 8 trained from
+    /// scratch on a few hundred frames underfit more than they overfit, so they get less
+    /// than the official 0.3, but not 0, so that training the tiny preset runs this path.
     pub fn tiny() -> Self {
         Self {
             embed_dims: 8,
@@ -76,6 +84,7 @@ impl SwinConfig {
             depths: [2, 2, 2, 2],
             num_heads: [1, 2, 2, 4],
             stem_channels: 8,
+            drop_path_rate: 0.1,
             ..Self::large_w7()
         }
     }
@@ -135,6 +144,12 @@ impl SwinConfig {
                 self.ln_eps, self.bn_eps
             ));
         }
+        if !(0.0..1.0).contains(&self.drop_path_rate) {
+            return bad(format!(
+                "drop_path_rate must be in [0, 1), got {}",
+                self.drop_path_rate
+            ));
+        }
         Ok(())
     }
 }
@@ -169,6 +184,13 @@ mod tests {
             ..SwinConfig::large_w7()
         };
         assert!(c.validate().is_err());
+        for rate in [-0.1, 1.0, f64::NAN] {
+            let c = SwinConfig {
+                drop_path_rate: rate,
+                ..SwinConfig::large_w7()
+            };
+            assert!(c.validate().is_err(), "{rate}");
+        }
     }
 
     #[test]

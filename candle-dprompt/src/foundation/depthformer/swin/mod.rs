@@ -4,7 +4,7 @@
 //! - [`config`]: [`SwinConfig`] with the presets.
 //! - [`backbone`]: [`DepthFormerSwin`], the composition (stem, patch embed, stages, norms).
 //! - [`stem`], [`patch_embed`], [`stage`], [`block`], [`window_attention`], [`patch_merging`]:
-//!   the parts, one reference class each.
+//!   the parts, one reference class each; [`drop_path`]: stochastic depth (train mode).
 //! - [`window`]: relative position index, shift mask, window partition and the token
 //!   gathers (computed in Rust; unit-tested against the reference constructions).
 //! - [`attention_op`]: the fused window attention (all windows and heads in one op) with its
@@ -23,6 +23,7 @@ pub mod attention_op;
 pub mod backbone;
 pub mod block;
 pub mod config;
+pub mod drop_path;
 pub mod fused_ops;
 pub mod layer_norm;
 pub mod linear;

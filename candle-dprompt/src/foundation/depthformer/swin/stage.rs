@@ -26,13 +26,22 @@ pub struct StageOutput {
 }
 
 impl SwinStage {
-    /// `vb` at `backbone.stages.{i}`; `block` gives the shapes (its `shift` is ignored:
-    /// block `j` shifts when `j` is odd); `downsample` merges to `2C` when true.
-    pub fn new(depth: usize, block: BlockConfig, downsample: bool, vb: VarBuilder) -> Result<Self> {
-        let blocks = (0..depth)
-            .map(|j| {
+    /// `vb` at `backbone.stages.{i}`; `block` gives the shapes (its `shift` and
+    /// `drop_path_rate` are ignored: block `j` shifts when `j` is odd and drops with
+    /// `drop_path_rates[j]`, one rate per block); `downsample` merges to `2C` when true.
+    pub fn new(
+        block: BlockConfig,
+        drop_path_rates: &[f64],
+        downsample: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let blocks = drop_path_rates
+            .iter()
+            .enumerate()
+            .map(|(j, &rate)| {
                 let cfg = BlockConfig {
                     shift: j % 2 == 1,
+                    drop_path_rate: rate,
                     ..block
                 };
                 SwinBlock::new(cfg, vb.pp("blocks").pp(j))
@@ -52,11 +61,16 @@ impl SwinStage {
         Ok(Self { blocks, downsample })
     }
 
-    /// x: `(B, H*W, C)` at `hw`.
+    /// x: `(B, H*W, C)` at `hw`; eval mode.
     pub fn forward(&self, x: &Tensor, hw: (usize, usize)) -> Result<StageOutput> {
+        self.forward_t(x, hw, false)
+    }
+
+    /// As [`Self::forward`]; `train` turns on the blocks' stochastic depth.
+    pub fn forward_t(&self, x: &Tensor, hw: (usize, usize), train: bool) -> Result<StageOutput> {
         let mut x = x.clone();
         for block in &self.blocks {
-            x = block.forward(&x, hw)?;
+            x = block.forward_t(&x, hw, train)?;
         }
         let (next, next_hw) = match &self.downsample {
             Some(d) => d.forward(&x, hw)?,
