@@ -5,13 +5,17 @@
 //! DepthFormer port): a few steps write a checkpoint, loss.csv, loss.png and loadable weights
 //! with finite losses; resuming from the step-k checkpoint and taking one more step gives the
 //! weights of an uninterrupted k+1-step run bit for bit; under bias tuning the foundation's
-//! weights stay bit-identical while its biases move; the demo scores three methods.
+//! weights stay bit-identical while its biases move; the demo scores three methods;
+//! `--sparsity lines` on synthetic streets draws 1..=64 scan lines per frame (under the
+//! identity augmentation exactly `lidar_lines` of the frame's own scan) and trains, on the
+//! stand-in and on the real tiny preset.
 //!
 //! Through the binary, on the real tiny preset (`DepthPromptConfig::tiny()`, DepthFormer):
 //! files, finite losses, loadable weights, resume at the next step, and the demo on the
 //! committed `weights/tiny.safetensors`, and bit-identical resume on the real preset (the neck's
 //! dropout is seeded per step through `DepthPrompting::seed_dropout`).
 
+use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::sync::OnceLock;
@@ -20,11 +24,16 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_dprompt::config::DepthPromptConfig;
 use candle_dprompt::foundation::{Foundation, FoundationOutput};
 use candle_dprompt::model::DepthPrompting;
+use candle_dprompt::sampling::{lidar_lines_with, LineRule, LIDAR_LINES};
+use candle_dprompt::synthetic::SceneKind;
+use candle_dprompt::tuning::AugmentConfig;
 use candle_dprompt::tuning::Checkpoint;
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 use dprompt_tests::workspace_root;
 use dprompt_tools::demo::{self, DemoArgs};
-use dprompt_tools::finetune::{self, FinetuneArgs};
+use dprompt_tools::finetune::batch::{micro_batch, BatchRecipe, Sparsity};
+use dprompt_tools::finetune::data::{synthetic_frame, TrainFrame};
+use dprompt_tools::finetune::{self, FinetuneArgs, ModelPreset};
 use safetensors::SafeTensors;
 
 // ---------------------------------------------------------------------------------------
@@ -296,6 +305,146 @@ fn bias_tuning_keeps_foundation_weights_and_moves_its_biases() {
         }
     }
     assert!(moved_bias > 0, "no foundation bias changed");
+}
+
+/// Synthetic streets at 64 x 96 (H x W), each with its simulated 64-line LiDAR scan.
+fn streets(n: usize) -> Vec<TrainFrame> {
+    (0..n as u64)
+        .map(|i| synthetic_frame(SceneKind::Outdoor, (64, 96), 100 + i).expect("street"))
+        .collect()
+}
+
+#[test]
+fn sparsity_lines_draws_random_line_counts_of_the_frames_own_scan() {
+    let dev = Device::Cpu;
+    let frames = streets(4);
+    let all = [0, 1, 2, 3];
+    // Under the identity augmentation the batch's sparse map is exactly the drawn number of
+    // lines of the frame's own scan.
+    let recipe = BatchRecipe {
+        augment: AugmentConfig::identity(),
+        sparsity: Sparsity::Lines,
+        sp_max: 500,
+        seed: 3,
+    };
+    let mut counts = BTreeSet::new();
+    for step in 0..8u64 {
+        let mb = micro_batch(&frames, &all, &recipe, step, 0, &dev).expect("micro-batch");
+        assert_eq!(mb.drawn.len(), 4);
+        for (j, (&lines, f)) in mb.drawn.iter().zip(&frames).enumerate() {
+            assert!((1..=LIDAR_LINES).contains(&lines), "{lines} lines");
+            counts.insert(lines);
+            let scan = f.sparse.as_ref().expect("scan");
+            let k = f.intrinsics.as_ref().expect("intrinsics");
+            let want = lidar_lines_with(scan, k, lines, LineRule::Reference).expect("lines");
+            let got = mb
+                .sparse
+                .get(j)
+                .and_then(|t| t.flatten_all())
+                .and_then(|t| t.to_vec1::<f32>())
+                .expect("sparse");
+            assert!(
+                got.as_slice() == want.data(),
+                "step {step} frame {j}: not the {lines}-line subset of the frame's scan"
+            );
+            if lines <= LIDAR_LINES / 2 {
+                assert!(
+                    want.num_valid() < scan.num_valid(),
+                    "{lines} lines keep all {} points",
+                    scan.num_valid()
+                );
+            }
+        }
+        // The same (seed, step, micro-batch) draws the same counts.
+        let again = micro_batch(&frames, &all, &recipe, step, 0, &dev).expect("again");
+        assert_eq!(again.drawn, mb.drawn, "step {step}");
+    }
+    assert!(counts.len() >= 8, "32 draws of 1..=64 lines: {counts:?}");
+    println!("line counts drawn: {counts:?}");
+
+    // The tiny preset's augmentation (scale, rotation, flip, crop) keeps the draw in range
+    // and the map non-empty.
+    let recipe = BatchRecipe {
+        augment: ModelPreset::Tiny.augment((64, 96)),
+        ..recipe
+    };
+    for step in 0..4u64 {
+        let mb = micro_batch(&frames, &all, &recipe, step, 1, &dev).expect("augmented");
+        assert!(mb.drawn.iter().all(|l| (1..=LIDAR_LINES).contains(l)));
+        let points = mb
+            .sparse
+            .ne(0f32)
+            .and_then(|m| m.to_dtype(DType::F32))
+            .and_then(|m| m.sum_all())
+            .and_then(|m| m.to_scalar::<f32>())
+            .expect("count");
+        assert!(points >= 1.0, "step {step}: no sparse point");
+    }
+
+    // Rooms have no scan: a clear error, not a silent fallback to points.
+    let rooms = [synthetic_frame(SceneKind::Indoor, (64, 96), 1).expect("room")];
+    let err = micro_batch(&rooms, &[0], &recipe, 0, 0, &dev).expect_err("no scan");
+    assert!(err.to_string().contains("no LiDAR scan"), "{err}");
+}
+
+/// `dprompt finetune` flags on synthetic streets (64 x 96, the tiny preset's size; the
+/// stand-in's pooling needs multiples of 32) with `--sparsity lines`.
+fn street_args(out: &Path, extra: &[&str]) -> FinetuneArgs {
+    let out = out.display().to_string();
+    let mut argv = vec![
+        "--random-init",
+        "--preset",
+        "tiny",
+        "--synthetic",
+        "outdoor",
+        "--scenes",
+        "3",
+        "--height",
+        "64",
+        "--width",
+        "96",
+        "--trainable",
+        "all",
+        "--seed",
+        "5",
+        "--quiet",
+        "--out",
+        &out,
+    ];
+    argv.extend_from_slice(extra);
+    FinetuneArgs::try_parse_flags(argv).expect("flags")
+}
+
+#[test]
+fn finetune_with_sparsity_lines_trains_on_synthetic_streets() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    // Streets default to lines; the flag says the same.
+    let implicit = street_args(&dir.path().join("x.safetensors"), &[]);
+    assert_eq!(implicit.sparsity(), Sparsity::Lines);
+    let steps = ["--steps", "3", "--batch", "2", "--sparsity", "lines"];
+    let toy = dir.path().join("toy.safetensors");
+    let args = street_args(&toy, &steps);
+    assert_eq!(args.sparsity(), Sparsity::Lines);
+    let r = finetune::run_with(&args, &toy_cfg(), &toy_build).expect("stand-in finetune");
+    assert_eq!((r.start_step, r.end_step), (0, 3));
+    assert!(
+        r.losses.iter().all(|(_, l)| l.is_finite() && *l > 0.0),
+        "{:?}",
+        r.losses
+    );
+    // The real tiny preset (DepthFormer, stochastic depth and dropout in train mode).
+    let tiny = dir.path().join("tiny.safetensors");
+    let r = finetune::run(&street_args(&tiny, &steps)).expect("tiny finetune");
+    assert_eq!(r.end_step, 3);
+    assert!(
+        r.losses.iter().all(|(_, l)| l.is_finite() && *l > 0.0),
+        "{:?}",
+        r.losses
+    );
+    println!(
+        "tiny preset, 3 steps on streets with random lines: {:?}",
+        r.losses
+    );
 }
 
 #[test]
