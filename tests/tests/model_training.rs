@@ -11,10 +11,14 @@
 //!   because the neck maps feed the prompt decoder undetached (`x_freeze_multiscale_image_feature`
 //!   is not detached in the reference);
 //! - bias tuning (`TrainableSet::Reference`): a few `Trainer` steps decrease the loss on a
-//!   fixed batch, the foundation's non-bias weights stay bit-identical, its biases change.
+//!   fixed batch, the foundation's non-bias weights stay bit-identical, its biases change;
+//! - `Foundation::seed_dropout` reseeds the backbone's stochastic depth: in train mode the
+//!   backbone maps repeat for a seed and change with it; eval mode ignores the seed.
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_dprompt::config::DepthPromptConfig;
+use candle_dprompt::foundation::depthformer::{DepthFormer, DepthFormerConfig};
+use candle_dprompt::foundation::Foundation;
 use candle_dprompt::loss::{loss, loss_terms, LossConfig};
 use candle_dprompt::model::DepthPrompting;
 use candle_dprompt::tuning::{TrainableSet, Trainer, TrainerConfig, TuningError, VarRole};
@@ -413,4 +417,37 @@ fn bias_tuning_steps_decrease_the_loss_and_freeze_the_foundation_weights() {
         foundation_trainable,
         "every foundation bias changed"
     );
+}
+
+#[test]
+fn seed_dropout_reseeds_the_backbone_stochastic_depth() {
+    let dev = Device::Cpu;
+    let mut cfg = DepthFormerConfig::tiny();
+    // A high rate, so that both seeds surely drop some branch of the 4 samples.
+    cfg.backbone.drop_path_rate = 0.5;
+    let vb = VarBuilder::from_backend(
+        Box::new(ProceduralWeights::fixtures(SEED)),
+        DType::F32,
+        dev.clone(),
+    );
+    let model = DepthFormer::new(&cfg, vb).expect("tiny depthformer");
+    let rgb = SeededRng::new(3).uniform(-2.0, 2.0, &[4, 3, H, W]);
+    let backbone = |seed: Option<u64>| -> Vec<f64> {
+        let train = seed.is_some();
+        if let Some(s) = seed {
+            model.seed_dropout(s);
+        }
+        let out = model.forward_all(&rgb, train).expect("forward");
+        out.backbone.iter().skip(1).flat_map(to_vec_f64).collect()
+    };
+    let a = backbone(Some(1));
+    assert_eq!(
+        a,
+        backbone(Some(1)),
+        "the same seed draws the same drop paths"
+    );
+    assert_ne!(a, backbone(Some(2)), "another seed draws other drop paths");
+    let eval = backbone(None);
+    model.seed_dropout(9);
+    assert_eq!(eval, backbone(None), "eval mode ignores the seed");
 }
