@@ -53,8 +53,8 @@ impl DepthFormerConfig {
 
     /// A small foundation of the same topology for fast tests (fine-tuning on 64x64 inputs):
     /// [`SwinConfig::tiny`] (embed 8, window 3, stem 8 channels: maps of 8, 8, 16, 32, 64
-    /// channels; drop path rate 0.1), a neck with the same channels and a 64-wide transformer (8 heads of 8), a
-    /// head with the same channels. Depth range as NYU.
+    /// channels; drop path rate 0.1), a neck with the same channels and a 64-wide transformer
+    /// (8 heads of 8), a head with the same channels. Depth range as NYU.
     pub fn tiny() -> Self {
         let backbone = SwinConfig::tiny();
         let ch = backbone.out_channels();
