@@ -1,7 +1,8 @@
 //! Fine-tuning (candle_dprompt::tuning): training decreases the reference loss on the tiny
 //! prompt branch, trainable sets freeze exactly what they exclude, Adam and its schedule match
 //! torch's update computed by hand, gradient accumulation equals one big batch, checkpoints
-//! resume bit-identically and fail with typed errors, and the training augmentation of
+//! resume bit-identically, are written byte-identically (sorted header) and fail with typed
+//! errors, and the training augmentation of
 //! data/nyu.py / data/kittidc.py is deterministic and keeps depth readings exact.
 
 use candle_core::{DType, Device, Tensor, Var};
@@ -10,8 +11,9 @@ use candle_dprompt::loss::{loss, LossConfig};
 use candle_dprompt::prompt::DepthPrompt;
 use candle_dprompt::sampling::DepthMap;
 use candle_dprompt::tuning::{
-    augment_sample, sample_rng, AdamConfig, AugmentConfig, Crop, LrSchedule, Resample, ResizeBase,
-    Rgb, SaveWeights, TrainableSet, Trainer, TrainerConfig, TuningError, VarRole,
+    augment_sample, canonical_header, sample_rng, write_safetensors, AdamConfig, AugmentConfig,
+    Crop, LrSchedule, Resample, ResizeBase, Rgb, SaveWeights, TrainableSet, Trainer, TrainerConfig,
+    TuningError, VarRole,
 };
 use candle_nn::{Init, VarBuilder, VarMap};
 use dprompt_tests::{to_vec_f64, SeededRng};
@@ -557,6 +559,56 @@ fn toy_checkpoint(varmap: &VarMap, path: &std::path::Path) -> Trainer {
     t.save_checkpoint(varmap, path, SaveWeights::Trainable)
         .expect("save");
     t
+}
+
+#[test]
+fn files_are_byte_identical_whatever_the_metadata_map_order() {
+    let t = Tensor::arange(0f32, 6., &Device::Cpu)
+        .and_then(|t| t.reshape((2, 3)))
+        .expect("t");
+    let tensors = vec![
+        ("b.weight".to_string(), t.clone()),
+        ("a.bias".to_string(), t),
+    ];
+    let meta: std::collections::BTreeMap<String, String> = (0..24)
+        .map(|i| (format!("key{i:02}"), format!("{{\"v\": {i}}}")))
+        .collect();
+    // safetensors writes its HashMap's order, which differs between maps; the canonical
+    // header does not.
+    let mut raw = std::collections::BTreeSet::new();
+    let mut canonical = std::collections::BTreeSet::new();
+    for _ in 0..8 {
+        let m: std::collections::HashMap<String, String> = meta.clone().into_iter().collect();
+        let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), Some(m))
+            .expect("serialize");
+        raw.insert(bytes.clone());
+        let c = canonical_header(bytes).expect("canonical");
+        assert_eq!(canonical_header(c.clone()).expect("again"), c, "idempotent");
+        canonical.insert(c);
+    }
+    println!("{} raw orders, {} canonical", raw.len(), canonical.len());
+    assert_eq!(canonical.len(), 1);
+    let dir = tempfile::tempdir().expect("tmp");
+    let path = dir.path().join("x.safetensors");
+    write_safetensors(&path, &tensors, &meta).expect("write");
+    let bytes = std::fs::read(&path).expect("read");
+    assert!(canonical.contains(&bytes));
+    let st = safetensors::SafeTensors::deserialize(&bytes).expect("readable");
+    let (_, header) = safetensors::SafeTensors::read_metadata(&bytes).expect("header");
+    assert_eq!(header.metadata().as_ref().map(|m| m.len()), Some(24));
+    assert_eq!(st.tensor("a.bias").expect("a").data().len(), 24);
+
+    // Checkpoints too: the same trainer state saved twice gives the same bytes.
+    let varmap = toy(3, false);
+    let (p1, p2) = (
+        dir.path().join("1.safetensors"),
+        dir.path().join("2.safetensors"),
+    );
+    let trainer = toy_checkpoint(&varmap, &p1);
+    trainer
+        .save_checkpoint(&varmap, &p2, SaveWeights::Trainable)
+        .expect("save again");
+    assert!(std::fs::read(&p1).expect("1") == std::fs::read(&p2).expect("2"));
 }
 
 #[test]

@@ -21,6 +21,8 @@ use candle_core::safetensors::Load;
 use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 use safetensors::{SafeTensorError, SafeTensors};
+
+use super::safetensors_file::write_safetensors;
 use serde::{Deserialize, Serialize};
 
 use super::select::{sorted_vars, VarRole};
@@ -190,7 +192,7 @@ impl Trainer {
             tensors.push((format!("adam_v/{}", p.name), p.v.contiguous()?));
             steps.insert(p.name.clone(), p.step);
         }
-        let mut meta = HashMap::new();
+        let mut meta = BTreeMap::new();
         meta.insert("format".to_string(), CHECKPOINT_FORMAT.to_string());
         meta.insert("step".to_string(), self.step.to_string());
         meta.insert("epoch".to_string(), self.epoch.to_string());
@@ -198,20 +200,7 @@ impl Trainer {
         meta.insert("config".to_string(), to_json(&self.cfg)?);
         meta.insert("weights".to_string(), to_json(&what)?);
         meta.insert("param_steps".to_string(), to_json(&steps)?);
-        let tmp = path.with_extension("safetensors.tmp");
-        safetensors::serialize_to_file(
-            tensors.iter().map(|(k, t)| (k.as_str(), t)),
-            Some(meta),
-            &tmp,
-        )
-        .map_err(|e| match e {
-            SafeTensorError::IoError(source) => io_err(&tmp, source),
-            e => TuningError::Corrupt {
-                path: tmp.display().to_string(),
-                why: format!("writing: {e:?}"),
-            },
-        })?;
-        std::fs::rename(&tmp, path).map_err(|e| io_err(path, e))
+        write_safetensors(path, &tensors, &meta)
     }
 
     /// Resumes the run saved at `path`: reads its configuration, restores the saved weights

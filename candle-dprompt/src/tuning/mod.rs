@@ -10,7 +10,8 @@
 //! keys, so it applies unchanged to the prompt branch alone or to the whole model.
 //!
 //! Files: `select` (trainable sets), `adam` (optimizer + schedule), `checkpoint` (safetensors
-//! state), `trainer` (step API with accumulation), `log` (CSV lines, loss-curve raster),
+//! state), `safetensors_file` (files whose bytes are a function of their content), `trainer`
+//! (step API with accumulation), `log` (CSV lines, loss-curve raster),
 //! `augment` and `resample` (training transforms).
 
 mod adam;
@@ -18,6 +19,7 @@ mod augment;
 mod checkpoint;
 mod log;
 mod resample;
+mod safetensors_file;
 mod select;
 mod trainer;
 
@@ -29,6 +31,7 @@ pub use augment::{
 pub use checkpoint::{Checkpoint, SaveWeights, CHECKPOINT_FORMAT};
 pub use log::{render_loss_curve, CsvLog};
 pub use resample::Resample;
+pub use safetensors_file::{canonical_header, write_safetensors};
 pub use select::{is_buffer, is_foundation_key, TrainableSet, VarRole, FOUNDATION_PREFIXES};
 pub use trainer::{StepReport, Trainer, TrainerConfig};
 

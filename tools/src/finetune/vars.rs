@@ -337,17 +337,11 @@ pub fn save_weights(
     if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).map_err(|e| FinetuneError::io(dir, e))?;
     }
-    let tmp = path.with_extension("safetensors.tmp");
-    safetensors::serialize_to_file(
-        tensors.iter().map(|(k, t)| (k.as_str(), t)),
-        Some(metadata),
-        &tmp,
-    )
-    .map_err(|e| match e {
-        safetensors::SafeTensorError::IoError(source) => FinetuneError::io(&tmp, source),
-        e => FinetuneError::InvalidArgument(format!("writing {}: {e:?}", tmp.display())),
-    })?;
-    std::fs::rename(&tmp, path).map_err(|e| FinetuneError::io(path, e))
+    // Sorted header: the same run writes the same bytes.
+    let metadata: BTreeMap<String, String> = metadata.into_iter().collect();
+    Ok(candle_dprompt::tuning::write_safetensors(
+        path, &tensors, &metadata,
+    )?)
 }
 
 /// Loads a model of `cfg` for inference from the weights file at `path` (checked: every
