@@ -18,6 +18,7 @@ mod foundation;
 mod model;
 mod msda;
 mod neck;
+mod prompt_layers;
 mod rss;
 
 #[derive(Args)]
@@ -61,6 +62,10 @@ pub struct BenchArgs {
     /// through DepthCompleter::load.
     #[arg(long, value_enum, default_value_t = WeightsDtype::F32)]
     weights_dtype: WeightsDtype,
+    /// Prompt stage: also time every layer (convs, concats, residual adds) of the first
+    /// --conv choice, medians over --reps forwards.
+    #[arg(long)]
+    layers: bool,
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, ValueEnum)]
@@ -94,7 +99,7 @@ impl WeightsDtype {
     }
 }
 
-#[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
+#[derive(Clone, Copy, PartialEq, Eq, Debug, ValueEnum)]
 enum ConvChoice {
     /// `nn::fast_conv` with its default Winograd policy (F(4x4,3x3) up to 256 input
     /// channels, F(2x2,3x3) above).
@@ -529,6 +534,9 @@ fn prompt(args: &BenchArgs) -> Result<()> {
                 cpu: t_enc.cpu.zip(t_dec.cpu).map(|(a, b)| a + b),
             };
             line("total", total, f_enc + f_dec, pytorch.map(|p| p.0 + p.1));
+            if args.layers && Some(&choice) == args.conv.first() {
+                prompt_layers::run(&branch, &dep, &image, reps)?;
+            }
         }
     }
     println!(
