@@ -538,6 +538,24 @@ impl ConvBn {
         }
     }
 
+    /// The layer on [`fast_conv::cat_cropped`]`(parts)` (the channel concatenation of the
+    /// parts, each cropped at the bottom/right to the last one's size). In eval mode with
+    /// fixed parameters the fast kernels read the parts in place, without the copy.
+    pub fn forward_cat_t(&self, parts: &[&Tensor], train: bool) -> Result<Tensor> {
+        let fast_on = matches!(self.imp, ConvImpl::Fast(_));
+        if !train && !self.trainable_params && fast_on {
+            let channels: usize = parts.iter().map(|t| t.dim(1)).sum::<Result<usize>>()?;
+            if channels == self.cfg.in_channels {
+                if let Some(f) = self.eval_fast()? {
+                    if let Some(y) = f.forward_cat(parts, self.cfg.activation)? {
+                        return Ok(y);
+                    }
+                }
+            }
+        }
+        self.forward_t(&fast_conv::cat_cropped(parts)?, train)
+    }
+
     fn check_input(&self, x: &Tensor) -> Result<()> {
         match x.dims() {
             [_, c, h, w] if *c == self.cfg.in_channels && *h > 0 && *w > 0 => Ok(()),

@@ -9,26 +9,12 @@
 //! `dec4` come out one row/column larger than the encoder map they meet and are cropped.
 
 use candle_core::{bail, Result, Tensor};
-use candle_nn::{ModuleT, VarBuilder};
+use candle_nn::VarBuilder;
 
 use crate::config::DepthPromptConfig;
 use crate::nn::conv_bn::{Activation, BnConfig, ConvBn, ConvBnConfig, ConvImpl};
+use crate::nn::fast_conv;
 use crate::prompt::encoder::EncoderFeatures;
-
-/// `x[:, :, :h, :w]`: crops an NCHW map at the bottom/right to at most `h x w`.
-fn crop_to(x: &Tensor, h: usize, w: usize) -> Result<Tensor> {
-    let (_, _, xh, xw) = x.dims4()?;
-    let x = if xh > h {
-        x.narrow(2, 0, h)?
-    } else {
-        x.clone()
-    };
-    if xw > w {
-        x.narrow(3, 0, w)
-    } else {
-        Ok(x)
-    }
-}
 
 /// The reference's `_concat(fd, fe)`: crops `fd` (B, C1, Hd, Wd) at the bottom/right to the
 /// size of `fe` (B, C2, He, We) where it is larger, then concatenates: (B, C1 + C2, He, We).
@@ -40,21 +26,9 @@ pub fn concat_cropped(fd: &Tensor, fe: &Tensor) -> Result<Tensor> {
 /// `_concat(a, _concat(b, .. fe))` in one copy: every map in `first` is cropped to `fe`'s
 /// size, then `[first.., fe]` are concatenated on channels.
 pub fn concat_all_cropped(first: &[&Tensor], fe: &Tensor) -> Result<Tensor> {
-    let (b, _, h, w) = fe.dims4()?;
-    let mut parts = Vec::with_capacity(first.len() + 1);
-    for x in first {
-        let (xb, _, xh, xw) = x.dims4()?;
-        if xb != b || xh < h || xw < w {
-            bail!(
-                "_concat: map {:?} cannot be cropped to the size of {:?}",
-                x.dims(),
-                fe.dims()
-            )
-        }
-        parts.push(crop_to(x, h, w)?);
-    }
-    parts.push(fe.clone());
-    Tensor::cat(&parts, 1)
+    let mut parts = first.to_vec();
+    parts.push(fe);
+    fast_conv::cat_cropped(&parts)
 }
 
 /// `cf_dec1` (conv + BN + LeakyReLU) and `cf_dec0` (conv with bias, then sigmoid).
@@ -174,33 +148,19 @@ impl PromptDecoder {
                 image.len()
             ),
         };
-        let fd6 = self
-            .dec6
-            .forward_t(&concat_all_cropped(&[&x[4]], fe7)?, train)?;
-        let fd5 = self
-            .dec5
-            .forward_t(&concat_all_cropped(&[&x[3], &fd6], fe6)?, train)?;
-        let fd4 = self
-            .dec4
-            .forward_t(&concat_all_cropped(&[&x[2], &fd5], fe5)?, train)?;
-        let fd3 = self
-            .dec3
-            .forward_t(&concat_all_cropped(&[&x[1], &fd4], fe4)?, train)?;
-        let fd2 = self
-            .dec2
-            .forward_t(&concat_all_cropped(&[&x[0], &fd3], fe3)?, train)?;
-        let fused2 = concat_cropped(&fd2, fe2)?;
-        let gd_fd1 = self.gd_dec1.forward_t(&fused2, train)?;
-        let guide = self
-            .gd_dec0
-            .forward_t(&concat_cropped(&gd_fd1, fe1)?, train)?;
+        // `_concat(x, _concat(fd, fe))` = the channel concatenation [x, fd, fe], each cropped
+        // to fe's size; the convs read the parts in place where they can.
+        let fd6 = self.dec6.forward_cat_t(&[&x[4], fe7], train)?;
+        let fd5 = self.dec5.forward_cat_t(&[&x[3], &fd6, fe6], train)?;
+        let fd4 = self.dec4.forward_cat_t(&[&x[2], &fd5, fe5], train)?;
+        let fd3 = self.dec3.forward_cat_t(&[&x[1], &fd4, fe4], train)?;
+        let fd2 = self.dec2.forward_cat_t(&[&x[0], &fd3, fe3], train)?;
+        let gd_fd1 = self.gd_dec1.forward_cat_t(&[&fd2, fe2], train)?;
+        let guide = self.gd_dec0.forward_cat_t(&[&gd_fd1, fe1], train)?;
         let confidence = match &self.confidence {
             Some(head) => {
-                let cf_fd1 = head.cf_dec1.forward_t(&fused2, train)?;
-                Some(
-                    head.cf_dec0
-                        .forward_t(&concat_cropped(&cf_fd1, fe1)?, train)?,
-                )
+                let cf_fd1 = head.cf_dec1.forward_cat_t(&[&fd2, fe2], train)?;
+                Some(head.cf_dec0.forward_cat_t(&[&cf_fd1, fe1], train)?)
             }
             None => None,
         };

@@ -6,7 +6,6 @@ use anyhow::Result;
 use candle_core::Tensor;
 use candle_dprompt::nn::conv_bn::{ConvBn, ConvKind};
 use candle_dprompt::nn::fast_conv;
-use candle_dprompt::prompt::decoder::concat_all_cropped;
 use candle_dprompt::prompt::encoder::ResLayer;
 use candle_dprompt::prompt::DepthPrompt;
 use candle_nn::ModuleT;
@@ -98,12 +97,9 @@ impl Steps {
     }
 }
 
-/// Multiply-add FLOPs (2 per MAC) of `layer` on input `x`.
-fn layer_flops(layer: &ConvBn, x: &Tensor) -> f64 {
+/// Multiply-add FLOPs (2 per MAC) of `layer` on an `h x w` input.
+fn layer_flops(layer: &ConvBn, (h, w): (usize, usize)) -> f64 {
     let c = layer.config();
-    let Ok((_, _, h, w)) = x.dims4() else {
-        return 0.0;
-    };
     let pixels = match c.kind {
         // A transposed conv does k*k MACs per input pixel and channel pair.
         ConvKind::Transposed { .. } => h * w,
@@ -113,8 +109,21 @@ fn layer_flops(layer: &ConvBn, x: &Tensor) -> f64 {
 }
 
 fn conv(s: &mut Steps, name: &str, layer: &ConvBn, x: &Tensor) -> Result<Tensor> {
-    s.time(name, layer_flops(layer, x), || {
+    let (_, _, h, w) = x.dims4()?;
+    s.time(name, layer_flops(layer, (h, w)), || {
         Ok(layer.forward_t(x, false)?)
+    })
+}
+
+/// The layer on the cropped concatenation of `parts` (`ConvBn::forward_cat_t`, as the decoder
+/// calls it).
+fn conv_cat(s: &mut Steps, name: &str, layer: &ConvBn, parts: &[&Tensor]) -> Result<Tensor> {
+    let hw = match parts.last() {
+        Some(t) => t.dims4().map(|(_, _, h, w)| (h, w))?,
+        None => (0, 0),
+    };
+    s.time(name, layer_flops(layer, hw), || {
+        Ok(layer.forward_cat_t(parts, false)?)
     })
 }
 
@@ -157,28 +166,17 @@ pub fn run(branch: &DepthPrompt, dep: &Tensor, image: &[Tensor], reps: usize) ->
         let mut sd = Steps::default();
         let s = if rep == 0 { &mut sd } else { &mut dec_steps };
         s.new_rep();
-        let cat = |s: &mut Steps, name: &str, first: &[&Tensor], fe: &Tensor| {
-            s.time(name, 0.0, || Ok(concat_all_cropped(first, fe)?))
-        };
         let x = image;
-        let c = cat(s, "cat6", &[&x[4]], &fe7)?;
-        let fd6 = conv(s, "dec6", &d.dec6, &c)?;
-        let c = cat(s, "cat5", &[&x[3], &fd6], &fe6)?;
-        let fd5 = conv(s, "dec5", &d.dec5, &c)?;
-        let c = cat(s, "cat4", &[&x[2], &fd5], &fe5)?;
-        let fd4 = conv(s, "dec4", &d.dec4, &c)?;
-        let c = cat(s, "cat3", &[&x[1], &fd4], &fe4)?;
-        let fd3 = conv(s, "dec3", &d.dec3, &c)?;
-        let c = cat(s, "cat2", &[&x[0], &fd3], &fe3)?;
-        let fd2 = conv(s, "dec2", &d.dec2, &c)?;
-        let fused2 = cat(s, "cat1 (fd2, fe2)", &[&fd2], &fe2)?;
-        let gd1 = conv(s, "gd_dec1", &d.gd_dec1, &fused2)?;
-        let c = cat(s, "cat0 (gd1, fe1)", &[&gd1], &fe1)?;
-        conv(s, "gd_dec0", &d.gd_dec0, &c)?;
+        let fd6 = conv_cat(s, "dec6 [x4, fe7]", &d.dec6, &[&x[4], &fe7])?;
+        let fd5 = conv_cat(s, "dec5 [x3, fd6, fe6]", &d.dec5, &[&x[3], &fd6, &fe6])?;
+        let fd4 = conv_cat(s, "dec4 [x2, fd5, fe5]", &d.dec4, &[&x[2], &fd5, &fe5])?;
+        let fd3 = conv_cat(s, "dec3 [x1, fd4, fe4]", &d.dec3, &[&x[1], &fd4, &fe4])?;
+        let fd2 = conv_cat(s, "dec2 [x0, fd3, fe3]", &d.dec2, &[&x[0], &fd3, &fe3])?;
+        let gd1 = conv_cat(s, "gd_dec1 [fd2, fe2]", &d.gd_dec1, &[&fd2, &fe2])?;
+        conv_cat(s, "gd_dec0 [gd1, fe1]", &d.gd_dec0, &[&gd1, &fe1])?;
         if let Some(h) = &d.confidence {
-            let cf1 = conv(s, "cf_dec1", &h.cf_dec1, &fused2)?;
-            let c = cat(s, "cat0 (cf1, fe1)", &[&cf1], &fe1)?;
-            conv(s, "cf_dec0", &h.cf_dec0, &c)?;
+            let cf1 = conv_cat(s, "cf_dec1 [fd2, fe2]", &h.cf_dec1, &[&fd2, &fe2])?;
+            conv_cat(s, "cf_dec0 [cf1, fe1]", &h.cf_dec0, &[&cf1, &fe1])?;
         }
     }
     enc_steps.print("encoder");

@@ -17,6 +17,7 @@
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use super::planes::Planes;
 use super::scratch::with_buffer;
 use super::simd::multiversion;
 use crate::nn::conv_bn::Activation;
@@ -144,15 +145,8 @@ fn for_blocks(blocks: usize, f: impl Fn(usize, Parallelism) + Sync) {
 /// conv with stride `s`: component `(a, b)` holds `xpad[s*i + a][s*j + b]` for `i < hq`,
 /// `j < wq`, laid out `[(a*s + b) * c + ci][i][j]`, then zeros to the end of `out`. With
 /// `s = 1` it is the padded input.
-fn polyphase(
-    x: &[f32],
-    chw: (usize, usize, usize),
-    s: usize,
-    p: usize,
-    (hq, wq): (usize, usize),
-    out: &mut [f32],
-) {
-    let (c, h, w) = chw;
+fn polyphase(x: &Planes, s: usize, p: usize, (hq, wq): (usize, usize), out: &mut [f32]) {
+    let (c, h, w) = (x.c, x.h, x.w);
     let plane = hq * wq;
     let (planes, tail) = out.split_at_mut(s * s * c * plane);
     tail.fill(0.0);
@@ -162,28 +156,22 @@ fn polyphase(
         .for_each(|(idx, dst)| {
             let (comp, ci) = (idx / c, idx % c);
             let (a, b) = (comp / s, comp % s);
-            polyphase_plane(
-                &x[ci * h * w..(ci + 1) * h * w],
-                (h, w),
-                (s, p),
-                (a, b),
-                wq,
-                dst,
-            );
+            polyphase_plane(x.plane(ci), (h, w), (s, p), (a, b), wq, dst);
         });
 }
 
 multiversion! {
-    /// One plane of [`polyphase`] (hq x wq), every element written.
+    /// One plane of [`polyphase`] (hq x wq) from the source plane (h x w, rows `stride` apart),
+    /// every element written.
     fn polyphase_plane(
-        src: &[f32],
+        src_plane: (&[f32], usize),
         hw: (usize, usize),
         sp: (usize, usize),
         ab: (usize, usize),
         wq: usize,
         dst: &mut [f32],
     ) {
-        let ((h, w), (s, p), (a, b)) = (hw, sp, ab);
+        let ((src, stride), (h, w), (s, p), (a, b)) = (src_plane, hw, sp, ab);
         // Columns j read input column s*j + b - p: valid for j in j0..j1.
         let j0 = p.saturating_sub(b).div_ceil(s).min(wq);
         let j1 = if w + p > b { (w + p - b).div_ceil(s).min(wq) } else { 0 }.max(j0);
@@ -192,7 +180,7 @@ multiversion! {
                 row.fill(0.0);
                 continue;
             };
-            let src = &src[r * w..(r + 1) * w];
+            let src = &src[r * stride..r * stride + w];
             row[..j0].fill(0.0);
             row[j1..].fill(0.0);
             if j1 > j0 {
@@ -336,8 +324,7 @@ impl ShiftGemm<'_> {
 /// x: (cin, h, w); weight: (cout, k, k, cin); out: (cout, ho, wo).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn conv(
-    x: &[f32],
-    (cin, h, w): (usize, usize, usize),
+    x: &Planes,
     weight: &[f32],
     cout: usize,
     k: usize,
@@ -346,6 +333,7 @@ pub(super) fn conv(
     epi: Epilogue,
     out: &mut [f32],
 ) {
+    let (cin, h, w) = (x.c, x.h, x.w);
     let (ho, wo) = (conv_out(h, k, s, p), conv_out(w, k, s, p));
     assert_eq!(out.len(), cout * ho * wo, "conv: output size");
     assert_eq!(weight.len(), cout * k * k * cin, "conv: weight size");
@@ -353,7 +341,7 @@ pub(super) fn conv(
     let (hq, wq) = (ho + reach, wo + reach);
     let plane = hq * wq;
     with_buffer(s * s * cin * plane + reach + 1, |src| {
-        polyphase(x, (cin, h, w), s, p, (hq, wq), src);
+        polyphase(x, s, p, (hq, wq), src);
         conv_on_planes(src, (cin, cout, k, s), (hq, wq), (ho, wo), weight, epi, out)
     })
 }
@@ -408,14 +396,14 @@ fn conv_on_planes(
 /// out: (cout, 2h - 1 + op, 2w - 1 + op).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn conv_transpose_s2k3(
-    x: &[f32],
-    (cin, h, w): (usize, usize, usize),
+    x: &Planes,
     weight: &[f32],
     cout: usize,
     op: usize,
     epi: Epilogue,
     out: &mut [f32],
 ) {
+    let (cin, h, w) = (x.c, x.h, x.w);
     let (ho, wo) = (2 * h - 1 + op, 2 * w - 1 + op);
     assert_eq!(
         out.len(),
@@ -433,7 +421,7 @@ pub(super) fn conv_transpose_s2k3(
     let (hq, wq) = (h + 1, w + 1);
     let out_ptr = OutPtr(out.as_mut_ptr());
     with_buffer(cin * hq * wq + 2, |src| {
-        polyphase(x, (cin, h, w), 1, 0, (hq, wq), src);
+        polyphase(x, 1, 0, (hq, wq), src);
         let src: &[f32] = src;
         for (a, row_taps) in TAPS.iter().enumerate() {
             for (b, col_taps) in TAPS.iter().enumerate() {

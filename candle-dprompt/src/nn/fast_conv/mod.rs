@@ -22,6 +22,7 @@
 //! direct, F(2x2,3x3) and transposed F(2,2) paths; F(4x4,3x3) about 1e-5 (see [`F4_MAX_CIN`]).
 
 mod kernels;
+mod planes;
 mod scratch;
 mod simd;
 mod transposed;
@@ -33,10 +34,13 @@ use std::borrow::Cow;
 use std::sync::Arc;
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{
+    bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor,
+};
 
 use crate::nn::conv_bn::Activation;
 use kernels::Epilogue;
+use planes::{Part, Planes};
 
 /// Adds a per-channel bias `b: (C,)` to `y: (B, C, H, W)`.
 fn add_bias(y: Tensor, b: Option<&Tensor>) -> Result<Tensor> {
@@ -405,23 +409,146 @@ impl PreparedConv {
             )
         }
         let fused = fusable(act);
-        let y = x.apply_op3(
-            &self.weight,
-            &self.bias,
-            ConvOp {
-                geom: self.geom,
-                act: fused,
-                winograd: self.winograd.clone(),
-                transposed: self.transposed.clone(),
-                transposed_min_tiles: self.transposed_min_tiles,
-            },
-        )?;
+        let y = x.apply_op3(&self.weight, &self.bias, self.op(fused))?;
         if fused.is_none() {
             activate(y, act)
         } else {
             Ok(y)
         }
     }
+
+    fn op(&self, act: Option<Activation>) -> ConvOp {
+        ConvOp {
+            geom: self.geom,
+            act,
+            winograd: self.winograd.clone(),
+            transposed: self.transposed.clone(),
+            transposed_min_tiles: self.transposed_min_tiles,
+        }
+    }
+
+    /// `act(conv(cat_cropped(parts)) + b)` for inference, reading the parts in place: no
+    /// concatenated copy is made (see [`cat_cropped`] for the crop rule). There is no
+    /// backward: `None` (the caller then concatenates) where a part or the weight tracks
+    /// gradients, a part is not a contiguous f32 CPU tensor, or the input does not fit.
+    pub fn forward_cat(
+        &self,
+        parts: &[&Tensor],
+        act: Option<Activation>,
+    ) -> Result<Option<Tensor>> {
+        let (bsz, h, w) = cat_target(parts)?;
+        let channels: usize = parts.iter().map(|t| t.dim(1)).sum::<Result<usize>>()?;
+        let fits = match self.geom {
+            Geom::Conv { padding, .. } => h + 2 * padding >= self.k && w + 2 * padding >= self.k,
+            Geom::TransposedS2K3 { .. } => true,
+        };
+        let in_place = channels == self.cin
+            && fits
+            && !self.weight.track_op()
+            && !self.bias.track_op()
+            && is_cpu_f32(&self.weight)
+            && is_cpu_f32(&self.bias)
+            && parts
+                .iter()
+                .all(|t| is_cpu_f32(t) && t.is_contiguous() && !t.track_op());
+        if !in_place {
+            return Ok(None);
+        }
+        let guards: Vec<_> = parts.iter().map(|t| t.storage_and_layout()).collect();
+        let slices = guards
+            .iter()
+            .map(|(g, l)| cpu_f32_contiguous(g, l))
+            .collect::<Result<Vec<_>>>()?;
+        let (wg, wl) = self.weight.storage_and_layout();
+        let (bg, bl) = self.bias.storage_and_layout();
+        let (wts, bias) = (cpu_f32_contiguous(&wg, wl)?, cpu_f32_contiguous(&bg, bl)?);
+        let fused = fusable(act);
+        let op = self.op(fused);
+        let cout = self.bias.dim(0)?;
+        let (ho, wo) = op.output_hw(self.k, h, w);
+        let out_n = cout * ho * wo;
+        let mut out = vec![0f32; bsz * out_n];
+        let epi = Epilogue {
+            bias: Some(bias),
+            act: fused,
+        };
+        for (bi, ys) in out.chunks_mut(out_n).enumerate() {
+            let sample = parts
+                .iter()
+                .zip(&slices)
+                .map(|(t, data)| {
+                    let (_, channels, ph, pw) = t.dims4()?;
+                    let n = channels * ph * pw;
+                    Ok(Part {
+                        data: &data[bi * n..(bi + 1) * n],
+                        channels,
+                        ph,
+                        pw,
+                    })
+                })
+                .collect::<Result<Vec<_>>>()?;
+            op.sample(&Planes::new(sample, h, w), wts, cout, self.k, epi, ys);
+        }
+        drop((guards, wg, bg));
+        let y = Tensor::from_vec(out, (bsz, cout, ho, wo), self.weight.device())?;
+        if fused.is_none() {
+            activate(y, act).map(Some)
+        } else {
+            Ok(Some(y))
+        }
+    }
+}
+
+/// The elements of a contiguous f32 CPU tensor.
+fn cpu_f32_contiguous<'a>(s: &'a Storage, l: &Layout) -> Result<&'a [f32]> {
+    match (s, l.contiguous_offsets()) {
+        (Storage::Cpu(CpuStorage::F32(v)), Some((a, b))) => Ok(&v[a..b]),
+        _ => bail!("fast conv: expected a contiguous f32 CPU tensor"),
+    }
+}
+
+/// `(B, H, W)` of the last part, after checking that every part is (B, C_i, H_i, W_i) with
+/// `H_i >= H`, `W_i >= W`.
+fn cat_target(parts: &[&Tensor]) -> Result<(usize, usize, usize)> {
+    let Some(last) = parts.last() else {
+        bail!("_concat: no maps given")
+    };
+    let (b, _, h, w) = last.dims4()?;
+    for x in parts {
+        let (xb, _, xh, xw) = x.dims4()?;
+        if xb != b || xh < h || xw < w {
+            bail!(
+                "_concat: map {:?} cannot be cropped to the size of {:?}",
+                x.dims(),
+                last.dims()
+            )
+        }
+    }
+    Ok((b, h, w))
+}
+
+/// The prompt decoder's `_concat` on several maps: every part (B, C_i, H_i, W_i) cropped at the
+/// bottom/right (`x[:, :, :H, :W]`) to the size H x W of the last one, then all concatenated
+/// on channels: (B, sum C_i, H, W). A part smaller than the last is an error.
+pub fn cat_cropped(parts: &[&Tensor]) -> Result<Tensor> {
+    let (_, h, w) = cat_target(parts)?;
+    let cropped = parts
+        .iter()
+        .map(|x| {
+            let (_, _, xh, xw) = x.dims4()?;
+            let x = if xh > h {
+                x.narrow(2, 0, h)?
+            } else {
+                (*x).clone()
+            };
+            if xw > w {
+                x.narrow(3, 0, w)
+            } else {
+                Ok(x)
+            }
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Tensor::cat(&cropped, 1)
 }
 
 /// Activations the op fuses: those whose derivative it can read from the output.
@@ -544,6 +671,47 @@ struct ConvOp {
     transposed_min_tiles: usize,
 }
 
+impl ConvOp {
+    /// The output size for an `h x w` input and kernel `k`.
+    fn output_hw(&self, k: usize, h: usize, w: usize) -> (usize, usize) {
+        match self.geom {
+            Geom::Conv { stride, padding } => (
+                kernels::conv_out(h, k, stride, padding),
+                kernels::conv_out(w, k, stride, padding),
+            ),
+            Geom::TransposedS2K3 { output_padding } => {
+                (2 * h - 1 + output_padding, 2 * w - 1 + output_padding)
+            }
+        }
+    }
+
+    /// One sample: `ys` (cout, ho, wo) from `x`, with the (cout, k, k, cin) weight `w`.
+    fn sample(&self, x: &Planes, w: &[f32], cout: usize, k: usize, epi: Epilogue, ys: &mut [f32]) {
+        let (h, wd) = (x.h, x.w);
+        match self.geom {
+            Geom::Conv {
+                stride: 1,
+                padding: 1,
+            } if k == 3 && self.winograd.is_some() => {
+                if let Some(wg) = self.winograd.as_deref() {
+                    winograd::conv3x3(wg.0, x, &wg.1, cout, epi, ys)
+                }
+            }
+            Geom::Conv { stride, padding } => {
+                kernels::conv(x, w, cout, k, stride, padding, epi, ys)
+            }
+            Geom::TransposedS2K3 { output_padding } => match self
+                .transposed
+                .as_deref()
+                .filter(|_| h.div_ceil(2) * wd.div_ceil(2) >= self.transposed_min_tiles)
+            {
+                Some(u) => transposed::conv_transpose(x, u, cout, output_padding, epi, ys),
+                None => kernels::conv_transpose_s2k3(x, w, cout, output_padding, epi, ys),
+            },
+        }
+    }
+}
+
 impl CustomOp3 for ConvOp {
     fn name(&self) -> &'static str {
         "fast-conv2d"
@@ -570,44 +738,11 @@ impl CustomOp3 for ConvOp {
             bias: Some(&b),
             act: self.act,
         };
-        let (ho, wo) = match self.geom {
-            Geom::Conv { stride, padding } => (
-                kernels::conv_out(h, k, stride, padding),
-                kernels::conv_out(wd, k, stride, padding),
-            ),
-            Geom::TransposedS2K3 { output_padding } => {
-                (2 * h - 1 + output_padding, 2 * wd - 1 + output_padding)
-            }
-        };
+        let (ho, wo) = self.output_hw(k, h, wd);
         let (in_n, out_n) = (cin * h * wd, cout * ho * wo);
         let mut out = vec![0f32; bsz * out_n];
         for (xs, ys) in x.chunks(in_n).zip(out.chunks_mut(out_n)) {
-            let dims = (cin, h, wd);
-            match self.geom {
-                Geom::Conv {
-                    stride: 1,
-                    padding: 1,
-                } if k == 3 && self.winograd.is_some() => {
-                    if let Some(wg) = self.winograd.as_deref() {
-                        winograd::conv3x3(wg.0, xs, dims, &wg.1, cout, epi, ys)
-                    }
-                }
-                Geom::Conv { stride, padding } => {
-                    kernels::conv(xs, dims, &w, cout, k, stride, padding, epi, ys)
-                }
-                Geom::TransposedS2K3 { output_padding } => match self
-                    .transposed
-                    .as_deref()
-                    .filter(|_| h.div_ceil(2) * wd.div_ceil(2) >= self.transposed_min_tiles)
-                {
-                    Some(u) => {
-                        transposed::conv_transpose(xs, dims, u, cout, output_padding, epi, ys)
-                    }
-                    None => {
-                        kernels::conv_transpose_s2k3(xs, dims, &w, cout, output_padding, epi, ys)
-                    }
-                },
-            }
+            self.sample(&Planes::contiguous(xs, (cin, h, wd)), &w, cout, k, epi, ys);
         }
         Ok((CpuStorage::F32(out), Shape::from((bsz, cout, ho, wo))))
     }

@@ -357,3 +357,70 @@ fn transposed_winograd_matches_candle_and_the_direct_phases() -> Result<()> {
     }
     Ok(())
 }
+
+/// Reading a cropped channel concatenation in place gives exactly the conv of the copied
+/// concatenation, for every kernel family (Winograd F4 / F2, direct, stride 2, transposed
+/// F(2,2) and phases), parts larger than the last one included.
+#[test]
+fn forward_cat_equals_the_conv_of_the_concatenation() -> Result<()> {
+    let dev = Device::Cpu;
+    // Three parts of 5, 7 and 4 channels: the first two larger than the last (cropped).
+    let parts = [
+        randn(0f32, 1.0, (2, 5, 12, 15), &dev)?,
+        randn(0f32, 1.0, (2, 7, 11, 14), &dev)?,
+        randn(0f32, 1.0, (2, 4, 11, 13), &dev)?,
+    ];
+    let parts: Vec<&Tensor> = parts.iter().collect();
+    let cat = cat_cropped(&parts)?;
+    assert_eq!(cat.dims(), &[2, 16, 11, 13]);
+    let (cin, cout) = (16, 24);
+    let w = randn(0f32, 0.2, (cout, cin, 3, 3), &dev)?;
+    let wt = randn(0f32, 0.2, (cin, cout, 3, 3), &dev)?;
+    let b = randn(0f32, 0.5, cout, &dev)?;
+    let some =
+        |p: Option<PreparedConv>| p.ok_or_else(|| candle_core::Error::Msg("no fast path".into()));
+    let conv3 = some(PreparedConv::conv2d(&w, Some(&b), 1, 1)?)?;
+    let transposed = some(PreparedConv::conv_transpose2d(&wt, Some(&b), 2, 1, 1)?)?;
+    let convs = [
+        ("winograd F4", conv3.clone()),
+        (
+            "winograd F2",
+            conv3.clone().with_winograd(Some(WinogradVariant::F2))?,
+        ),
+        ("direct", conv3.with_winograd(None)?),
+        ("stride 2", some(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?),
+        (
+            "transposed F(2,2)",
+            transposed.clone().always_transposed_winograd(),
+        ),
+        (
+            "transposed phases",
+            transposed.without_transposed_winograd(),
+        ),
+    ];
+    for act in [
+        None,
+        Some(Activation::LeakyRelu(0.2)),
+        Some(Activation::Sigmoid),
+    ] {
+        for (name, p) in &convs {
+            let want = p.forward(&cat, act)?;
+            let got = p
+                .forward_cat(&parts, act)?
+                .ok_or_else(|| candle_core::Error::Msg(format!("{name}: not in place")))?;
+            assert_eq!(got.dims(), want.dims(), "{name}");
+            let d = got.sub(&want)?.abs()?.flatten_all()?.max(D::Minus1)?;
+            assert_eq!(d.to_scalar::<f32>()?, 0.0, "{name} {act:?}");
+        }
+    }
+    // Tracked parts (training) are not read in place; a part smaller than the last is an error.
+    let tracked = var_randn(0f32, 1.0, (2, 4, 11, 13), &dev)?;
+    let with_var = [parts[0], parts[1], tracked.as_tensor()];
+    assert!(convs[0].1.forward_cat(&with_var, None)?.is_none());
+    let small = randn(0f32, 1.0, (2, 5, 10, 15), &dev)?;
+    let err = cat_cropped(&[&small, parts[2]])
+        .err()
+        .map(|e| e.to_string());
+    assert!(err.is_some_and(|m| m.contains("[2, 5, 10, 15]") && m.contains("[2, 4, 11, 13]")));
+    Ok(())
+}

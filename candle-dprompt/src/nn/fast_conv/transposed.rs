@@ -15,6 +15,7 @@
 use rayon::prelude::*;
 
 use super::kernels::{Epilogue, OutPtr};
+use super::planes::Planes;
 use super::simd::{multiversion, multiversion_unsafe};
 use super::winograd::TileGemms;
 
@@ -181,17 +182,17 @@ multiversion_unsafe! {
     ///
     /// # Safety
     /// `v` must be valid for `25 * cin * nt` floats, and no other thread may write channel `ci`.
-    unsafe fn input_transform(x: &[f32], t: &Tiling, ci: usize, range: (usize, usize), v: OutPtr, nt: usize) {
+    unsafe fn input_transform(x: &Planes, t: &Tiling, ci: usize, range: (usize, usize), v: OutPtr, nt: usize) {
         let (i0, rows) = range;
         let (tw, h, w) = (t.tw, t.h, t.w);
         let seg = tw + 1;
-        let base = &x[ci * h * w..(ci + 1) * h * w];
+        let (base, stride) = x.plane(ci);
         let mut split_rows = vec![0f32; 6 * seg];
         for ti in 0..rows {
             let r0 = 2 * (i0 + ti);
             for (r, chunk) in split_rows.chunks_exact_mut(2 * seg).enumerate() {
                 let (e, o) = chunk.split_at_mut(seg);
-                let src = (r0 + r < h).then(|| &base[(r0 + r) * w..(r0 + r + 1) * w]);
+                let src = (r0 + r < h).then(|| &base[(r0 + r) * stride..][..w]);
                 split(src, e, o);
             }
             let row = |r: usize| {
@@ -255,16 +256,15 @@ multiversion_unsafe! {
 /// ConvTranspose2d(3, stride 2, padding 1, output_padding `op` in {0, 1}).
 /// x: (cin, h, w); u: [`transform_weight`] (25, cout, cin); out: (cout, 2h - 1 + op,
 /// 2w - 1 + op).
-#[allow(clippy::too_many_arguments)]
 pub(super) fn conv_transpose(
-    x: &[f32],
-    (cin, h, w): (usize, usize, usize),
+    x: &Planes,
     u: &[f32],
     cout: usize,
     op: usize,
     epi: Epilogue,
     out: &mut [f32],
 ) {
+    let (cin, h, w) = (x.c, x.h, x.w);
     let (ho, wo) = (2 * h - 1 + op, 2 * w - 1 + op);
     assert_eq!(
         out.len(),

@@ -22,6 +22,7 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::kernels::{sgemm, Epilogue, OutPtr};
+use super::planes::Planes;
 
 use super::scratch::with_buffer;
 use super::simd::{multiversion, multiversion_unsafe};
@@ -158,14 +159,19 @@ fn split_row<const M: usize>(src: Option<&[f32]>, comps: &mut [f32], seg: usize)
     }
 }
 
-/// The padded input rows `m*ti .. m*ti + a` of channel `base` (h x w), split, into `split`
-/// (a rows of `m * seg`).
+/// The padded input rows `m*ti .. m*ti + a` of channel plane `base` (h x w, rows `stride`
+/// apart), split, into `split` (a rows of `m * seg`).
 #[inline(always)]
-fn load_rows<const M: usize>(base: &[f32], t: &Tiling, ti: usize, split: &mut [f32]) {
+fn load_rows<const M: usize>(
+    (base, stride): (&[f32], usize),
+    t: &Tiling,
+    ti: usize,
+    split: &mut [f32],
+) {
     let rl = M * t.seg;
     for (k, row) in split.chunks_exact_mut(rl).enumerate() {
         let r = (M * ti + k).checked_sub(1).filter(|&r| r < t.h);
-        split_row::<M>(r.map(|r| &base[r * t.w..(r + 1) * t.w]), row, t.seg);
+        split_row::<M>(r.map(|r| &base[r * stride..r * stride + t.w]), row, t.seg);
     }
 }
 
@@ -191,11 +197,11 @@ multiversion_unsafe! {
     ///
     /// # Safety
     /// `v` must be valid for `16 * cin * nt` floats, and no other thread may write channel `ci`.
-    unsafe fn input_f2(x: &[f32], t: &Tiling, ci: usize, range: (usize, usize), v: OutPtr, nt: usize) {
+    unsafe fn input_f2(x: &Planes, t: &Tiling, ci: usize, range: (usize, usize), v: OutPtr, nt: usize) {
         let (i0, rows) = range;
         let (tw, seg) = (t.tw, t.seg);
         let rl = 2 * seg;
-        let base = &x[ci * t.h * t.w..(ci + 1) * t.h * t.w];
+        let base = x.plane(ci);
         let mut split = vec![0f32; 4 * rl];
         let mut d = vec![0f32; 4 * rl];
         for ti in 0..rows {
@@ -319,11 +325,11 @@ multiversion_unsafe! {
     ///
     /// # Safety
     /// `v` must be valid for `36 * cin * nt` floats, and no other thread may write channel `ci`.
-    unsafe fn input_f4(x: &[f32], t: &Tiling, ci: usize, range: (usize, usize), v: OutPtr, nt: usize) {
+    unsafe fn input_f4(x: &Planes, t: &Tiling, ci: usize, range: (usize, usize), v: OutPtr, nt: usize) {
         let (i0, rows) = range;
         let (tw, seg) = (t.tw, t.seg);
         let rl = 4 * seg;
-        let base = &x[ci * t.h * t.w..(ci + 1) * t.h * t.w];
+        let base = x.plane(ci);
         let mut split = vec![0f32; 6 * rl];
         let mut d = vec![0f32; 6 * rl];
         for ti in 0..rows {
@@ -499,17 +505,16 @@ multiversion_unsafe! {
 
 /// Conv2d 3x3, stride 1, padding 1 by Winograd `variant`.
 /// x: (cin, h, w); u: [`transform_weight`] (a^2, cout, cin); out: (cout, h, w).
-#[allow(clippy::too_many_arguments)]
 pub(super) fn conv3x3(
     variant: Variant,
-    x: &[f32],
-    (cin, h, w): (usize, usize, usize),
+    x: &Planes,
     u: &[f32],
     cout: usize,
     epi: Epilogue,
     out: &mut [f32],
 ) {
     let (mt, a) = (variant.m(), variant.alpha());
+    let (cin, h, w) = (x.c, x.h, x.w);
     assert_eq!(out.len(), cout * h * w, "winograd: output size");
     let (th, tw) = (h.div_ceil(mt), w.div_ceil(mt));
     let t = Tiling {
