@@ -142,10 +142,16 @@ fn for_blocks(blocks: usize, f: impl Fn(usize, Parallelism) + Sync) {
 }
 
 /// Fills `out` with the input as `s * s` polyphase planes of the zero-padded input, for a
-/// conv with stride `s`: component `(a, b)` holds `xpad[s*i + a][s*j + b]` for `i < hq`,
-/// `j < wq`, laid out `[(a*s + b) * c + ci][i][j]`, then zeros to the end of `out`. With
-/// `s = 1` it is the padded input.
-fn polyphase(x: &Planes, s: usize, p: usize, (hq, wq): (usize, usize), out: &mut [f32]) {
+/// conv with stride `s` and kernel `k`: component `(a, b)` holds `xpad[s*i + a][s*j + b]` for
+/// `i < hq`, `j < wq`, laid out `[(a*s + b) * c + ci][i][j]`, then zeros to the end of `out`.
+/// Components no tap reads (`a >= k` or `b >= k`: a 1x1 stride-2 conv reads only (0, 0)) are
+/// left as they are. With `s = 1` it is the padded input.
+fn polyphase(
+    x: &Planes,
+    (k, s, p): (usize, usize, usize),
+    (hq, wq): (usize, usize),
+    out: &mut [f32],
+) {
     let (c, h, w) = (x.c, x.h, x.w);
     let plane = hq * wq;
     let (planes, tail) = out.split_at_mut(s * s * c * plane);
@@ -156,6 +162,9 @@ fn polyphase(x: &Planes, s: usize, p: usize, (hq, wq): (usize, usize), out: &mut
         .for_each(|(idx, dst)| {
             let (comp, ci) = (idx / c, idx % c);
             let (a, b) = (comp / s, comp % s);
+            if a >= k || b >= k {
+                return;
+            }
             polyphase_plane(x.plane(ci), (h, w), (s, p), (a, b), wq, dst);
         });
 }
@@ -337,11 +346,14 @@ pub(super) fn conv(
     let (ho, wo) = (conv_out(h, k, s, p), conv_out(w, k, s, p));
     assert_eq!(out.len(), cout * ho * wo, "conv: output size");
     assert_eq!(weight.len(), cout * k * k * cin, "conv: weight size");
+    if (k, s, p) == (3, 1, 1) && cin * cout < NARROW_MAX_CHANNELS {
+        return conv3x3_narrow(x, weight, cout, epi, out);
+    }
     let reach = (k - 1) / s;
     let (hq, wq) = (ho + reach, wo + reach);
     let plane = hq * wq;
     with_buffer(s * s * cin * plane + reach + 1, |src| {
-        polyphase(x, s, p, (hq, wq), src);
+        polyphase(x, (k, s, p), (hq, wq), src);
         conv_on_planes(src, (cin, cout, k, s), (hq, wq), (ho, wo), weight, epi, out)
     })
 }
@@ -391,6 +403,58 @@ fn conv_on_planes(
     sg.run(epi, place, OutPtr(out.as_mut_ptr()));
 }
 
+/// Largest `Cin * Cout` (exclusive) that [`conv`] runs with [`conv3x3_narrow`] (3x3 / stride 1 /
+/// padding 1): with so few channel pairs, nine gemm calls are mostly packing overhead
+/// (`conv1_dep`, 1 -> 64, and `cf_dec0`, 96 -> 1, of the prompt branch).
+const NARROW_MAX_CHANNELS: usize = 256;
+
+/// Conv2d 3x3 / stride 1 / padding 1 for narrow convs, without gemm: each output row sums
+/// the 9 shifted input rows of every input channel, vectorised along the row; the rows are
+/// spread over rayon's threads. x: (cin, h, w); weight: (cout, 3, 3, cin); out: (cout, h, w).
+fn conv3x3_narrow(x: &Planes, weight: &[f32], cout: usize, epi: Epilogue, out: &mut [f32]) {
+    let (cin, h, w) = (x.c, x.h, x.w);
+    let out_ptr = OutPtr(out.as_mut_ptr());
+    (0..h).into_par_iter().for_each(|oy| {
+        // The three input rows of each channel, zero-padded by one column on each side.
+        let mut rows = vec![0f32; 3 * (w + 2)];
+        let mut acc = vec![0f32; cout * w];
+        for ci in 0..cin {
+            let (plane, stride) = x.plane(ci);
+            for (ky, row) in rows.chunks_exact_mut(w + 2).enumerate() {
+                match (oy + ky).checked_sub(1).filter(|&r| r < h) {
+                    Some(r) => row[1..=w].copy_from_slice(&plane[r * stride..r * stride + w]),
+                    None => row.fill(0.0),
+                }
+            }
+            for (co, a) in acc.chunks_exact_mut(w).enumerate() {
+                let taps: [f32; 9] = std::array::from_fn(|t| weight[(co * 9 + t) * cin + ci]);
+                accumulate_3x3(&rows, w, &taps, a);
+            }
+        }
+        for (co, a) in acc.chunks_exact(w).enumerate() {
+            // SAFETY: output row (co, oy) is written by this task only.
+            let dst =
+                unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add((co * h + oy) * w), w) };
+            epi.row(co, a, dst);
+        }
+    });
+}
+
+multiversion! {
+    /// `acc[j] += sum_{ky, kx} taps[ky * 3 + kx] * rows[ky][j + kx]` (rows of `w + 2`).
+    fn accumulate_3x3(rows: &[f32], w: usize, taps: &[f32; 9], acc: &mut [f32]) {
+        let acc = &mut acc[..w];
+        for (ky, row) in rows.chunks_exact(w + 2).take(3).enumerate() {
+            for kx in 0..3 {
+                let t = taps[ky * 3 + kx];
+                for (a, &v) in acc.iter_mut().zip(&row[kx..kx + w]) {
+                    *a += t * v;
+                }
+            }
+        }
+    }
+}
+
 /// ConvTranspose2d(k 3, stride 2, padding 1, output_padding `op` in {0, 1}) by output phases.
 /// x: (cin, h, w); weight: the (cin, cout, 3, 3) weight laid out as (cout, 3, 3, cin);
 /// out: (cout, 2h - 1 + op, 2w - 1 + op).
@@ -421,7 +485,7 @@ pub(super) fn conv_transpose_s2k3(
     let (hq, wq) = (h + 1, w + 1);
     let out_ptr = OutPtr(out.as_mut_ptr());
     with_buffer(cin * hq * wq + 2, |src| {
-        polyphase(x, 1, 0, (hq, wq), src);
+        polyphase(x, (3, 1, 0), (hq, wq), src);
         let src: &[f32] = src;
         for (a, row_taps) in TAPS.iter().enumerate() {
             for (b, col_taps) in TAPS.iter().enumerate() {
