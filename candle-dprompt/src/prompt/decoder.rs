@@ -8,12 +8,14 @@
 //! convs exactly double the size while the encoder rounds up, so at 228x304 `dec6`, `dec5`,
 //! `dec4` come out one row/column larger than the encoder map they meet and are cropped.
 
-use candle_core::{bail, Result, Tensor};
+use std::sync::{Arc, RwLock};
+
+use candle_core::{bail, Result, Tensor, TensorId};
 use candle_nn::VarBuilder;
 
 use crate::config::DepthPromptConfig;
 use crate::nn::conv_bn::{Activation, BnConfig, ConvBn, ConvBnConfig, ConvImpl};
-use crate::nn::fast_conv;
+use crate::nn::fast_conv::{self, PreparedConv};
 use crate::prompt::encoder::EncoderFeatures;
 
 /// The reference's `_concat(fd, fe)`: crops `fd` (B, C1, Hd, Wd) at the bottom/right to the
@@ -66,6 +68,19 @@ pub struct PromptDecoder {
     pub gd_dec0: ConvBn,
     /// Present iff `cfg.propagation.confidence` (`--conf_prop`).
     pub confidence: Option<ConfidenceHead>,
+    /// `gd_dec1` and `cf_dec1` as one conv for eval mode (see [`MergedHeads`]).
+    heads: MergedHeads,
+}
+
+/// `gd_dec1` and `cf_dec1` read the same map: in eval mode with fixed parameters they run as
+/// one conv with both layers' folded weights stacked on the output axis (one pass over the
+/// full-resolution input, one wider gemm). Built on first use and rebuilt when either layer's
+/// folded weights change (train mode refreshes them) or the implementation does.
+#[derive(Debug, Clone, Default)]
+struct MergedHeads {
+    imp: ConvImpl,
+    /// The merged conv, keyed by the folded weights it was built from.
+    cache: Arc<RwLock<Option<([TensorId; 2], PreparedConv)>>>,
 }
 
 impl PromptDecoder {
@@ -127,7 +142,58 @@ impl PromptDecoder {
                 "gd_dec0",
             )?,
             confidence,
+            heads: MergedHeads::default(),
         })
+    }
+
+    /// `(gd_fd1, cf_fd1)` from one merged conv on `parts` (eval mode), or `None` where that
+    /// does not apply (trainable parameters, other geometries, candle's convs, no in-place
+    /// input); the caller then runs the layers one by one.
+    pub fn merged_heads(&self, parts: &[&Tensor]) -> Result<Option<(Tensor, Tensor)>> {
+        let (Some(head), ConvImpl::Fast(wg)) = (&self.confidence, self.heads.imp) else {
+            return Ok(None);
+        };
+        let (g, c) = (&self.gd_dec1, &head.cf_dec1);
+        let (gc, cc) = (g.config(), c.config());
+        let same = gc.kind == cc.kind
+            && (gc.in_channels, gc.kernel, gc.stride, gc.padding)
+                == (cc.in_channels, cc.kernel, cc.stride, cc.padding)
+            && gc.activation == cc.activation;
+        if !same || !g.trainable().is_empty() || !c.trainable().is_empty() {
+            return Ok(None);
+        }
+        let ((gw, gb), (cw, cb)) = (g.eval_params()?, c.eval_params()?);
+        let (Some(gb), Some(cb)) = (gb, cb) else {
+            return Ok(None);
+        };
+        let key = [gw.id(), cw.id()];
+        let cached = match self.heads.cache.read() {
+            Ok(m) => m
+                .as_ref()
+                .filter(|(k, _)| *k == key)
+                .map(|(_, p)| p.clone()),
+            Err(_) => None,
+        };
+        let merged = match cached {
+            Some(p) => p,
+            None => {
+                let w = Tensor::cat(&[&gw, &cw], 0)?;
+                let b = Tensor::cat(&[&gb, &cb], 0)?;
+                let Some(p) = PreparedConv::conv2d_with(&w, Some(&b), gc.stride, gc.padding, wg)?
+                else {
+                    return Ok(None);
+                };
+                if let Ok(mut m) = self.heads.cache.write() {
+                    *m = Some((key, p.clone()));
+                }
+                p
+            }
+        };
+        let Some(y) = merged.forward_cat(parts, gc.activation)? else {
+            return Ok(None);
+        };
+        let n = gc.out_channels;
+        Ok(Some((y.narrow(1, 0, n)?, y.narrow(1, n, cc.out_channels)?)))
     }
 
     /// - `image`: the five image feature maps (neck outputs), finest first:
@@ -155,11 +221,21 @@ impl PromptDecoder {
         let fd4 = self.dec4.forward_cat_t(&[&x[2], &fd5, fe5], train)?;
         let fd3 = self.dec3.forward_cat_t(&[&x[1], &fd4, fe4], train)?;
         let fd2 = self.dec2.forward_cat_t(&[&x[0], &fd3, fe3], train)?;
-        let gd_fd1 = self.gd_dec1.forward_cat_t(&[&fd2, fe2], train)?;
+        let merged = match train {
+            false => self.merged_heads(&[&fd2, fe2])?,
+            true => None,
+        };
+        let (gd_fd1, cf_fd1) = match merged {
+            Some((g, c)) => (g, Some(c)),
+            None => (self.gd_dec1.forward_cat_t(&[&fd2, fe2], train)?, None),
+        };
         let guide = self.gd_dec0.forward_cat_t(&[&gd_fd1, fe1], train)?;
         let confidence = match &self.confidence {
             Some(head) => {
-                let cf_fd1 = head.cf_dec1.forward_cat_t(&[&fd2, fe2], train)?;
+                let cf_fd1 = match cf_fd1 {
+                    Some(c) => c,
+                    None => head.cf_dec1.forward_cat_t(&[&fd2, fe2], train)?,
+                };
                 Some(head.cf_dec0.forward_cat_t(&[&cf_fd1, fe1], train)?)
             }
             None => None,
@@ -203,13 +279,59 @@ impl PromptDecoder {
             layers.extend([&mut h.cf_dec1, &mut h.cf_dec0]);
         }
         layers.into_iter().for_each(|l| l.set_impl(imp));
+        self.heads = MergedHeads {
+            imp,
+            ..MergedHeads::default()
+        };
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
+    use crate::weights::procedural::ProceduralWeights;
+    use candle_core::{DType, Device, D};
+    use candle_nn::ModuleT;
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> Result<f32> {
+        a.sub(b)?
+            .abs()?
+            .flatten_all()?
+            .max(D::Minus1)?
+            .to_scalar::<f32>()
+    }
+
+    #[test]
+    fn merged_heads_equal_gd_dec1_and_cf_dec1_one_by_one() -> Result<()> {
+        let dev = Device::Cpu;
+        let cfg = DepthPromptConfig::tiny();
+        let vb = ProceduralWeights::fixtures(5).into_var_builder(DType::F32, &dev);
+        let mut dec = PromptDecoder::new(&cfg, vb)?;
+        let (d, e) = (cfg.prompt.decoder_channels, cfg.prompt.encoder_channels);
+        // fd2 one row and column larger than fe2: cropped.
+        let fd2 = Tensor::randn(0f32, 1.0, (1, d[4], 11, 15), &dev)?;
+        let fe2 = Tensor::randn(0f32, 1.0, (1, e[1], 10, 14), &dev)?;
+        let head = dec
+            .confidence
+            .clone()
+            .ok_or_else(|| candle_core::Error::Msg("no confidence head".into()))?;
+        let cat = fast_conv::cat_cropped(&[&fd2, &fe2])?;
+        let want_g = dec.gd_dec1.forward_t(&cat, false)?;
+        let want_c = head.cf_dec1.forward_t(&cat, false)?;
+        for _ in 0..2 {
+            // The second call runs the cached merged conv.
+            let (g, c) = dec
+                .merged_heads(&[&fd2, &fe2])?
+                .ok_or_else(|| candle_core::Error::Msg("not merged".into()))?;
+            assert_eq!(g.dims(), want_g.dims());
+            assert_eq!(c.dims(), want_c.dims());
+            assert!(max_abs_diff(&g, &want_g)? < 1e-5);
+            assert!(max_abs_diff(&c, &want_c)? < 1e-5);
+        }
+        dec.set_impl(ConvImpl::Candle);
+        assert!(dec.merged_heads(&[&fd2, &fe2])?.is_none());
+        Ok(())
+    }
 
     #[test]
     fn concat_crops_only_the_first_argument_at_the_bottom_right() -> Result<()> {

@@ -172,10 +172,26 @@ pub fn run(branch: &DepthPrompt, dep: &Tensor, image: &[Tensor], reps: usize) ->
         let fd4 = conv_cat(s, "dec4 [x2, fd5, fe5]", &d.dec4, &[&x[2], &fd5, &fe5])?;
         let fd3 = conv_cat(s, "dec3 [x1, fd4, fe4]", &d.dec3, &[&x[1], &fd4, &fe4])?;
         let fd2 = conv_cat(s, "dec2 [x0, fd3, fe3]", &d.dec2, &[&x[0], &fd3, &fe3])?;
-        let gd1 = conv_cat(s, "gd_dec1 [fd2, fe2]", &d.gd_dec1, &[&fd2, &fe2])?;
+        let heads_flops = layer_flops(&d.gd_dec1, (fd2.dim(2)?, fd2.dim(3)?))
+            + d.confidence.as_ref().map_or(Ok(0.0), |h| {
+                Ok::<_, anyhow::Error>(layer_flops(&h.cf_dec1, (fd2.dim(2)?, fd2.dim(3)?)))
+            })?;
+        let merged = s.time("gd_dec1+cf_dec1 merged", heads_flops, || {
+            Ok(d.merged_heads(&[&fd2, &fe2])?)
+        })?;
+        let (gd1, cf1) = match merged {
+            Some((g, c)) => (g, Some(c)),
+            None => (
+                conv_cat(s, "gd_dec1 [fd2, fe2]", &d.gd_dec1, &[&fd2, &fe2])?,
+                None,
+            ),
+        };
         conv_cat(s, "gd_dec0 [gd1, fe1]", &d.gd_dec0, &[&gd1, &fe1])?;
         if let Some(h) = &d.confidence {
-            let cf1 = conv_cat(s, "cf_dec1 [fd2, fe2]", &h.cf_dec1, &[&fd2, &fe2])?;
+            let cf1 = match cf1 {
+                Some(c) => c,
+                None => conv_cat(s, "cf_dec1 [fd2, fe2]", &h.cf_dec1, &[&fd2, &fe2])?,
+            };
             conv_cat(s, "cf_dec0 [cf1, fe1]", &h.cf_dec0, &[&cf1, &fe1])?;
         }
     }
