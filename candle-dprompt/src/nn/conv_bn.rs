@@ -221,6 +221,9 @@ impl ConvBnConfig {
     }
 }
 
+/// Folded weights of at most this many values stay cached beside their prepared fast conv.
+const KEEP_FOLDED_MAX: usize = 1 << 18;
+
 /// The eval-mode parameters: BN folded in, and their fast-kernel layout once prepared.
 #[derive(Debug, Clone, Default)]
 struct EvalParams {
@@ -465,9 +468,12 @@ impl ConvBn {
         let (w, b) = self.eval_params()?;
         let fast = self.prepare(&w, b.as_ref())?;
         if !self.trainable_params {
-            // The prepared conv holds the folded parameters: the cache keeps them only where
-            // the fast kernels do not apply.
-            let folded = fast.is_none().then_some((w, b));
+            // The prepared conv holds the folded parameters: the cache keeps them beside it
+            // only where the fast kernels do not apply or they are small (then `eval_params`
+            // stays cheap and keeps its identity for callers that read it every forward:
+            // the stem, the merged decoder heads).
+            let keep = fast.is_none() || w.elem_count() <= KEEP_FOLDED_MAX;
+            let folded = keep.then_some((w, b));
             *self.write_cache() = Some(EvalParams {
                 folded,
                 fast: Some(fast.clone()),
@@ -540,6 +546,24 @@ impl ConvBn {
             Some(a) => a.forward(&y),
             None => Ok(y),
         }
+    }
+
+    /// The layer on [`fast_conv::cat_cropped`]`(parts)` (the channel concatenation of the
+    /// parts, each cropped at the bottom/right to the last one's size). In eval mode with
+    /// fixed parameters the fast kernels read the parts in place, without the copy.
+    pub fn forward_cat_t(&self, parts: &[&Tensor], train: bool) -> Result<Tensor> {
+        let fast_on = matches!(self.imp, ConvImpl::Fast(_));
+        if !train && !self.trainable_params && fast_on {
+            let channels: usize = parts.iter().map(|t| t.dim(1)).sum::<Result<usize>>()?;
+            if channels == self.cfg.in_channels {
+                if let Some(f) = self.eval_fast()? {
+                    if let Some(y) = f.forward_cat(parts, self.cfg.activation)? {
+                        return Ok(y);
+                    }
+                }
+            }
+        }
+        self.forward_t(&fast_conv::cat_cropped(parts)?, train)
     }
 
     fn check_input(&self, x: &Tensor) -> Result<()> {

@@ -17,6 +17,7 @@
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use super::planes::Planes;
 use super::scratch::with_buffer;
 use super::simd::multiversion;
 use crate::nn::conv_bn::Activation;
@@ -141,18 +142,17 @@ fn for_blocks(blocks: usize, f: impl Fn(usize, Parallelism) + Sync) {
 }
 
 /// Fills `out` with the input as `s * s` polyphase planes of the zero-padded input, for a
-/// conv with stride `s`: component `(a, b)` holds `xpad[s*i + a][s*j + b]` for `i < hq`,
-/// `j < wq`, laid out `[(a*s + b) * c + ci][i][j]`, then zeros to the end of `out`. With
-/// `s = 1` it is the padded input.
+/// conv with stride `s` and kernel `k`: component `(a, b)` holds `xpad[s*i + a][s*j + b]` for
+/// `i < hq`, `j < wq`, laid out `[(a*s + b) * c + ci][i][j]`, then zeros to the end of `out`.
+/// Components no tap reads (`a >= k` or `b >= k`: a 1x1 stride-2 conv reads only (0, 0)) are
+/// left as they are. With `s = 1` it is the padded input.
 fn polyphase(
-    x: &[f32],
-    chw: (usize, usize, usize),
-    s: usize,
-    p: usize,
+    x: &Planes,
+    (k, s, p): (usize, usize, usize),
     (hq, wq): (usize, usize),
     out: &mut [f32],
 ) {
-    let (c, h, w) = chw;
+    let (c, h, w) = (x.c, x.h, x.w);
     let plane = hq * wq;
     let (planes, tail) = out.split_at_mut(s * s * c * plane);
     tail.fill(0.0);
@@ -162,28 +162,25 @@ fn polyphase(
         .for_each(|(idx, dst)| {
             let (comp, ci) = (idx / c, idx % c);
             let (a, b) = (comp / s, comp % s);
-            polyphase_plane(
-                &x[ci * h * w..(ci + 1) * h * w],
-                (h, w),
-                (s, p),
-                (a, b),
-                wq,
-                dst,
-            );
+            if a >= k || b >= k {
+                return;
+            }
+            polyphase_plane(x.plane(ci), (h, w), (s, p), (a, b), wq, dst);
         });
 }
 
 multiversion! {
-    /// One plane of [`polyphase`] (hq x wq), every element written.
+    /// One plane of [`polyphase`] (hq x wq) from the source plane (h x w, rows `stride` apart),
+    /// every element written.
     fn polyphase_plane(
-        src: &[f32],
+        src_plane: (&[f32], usize),
         hw: (usize, usize),
         sp: (usize, usize),
         ab: (usize, usize),
         wq: usize,
         dst: &mut [f32],
     ) {
-        let ((h, w), (s, p), (a, b)) = (hw, sp, ab);
+        let ((src, stride), (h, w), (s, p), (a, b)) = (src_plane, hw, sp, ab);
         // Columns j read input column s*j + b - p: valid for j in j0..j1.
         let j0 = p.saturating_sub(b).div_ceil(s).min(wq);
         let j1 = if w + p > b { (w + p - b).div_ceil(s).min(wq) } else { 0 }.max(j0);
@@ -192,7 +189,7 @@ multiversion! {
                 row.fill(0.0);
                 continue;
             };
-            let src = &src[r * w..(r + 1) * w];
+            let src = &src[r * stride..r * stride + w];
             row[..j0].fill(0.0);
             row[j1..].fill(0.0);
             if j1 > j0 {
@@ -336,8 +333,7 @@ impl ShiftGemm<'_> {
 /// x: (cin, h, w); weight: (cout, k, k, cin); out: (cout, ho, wo).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn conv(
-    x: &[f32],
-    (cin, h, w): (usize, usize, usize),
+    x: &Planes,
     weight: &[f32],
     cout: usize,
     k: usize,
@@ -346,14 +342,18 @@ pub(super) fn conv(
     epi: Epilogue,
     out: &mut [f32],
 ) {
+    let (cin, h, w) = (x.c, x.h, x.w);
     let (ho, wo) = (conv_out(h, k, s, p), conv_out(w, k, s, p));
     assert_eq!(out.len(), cout * ho * wo, "conv: output size");
     assert_eq!(weight.len(), cout * k * k * cin, "conv: weight size");
+    if (k, s, p) == (3, 1, 1) && cin * cout < NARROW_MAX_CHANNELS {
+        return conv3x3_narrow(x, weight, cout, epi, out);
+    }
     let reach = (k - 1) / s;
     let (hq, wq) = (ho + reach, wo + reach);
     let plane = hq * wq;
     with_buffer(s * s * cin * plane + reach + 1, |src| {
-        polyphase(x, (cin, h, w), s, p, (hq, wq), src);
+        polyphase(x, (k, s, p), (hq, wq), src);
         conv_on_planes(src, (cin, cout, k, s), (hq, wq), (ho, wo), weight, epi, out)
     })
 }
@@ -403,19 +403,71 @@ fn conv_on_planes(
     sg.run(epi, place, OutPtr(out.as_mut_ptr()));
 }
 
+/// Largest `Cin * Cout` (exclusive) that [`conv`] runs with [`conv3x3_narrow`] (3x3 / stride 1 /
+/// padding 1): with so few channel pairs, nine gemm calls are mostly packing overhead
+/// (`conv1_dep`, 1 -> 64, and `cf_dec0`, 96 -> 1, of the prompt branch).
+const NARROW_MAX_CHANNELS: usize = 256;
+
+/// Conv2d 3x3 / stride 1 / padding 1 for narrow convs, without gemm: each output row sums
+/// the 9 shifted input rows of every input channel, vectorised along the row; the rows are
+/// spread over rayon's threads. x: (cin, h, w); weight: (cout, 3, 3, cin); out: (cout, h, w).
+fn conv3x3_narrow(x: &Planes, weight: &[f32], cout: usize, epi: Epilogue, out: &mut [f32]) {
+    let (cin, h, w) = (x.c, x.h, x.w);
+    let out_ptr = OutPtr(out.as_mut_ptr());
+    (0..h).into_par_iter().for_each(|oy| {
+        // The three input rows of each channel, zero-padded by one column on each side.
+        let mut rows = vec![0f32; 3 * (w + 2)];
+        let mut acc = vec![0f32; cout * w];
+        for ci in 0..cin {
+            let (plane, stride) = x.plane(ci);
+            for (ky, row) in rows.chunks_exact_mut(w + 2).enumerate() {
+                match (oy + ky).checked_sub(1).filter(|&r| r < h) {
+                    Some(r) => row[1..=w].copy_from_slice(&plane[r * stride..r * stride + w]),
+                    None => row.fill(0.0),
+                }
+            }
+            for (co, a) in acc.chunks_exact_mut(w).enumerate() {
+                let taps: [f32; 9] = std::array::from_fn(|t| weight[(co * 9 + t) * cin + ci]);
+                accumulate_3x3(&rows, w, &taps, a);
+            }
+        }
+        for (co, a) in acc.chunks_exact(w).enumerate() {
+            // SAFETY: output row (co, oy) is written by this task only.
+            let dst =
+                unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add((co * h + oy) * w), w) };
+            epi.row(co, a, dst);
+        }
+    });
+}
+
+multiversion! {
+    /// `acc[j] += sum_{ky, kx} taps[ky * 3 + kx] * rows[ky][j + kx]` (rows of `w + 2`).
+    fn accumulate_3x3(rows: &[f32], w: usize, taps: &[f32; 9], acc: &mut [f32]) {
+        let acc = &mut acc[..w];
+        for (ky, row) in rows.chunks_exact(w + 2).take(3).enumerate() {
+            for kx in 0..3 {
+                let t = taps[ky * 3 + kx];
+                for (a, &v) in acc.iter_mut().zip(&row[kx..kx + w]) {
+                    *a += t * v;
+                }
+            }
+        }
+    }
+}
+
 /// ConvTranspose2d(k 3, stride 2, padding 1, output_padding `op` in {0, 1}) by output phases.
 /// x: (cin, h, w); weight: the (cin, cout, 3, 3) weight laid out as (cout, 3, 3, cin);
 /// out: (cout, 2h - 1 + op, 2w - 1 + op).
 #[allow(clippy::too_many_arguments)]
 pub(super) fn conv_transpose_s2k3(
-    x: &[f32],
-    (cin, h, w): (usize, usize, usize),
+    x: &Planes,
     weight: &[f32],
     cout: usize,
     op: usize,
     epi: Epilogue,
     out: &mut [f32],
 ) {
+    let (cin, h, w) = (x.c, x.h, x.w);
     let (ho, wo) = (2 * h - 1 + op, 2 * w - 1 + op);
     assert_eq!(
         out.len(),
@@ -433,7 +485,7 @@ pub(super) fn conv_transpose_s2k3(
     let (hq, wq) = (h + 1, w + 1);
     let out_ptr = OutPtr(out.as_mut_ptr());
     with_buffer(cin * hq * wq + 2, |src| {
-        polyphase(x, (cin, h, w), 1, 0, (hq, wq), src);
+        polyphase(x, (3, 1, 0), (hq, wq), src);
         let src: &[f32] = src;
         for (a, row_taps) in TAPS.iter().enumerate() {
             for (b, col_taps) in TAPS.iter().enumerate() {
