@@ -78,6 +78,17 @@ enum ModelPreset {
     Kitti,
 }
 
+impl ModelPreset {
+    /// `--preset` when given, else by the input width: KITTI for 1216-wide frames, NYU below.
+    fn or_by_width(preset: Option<ModelPreset>, width: usize) -> ModelPreset {
+        match preset {
+            Some(p) => p,
+            None if width >= 1000 => ModelPreset::Kitti,
+            None => ModelPreset::Nyu,
+        }
+    }
+}
+
 #[derive(Clone, Copy, PartialEq, Eq, Debug, ValueEnum)]
 enum WeightsDtype {
     F32,

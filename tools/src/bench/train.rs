@@ -29,12 +29,10 @@ use super::{parse_size, rss, BenchArgs, ModelPreset};
 const SEED: u64 = 0;
 
 fn preset_for(args: &BenchArgs, w: usize) -> Preset {
-    match args.preset {
-        Some(ModelPreset::Tiny) => Preset::Tiny,
-        Some(ModelPreset::Nyu) => Preset::Nyu,
-        Some(ModelPreset::Kitti) => Preset::Kitti,
-        None if w >= 1000 => Preset::Kitti,
-        None => Preset::Nyu,
+    match ModelPreset::or_by_width(args.preset, w) {
+        ModelPreset::Tiny => Preset::Tiny,
+        ModelPreset::Nyu => Preset::Nyu,
+        ModelPreset::Kitti => Preset::Kitti,
     }
 }
 
