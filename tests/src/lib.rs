@@ -311,6 +311,34 @@ pub fn uniform(name: &str, dims: &[usize], scale: f64) -> candle_core::Result<Te
     Tensor::from_vec(v, dims, &Device::Cpu)? * (10.0 * scale)
 }
 
+/// A scalar loss over several outputs for gradient checks: `sum_i <outs_i, P_i>` with fixed
+/// projections `P_i` (`uniform("proj{i}", ..)`, shaped like `outs`). Call it again on
+/// re-computed outputs (finite differences) with the same projections.
+pub struct ProjectedLoss {
+    projs: Vec<Tensor>,
+}
+
+impl ProjectedLoss {
+    /// Projections shaped like `outs`.
+    pub fn like(outs: &[Tensor]) -> candle_core::Result<Self> {
+        let projs = outs
+            .iter()
+            .enumerate()
+            .map(|(i, o)| uniform(&format!("proj{i}"), o.dims(), 1.0))
+            .collect::<candle_core::Result<_>>()?;
+        Ok(Self { projs })
+    }
+
+    /// `sum_i <outs_i, P_i>` (f64 scalar).
+    pub fn of(&self, outs: &[Tensor]) -> candle_core::Result<Tensor> {
+        let mut acc = Tensor::zeros((), DType::F64, &Device::Cpu)?;
+        for (o, p) in outs.iter().zip(&self.projs) {
+            acc = (acc + (o * p)?.sum_all()?)?;
+        }
+        Ok(acc)
+    }
+}
+
 /// Running the `dprompt` binary from end-to-end tests.
 pub mod dprompt_cli;
 /// Dataset layouts made of the real frames of `../shared/data`.

@@ -24,8 +24,8 @@ use candle_dprompt::weights::recording::RecordingBackend;
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 use dprompt_tests::uniform;
-use dprompt_tests::BiasVars;
 use dprompt_tests::{assert_close, fixture_files, reference_dir, to_vec_f64, Fixture, Tolerance};
+use dprompt_tests::{BiasVars, ProjectedLoss};
 
 /// Max abs error and max of `|a - e| / (1 + |e|)`, for the report lines.
 fn errors(actual: &Tensor, expected: &Tensor) -> (f64, f64) {
@@ -355,18 +355,8 @@ fn every_bias_gets_a_gradient_and_finite_differences_agree() -> candle_core::Res
         .map(|(i, (&(h, w), c))| uniform(&format!("in{i}"), &[2, c, h, w], 2.0))
         .collect::<candle_core::Result<_>>()?;
     let outs = neck.forward_t(&ins, false)?;
-    let projs: Vec<Tensor> = outs
-        .iter()
-        .enumerate()
-        .map(|(i, o)| uniform(&format!("proj{i}"), o.dims(), 1.0))
-        .collect::<candle_core::Result<_>>()?;
-    let loss = |outs: &[Tensor]| -> candle_core::Result<Tensor> {
-        let mut acc = Tensor::zeros((), DType::F64, &dev)?;
-        for (o, p) in outs.iter().zip(&projs) {
-            acc = (acc + (o * p)?.sum_all()?)?;
-        }
-        Ok(acc)
-    };
+    let projected = ProjectedLoss::like(&outs)?;
+    let loss = |outs: &[Tensor]| projected.of(outs);
     let grads = loss(&outs)?.backward()?;
     let mut zero = Vec::new();
     for (name, v) in &vars {

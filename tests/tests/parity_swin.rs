@@ -32,8 +32,8 @@ use candle_dprompt::weights::recording::RecordingBackend;
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 use dprompt_tests::uniform;
-use dprompt_tests::BiasVars;
 use dprompt_tests::{assert_close, fixture_files, reference_dir, to_vec_f64, Fixture, Tolerance};
+use dprompt_tests::{BiasVars, ProjectedLoss};
 
 /// Max abs error and max of `|a - e| / (1 + |e|)`, for the report lines.
 fn errors(actual: &Tensor, expected: &Tensor) -> (f64, f64) {
@@ -342,18 +342,8 @@ fn every_bias_gets_a_gradient_and_finite_differences_agree() -> candle_core::Res
     // 26 x 38: patch grid 7 x 10 (windows of 3 padded to 9 x 12, shifted), then 4x5, 2x3, 1x2.
     let rgb = uniform("rgb", &[1, 3, 26, 38], 2.0)?;
     let outs = model.forward(&rgb)?;
-    let projs: Vec<Tensor> = outs
-        .iter()
-        .enumerate()
-        .map(|(i, o)| uniform(&format!("proj{i}"), o.dims(), 1.0))
-        .collect::<candle_core::Result<_>>()?;
-    let loss = |outs: &[Tensor]| -> candle_core::Result<Tensor> {
-        let mut acc = Tensor::zeros((), DType::F64, &dev)?;
-        for (o, p) in outs.iter().zip(&projs) {
-            acc = (acc + (o * p)?.sum_all()?)?;
-        }
-        Ok(acc)
-    };
+    let projected = ProjectedLoss::like(&outs)?;
+    let loss = |outs: &[Tensor]| projected.of(outs);
     let grads = loss(&outs)?.backward()?;
     let mut zero = Vec::new();
     for (name, v) in &vars {
@@ -545,18 +535,8 @@ fn backbone_drop_path_is_seeded_and_differentiable() -> candle_core::Result<()> 
     // Gradients under a fixed seed: the loss is a fixed function of the weights.
     let seed = 1;
     let outs = run(seed)?;
-    let projs: Vec<Tensor> = outs
-        .iter()
-        .enumerate()
-        .map(|(i, o)| uniform(&format!("proj{i}"), o.dims(), 1.0))
-        .collect::<candle_core::Result<_>>()?;
-    let loss = |outs: &[Tensor]| -> candle_core::Result<Tensor> {
-        let mut acc = Tensor::zeros((), DType::F64, &dev)?;
-        for (o, p) in outs.iter().zip(&projs) {
-            acc = (acc + (o * p)?.sum_all()?)?;
-        }
-        Ok(acc)
-    };
+    let projected = ProjectedLoss::like(&outs)?;
+    let loss = |outs: &[Tensor]| projected.of(outs);
     let grads = loss(&outs)?.backward()?;
     let probes = [
         ("backbone.stages.0.blocks.1.attn.w_msa.qkv.bias", 2 * 8 + 3),

@@ -2,3 +2,4 @@
 
 pub mod conv_bn;
 pub mod fast_conv;
+pub mod random_stream;

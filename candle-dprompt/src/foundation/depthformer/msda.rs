@@ -18,6 +18,7 @@
 //! (`reference_points` with 4 coordinates), `batch_first=False`, `key` and `identity` other
 //! than the query (HAHI passes `None` for both).
 
+use crate::nn::random_stream::RandomStream;
 use crate::ops::deform_sampling::{ms_deform_attn_softmax, SpatialShapes};
 use candle_core::{bail, DType, Device, Result, Tensor, D};
 use candle_nn::{Init, Linear, Module, VarBuilder};
@@ -108,49 +109,22 @@ pub struct MultiScaleDeformableAttention {
     value_proj: Linear,
     output_proj: Linear,
     cfg: MsdaConfig,
-    dropout_rng: DropoutRng,
+    /// The train-mode dropout's stream, reseeded per step by the trainer
+    /// ([`Self::seed_dropout`]).
+    dropout_rng: RandomStream,
 }
 
-/// The train-mode dropout's random stream. Seeded (candle's CPU generator cannot be), so that
-/// fine-tuning is reproducible and a resumed run draws the masks an uninterrupted one would:
-/// the trainer reseeds it per step ([`MultiScaleDeformableAttention::seed_dropout`]). Clones
-/// share the stream.
-#[derive(Debug, Clone)]
-struct DropoutRng(std::sync::Arc<std::sync::Mutex<rand_chacha::ChaCha8Rng>>);
-
-impl DropoutRng {
-    fn new(seed: u64) -> Self {
-        use rand::SeedableRng;
-        Self(std::sync::Arc::new(std::sync::Mutex::new(
-            rand_chacha::ChaCha8Rng::seed_from_u64(seed),
-        )))
-    }
-
-    fn reseed(&self, seed: u64) {
-        use rand::SeedableRng;
-        if let Ok(mut r) = self.0.lock() {
-            *r = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        }
-    }
-
-    /// Inverted dropout of `x` with drop probability `p`: kept values scaled by 1 / (1 - p),
-    /// as torch's `nn.Dropout`.
-    fn apply(&self, x: &Tensor, p: f32) -> Result<Tensor> {
-        use rand::Rng;
-        let n = x.elem_count();
-        let scale = 1.0 / (1.0 - p);
-        let mask: Vec<f32> = {
-            let mut r = self
-                .0
-                .lock()
-                .map_err(|_| candle_core::Error::Msg("msda dropout stream poisoned".into()))?;
-            (0..n)
-                .map(|_| if r.random::<f32>() < p { 0.0 } else { scale })
-                .collect()
-        };
-        let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
-        x.mul(&mask)
-    }
+/// Inverted dropout of `x` with drop probability `p` from `stream`: kept values scaled by
+/// 1 / (1 - p), as torch's `nn.Dropout`.
+fn dropout(stream: &RandomStream, x: &Tensor, p: f32) -> Result<Tensor> {
+    let scale = 1.0 / (1.0 - p);
+    let mask: Vec<f32> = stream
+        .uniforms(x.elem_count())?
+        .into_iter()
+        .map(|u| if u < p { 0.0 } else { scale })
+        .collect();
+    let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
+    x.mul(&mask)
 }
 
 /// A linear layer `in -> out` from `vb` with the given init hints.
@@ -194,7 +168,7 @@ impl MultiScaleDeformableAttention {
             value_proj: linear(e, e, xavier(e, e), zero, &vb.pp("value_proj"))?,
             output_proj: linear(e, e, xavier(e, e), zero, &vb.pp("output_proj"))?,
             cfg,
-            dropout_rng: DropoutRng::new(0),
+            dropout_rng: RandomStream::new(0),
         })
     }
 
@@ -254,7 +228,7 @@ impl MultiScaleDeformableAttention {
         let out = ms_deform_attn_softmax(&value, shapes, &loc, &logits)?;
         let out = self.output_proj.forward(&out)?;
         let out = if train && c.dropout > 0.0 {
-            self.dropout_rng.apply(&out, c.dropout)?
+            dropout(&self.dropout_rng, &out, c.dropout)?
         } else {
             out
         };

@@ -9,10 +9,8 @@
 //! random stream is seeded (candle's CPU generator cannot be), one per block, so that a
 //! trainer that reseeds per step reproduces its runs and its resumes bit for bit.
 
+use crate::nn::random_stream::RandomStream;
 use candle_core::{bail, Result, Tensor};
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
-use std::sync::{Arc, Mutex};
 
 /// The per-block drop probabilities: `rate * k / (n - 1)` for block `k` of the `n =
 /// sum(depths)` blocks (block 0 never drops; the last drops with `rate`), split by stage.
@@ -39,7 +37,7 @@ pub fn drop_path_rates(rate: f64, depths: &[usize; 4]) -> [Vec<f64>; 4] {
 #[derive(Debug, Clone)]
 pub struct DropPath {
     prob: f64,
-    stream: Arc<Mutex<ChaCha8Rng>>,
+    stream: RandomStream,
 }
 
 impl DropPath {
@@ -50,7 +48,7 @@ impl DropPath {
         }
         Ok(Self {
             prob,
-            stream: Arc::new(Mutex::new(ChaCha8Rng::seed_from_u64(0))),
+            stream: RandomStream::new(0),
         })
     }
 
@@ -60,28 +58,19 @@ impl DropPath {
 
     /// Restarts the stream from `seed`.
     pub fn reseed(&self, seed: u64) {
-        if let Ok(mut r) = self.stream.lock() {
-            *r = ChaCha8Rng::seed_from_u64(seed);
-        }
+        self.stream.reseed(seed);
     }
 
     /// The next per-sample factors for a batch of `b`: 0 for a dropped sample (a draw
     /// `u < p`, `u` uniform in [0, 1), as mmcv's `floor(1 - p + u) == 0`), `1 / (1 - p)` for a
     /// kept one.
     pub fn draw(&self, b: usize) -> Result<Vec<f64>> {
-        let mut r = self
-            .stream
-            .lock()
-            .map_err(|_| candle_core::Error::Msg("drop path stream poisoned".into()))?;
         let scale = 1.0 / (1.0 - self.prob);
-        Ok((0..b)
-            .map(|_| {
-                if (r.random::<f32>() as f64) < self.prob {
-                    0.0
-                } else {
-                    scale
-                }
-            })
+        Ok(self
+            .stream
+            .uniforms(b)?
+            .into_iter()
+            .map(|u| if f64::from(u) < self.prob { 0.0 } else { scale })
             .collect())
     }
 
