@@ -22,11 +22,71 @@ use crate::weights::loader::{LoadError, SafetensorsFile};
 /// `relative_position_index`).
 pub const DERIVED_BUFFER_SUFFIXES: [&str; 2] = ["num_batches_tracked", "relative_position_index"];
 
+/// What a model asked of a weights file: the keys requested, and those missing or stored at
+/// another shape. [`Self::report`] turns it, with the file's unrequested keys, into one
+/// [`LoadError::KeyMismatch`]. Shared by [`CheckingBackend`] and any other loader that
+/// serves a file's tensors (e.g. `dprompt finetune --init`).
 #[derive(Debug, Default)]
-struct Seen {
+pub struct KeyAudit {
     requested: BTreeSet<String>,
     missing: BTreeMap<String, Vec<usize>>,
     mismatched: BTreeMap<String, (Vec<usize>, Vec<usize>)>,
+}
+
+impl KeyAudit {
+    /// Records a request for `name` at `shape`: `true` when `file` holds it at that shape,
+    /// otherwise the problem is recorded and `false` returned.
+    pub fn check(&mut self, file: &SafetensorsFile, name: &str, shape: &[usize]) -> bool {
+        self.requested.insert(name.to_string());
+        match file.tensors().get(name).map(|e| e.shape.clone()) {
+            Some(stored) if stored.as_slice() == shape => true,
+            Some(stored) => {
+                self.mismatched
+                    .insert(name.to_string(), (shape.to_vec(), stored));
+                false
+            }
+            None => {
+                self.missing.insert(name.to_string(), shape.to_vec());
+                false
+            }
+        }
+    }
+
+    /// Records a request for `name` without a shape.
+    pub fn request(&mut self, name: &str) {
+        self.requested.insert(name.to_string());
+    }
+
+    /// Every problem recorded plus the file's unrequested keys, as one error; `Ok` when the
+    /// file and the requests agree exactly (up to [`DERIVED_BUFFER_SUFFIXES`]).
+    pub fn report(&self, file: &SafetensorsFile) -> Result<(), LoadError> {
+        let unexpected: Vec<(String, Vec<usize>)> = file
+            .tensors()
+            .iter()
+            .filter(|(k, _)| {
+                !self.requested.contains(*k)
+                    && !DERIVED_BUFFER_SUFFIXES.iter().any(|s| k.ends_with(s))
+            })
+            .map(|(k, e)| (k.clone(), e.shape.clone()))
+            .collect();
+        if self.missing.is_empty() && self.mismatched.is_empty() && unexpected.is_empty() {
+            return Ok(());
+        }
+        Err(LoadError::KeyMismatch {
+            path: file.path().to_path_buf(),
+            missing: self
+                .missing
+                .iter()
+                .map(|(k, s)| (k.clone(), s.clone()))
+                .collect(),
+            unexpected,
+            mismatched: self
+                .mismatched
+                .iter()
+                .map(|(k, (e, g))| (k.clone(), e.clone(), g.clone()))
+                .collect(),
+        })
+    }
 }
 
 /// A `SimpleBackend` over a checked-header [`SafetensorsFile`] that records what is asked and
@@ -34,52 +94,25 @@ struct Seen {
 #[derive(Debug, Clone)]
 pub struct CheckingBackend {
     file: Arc<SafetensorsFile>,
-    seen: Arc<Mutex<Seen>>,
+    seen: Arc<Mutex<KeyAudit>>,
 }
 
 impl CheckingBackend {
     pub fn new(file: Arc<SafetensorsFile>) -> Self {
         Self {
             file,
-            seen: Arc::new(Mutex::new(Seen::default())),
+            seen: Arc::new(Mutex::new(KeyAudit::default())),
         }
     }
 
-    fn lock(&self) -> MutexGuard<'_, Seen> {
+    fn lock(&self) -> MutexGuard<'_, KeyAudit> {
         self.seen.lock().unwrap_or_else(|e| e.into_inner())
     }
 
     /// Every problem seen so far plus the file's unrequested keys, as one error; `Ok` when
     /// the file and the requests agree exactly (up to [`DERIVED_BUFFER_SUFFIXES`]).
     pub fn report(&self) -> Result<(), LoadError> {
-        let seen = self.lock();
-        let unexpected: Vec<(String, Vec<usize>)> = self
-            .file
-            .tensors()
-            .iter()
-            .filter(|(k, _)| {
-                !seen.requested.contains(*k)
-                    && !DERIVED_BUFFER_SUFFIXES.iter().any(|s| k.ends_with(s))
-            })
-            .map(|(k, e)| (k.clone(), e.shape.clone()))
-            .collect();
-        if seen.missing.is_empty() && seen.mismatched.is_empty() && unexpected.is_empty() {
-            return Ok(());
-        }
-        Err(LoadError::KeyMismatch {
-            path: self.file.path().to_path_buf(),
-            missing: seen
-                .missing
-                .iter()
-                .map(|(k, s)| (k.clone(), s.clone()))
-                .collect(),
-            unexpected,
-            mismatched: seen
-                .mismatched
-                .iter()
-                .map(|(k, (e, g))| (k.clone(), e.clone(), g.clone()))
-                .collect(),
-        })
+        self.lock().report(&self.file)
     }
 }
 
@@ -92,28 +125,16 @@ impl SimpleBackend for CheckingBackend {
         dtype: DType,
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
-        let entry = self.file.tensors().get(name).map(|e| e.shape.clone());
-        let mut seen = self.lock();
-        seen.requested.insert(name.to_string());
-        match entry {
-            Some(shape) if shape.as_slice() == s.dims() => {
-                drop(seen);
-                self.file.tensor(name, dtype, dev)
-            }
-            Some(shape) => {
-                seen.mismatched
-                    .insert(name.to_string(), (s.dims().to_vec(), shape));
-                Tensor::zeros(s, dtype, dev)
-            }
-            None => {
-                seen.missing.insert(name.to_string(), s.dims().to_vec());
-                Tensor::zeros(s, dtype, dev)
-            }
+        let found = self.lock().check(&self.file, name, s.dims());
+        match found {
+            true => self.file.tensor(name, dtype, dev),
+            // Zeros, so that the constructor goes on and every problem is listed.
+            false => Tensor::zeros(s, dtype, dev),
         }
     }
 
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
-        self.lock().requested.insert(name.to_string());
+        self.lock().request(name);
         self.file.tensor(name, dtype, dev)
     }
 

@@ -52,7 +52,7 @@ mod load;
 mod sparse;
 
 pub use input::{Fit, InputSpec, Plan, IMAGENET_MEAN, IMAGENET_STD};
-pub use load::{build_checked, CheckingBackend, DERIVED_BUFFER_SUFFIXES};
+pub use load::{build_checked, CheckingBackend, KeyAudit, DERIVED_BUFFER_SUFFIXES};
 pub use sparse::SparseDepth;
 
 use std::path::{Path, PathBuf};

@@ -8,12 +8,12 @@
 //! [`Init`]: constant, uniform, normal, Kaiming) with a ChaCha8 stream keyed by the run's seed
 //! and the variable's name, so it does not depend on the order in which layers are built.
 
-use std::collections::{BTreeMap, BTreeSet, HashMap};
+use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::{Arc, Mutex, MutexGuard};
 
 use candle_core::{DType, Device, Shape, Tensor, Var};
-use candle_dprompt::api::{build_checked, DERIVED_BUFFER_SUFFIXES};
+use candle_dprompt::api::{build_checked, KeyAudit};
 use candle_dprompt::config::DepthPromptConfig;
 use candle_dprompt::model::DepthPrompting;
 use candle_dprompt::weights::loader::{LoadError, SafetensorsFile};
@@ -25,20 +25,13 @@ use rand_chacha::ChaCha8Rng;
 
 use super::error::{FinetuneError, Result};
 
-#[derive(Debug, Default)]
-struct Seen {
-    requested: BTreeSet<String>,
-    missing: BTreeMap<String, Vec<usize>>,
-    mismatched: BTreeMap<String, (Vec<usize>, Vec<usize>)>,
-}
-
 /// A `SimpleBackend` that fills a [`VarMap`]: from `file` when given, else seeded.
 #[derive(Clone)]
 pub struct VarSource {
     varmap: VarMap,
     seed: u64,
     file: Option<Arc<SafetensorsFile>>,
-    seen: Arc<Mutex<Seen>>,
+    seen: Arc<Mutex<KeyAudit>>,
     /// Seeded mode: variables that start at a constant instead of their layer's hint.
     constants: BTreeMap<String, f64>,
 }
@@ -73,7 +66,7 @@ impl VarSource {
         })
     }
 
-    fn lock(&self) -> MutexGuard<'_, Seen> {
+    fn lock(&self) -> MutexGuard<'_, KeyAudit> {
         self.seen.lock().unwrap_or_else(|e| e.into_inner())
     }
 
@@ -84,33 +77,7 @@ impl VarSource {
         let Some(file) = &self.file else {
             return Ok(());
         };
-        let seen = self.lock();
-        let unexpected: Vec<(String, Vec<usize>)> = file
-            .tensors()
-            .iter()
-            .filter(|(k, _)| {
-                !seen.requested.contains(*k)
-                    && !DERIVED_BUFFER_SUFFIXES.iter().any(|s| k.ends_with(s))
-            })
-            .map(|(k, e)| (k.clone(), e.shape.clone()))
-            .collect();
-        if seen.missing.is_empty() && seen.mismatched.is_empty() && unexpected.is_empty() {
-            return Ok(());
-        }
-        Err(LoadError::KeyMismatch {
-            path: file.path().to_path_buf(),
-            missing: seen
-                .missing
-                .iter()
-                .map(|(k, s)| (k.clone(), s.clone()))
-                .collect(),
-            unexpected,
-            mismatched: seen
-                .mismatched
-                .iter()
-                .map(|(k, (e, g))| (k.clone(), e.clone(), g.clone()))
-                .collect(),
-        })
+        self.lock().report(file)
     }
 
     fn value(
@@ -122,21 +89,8 @@ impl VarSource {
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
         if let Some(file) = &self.file {
-            let entry = file.tensors().get(name).map(|e| e.shape.clone());
-            let mut seen = self.lock();
-            seen.requested.insert(name.to_string());
-            match entry {
-                Some(shape) if shape.as_slice() == s.dims() => {
-                    drop(seen);
-                    return file.tensor(name, dtype, dev);
-                }
-                Some(shape) => {
-                    seen.mismatched
-                        .insert(name.to_string(), (s.dims().to_vec(), shape));
-                }
-                None => {
-                    seen.missing.insert(name.to_string(), s.dims().to_vec());
-                }
+            if self.lock().check(file, name, s.dims()) {
+                return file.tensor(name, dtype, dev);
             }
             return Tensor::zeros(s, dtype, dev);
         }
@@ -181,7 +135,7 @@ impl SimpleBackend for VarSource {
     fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
         match &self.file {
             Some(file) => {
-                self.lock().requested.insert(name.to_string());
+                self.lock().request(name);
                 file.tensor(name, dtype, dev)
             }
             None => candle_core::bail!("{name}: a seeded source has no tensor without a shape"),
