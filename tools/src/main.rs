@@ -9,8 +9,6 @@
 //! committed tiny weights on a synthetic scene they never saw.
 
 mod bench;
-#[global_allocator]
-static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
@@ -44,7 +42,24 @@ enum Command {
     Demo(dprompt_tools::demo::DemoArgs),
 }
 
+/// Keeps freed memory in the process: glibc's malloc serves every block above its mmap
+/// threshold (128 KiB, rising to 32 MiB) with a fresh mapping and returns freed heap tops to the
+/// OS, while a forward frees and reallocates tens-of-megabyte tensors thousands of times, so
+/// each reuse faulted in pages the kernel had to zero again (~40% of a 228x304 forward's CPU
+/// samples were `clear_page`). With no mmaps and no trimming the heap reaches the forward's
+/// peak once and is reused. Measured against mimalloc (which purges freed memory the same way)
+/// and glibc's defaults in README's "Allocator" note.
+fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator parameters; it is called before any thread starts.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_MAX, 0);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX);
+    }
+}
+
 fn main() -> anyhow::Result<()> {
+    keep_freed_memory();
     let cli = Cli::parse();
     match cli.command {
         Command::Bench(args) => bench::run(&args),
