@@ -8,7 +8,7 @@
 //! with its frozen neck BNs in train mode).
 
 use crate::nn::conv_bn::{Activation, BnConfig, ConvBn, ConvBnConfig};
-use candle_core::{ModuleT, Result, Tensor};
+use candle_core::{bail, ModuleT, Result, Tensor};
 use candle_nn::VarBuilder;
 
 /// `ConvModule(in, out, kernel, padding=kernel // 2, norm_cfg=BN, act_cfg=ReLU)`.
@@ -33,6 +33,26 @@ impl ConvModule {
         Ok(Self {
             inner: ConvBn::new(cfg, vb.pp("conv"), vb.pp("bn"))?,
         })
+    }
+
+    /// The module on `Tensor::cat(parts, 1)` (parts of one batch and size): in eval mode
+    /// with frozen parameters the fast kernels read the parts in place instead of a copy.
+    pub fn forward_cat_t(&self, parts: &[&Tensor], train: bool) -> Result<Tensor> {
+        let Some(first) = parts.first() else {
+            bail!("ConvModule: no input parts")
+        };
+        let (b, _, h, w) = first.dims4()?;
+        for p in parts {
+            let (pb, _, ph, pw) = p.dims4()?;
+            if (pb, ph, pw) != (b, h, w) {
+                bail!(
+                    "ConvModule: parts of shapes {:?} and {:?} do not concatenate",
+                    first.dims(),
+                    p.dims()
+                );
+            }
+        }
+        self.inner.forward_cat_t(parts, train)
     }
 }
 

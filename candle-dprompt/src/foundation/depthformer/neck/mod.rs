@@ -277,7 +277,7 @@ impl HahiNeck {
         let fused = fused.transpose(1, 2)?.reshape((bs, e, h, w))?;
         let out0 = self
             .conv_fusion
-            .forward_t(&Tensor::cat(&[&fused, feat_conv], 1)?, train)?;
+            .forward_cat_t(&[&fused, feat_conv], train)?;
 
         // Back to maps; 3x3 fusion of [lateral, attention] per transformer level.
         let mut outs = Vec::with_capacity(5);
@@ -293,7 +293,7 @@ impl HahiNeck {
                 .narrow(1, starts[i], lh * lw)?
                 .transpose(1, 2)?
                 .reshape((bs, e, lh, lw))?;
-            outs.push(fusion.forward_t(&Tensor::cat(&[lat, &feat], 1)?, train)?);
+            outs.push(fusion.forward_cat_t(&[lat, &feat], train)?);
         }
         Ok(outs)
     }
