@@ -149,6 +149,17 @@ impl Fixture {
             None => v.to_string(),
         }
     }
+
+    /// The procedural weights a `full_*` file was made with: its metadata's `weight_seed`,
+    /// `weight_overrides` and `weight_scales`.
+    pub fn procedural_weights(&self) -> candle_dprompt::weights::procedural::ProceduralWeights {
+        candle_dprompt::weights::procedural::ProceduralWeights::from_metadata_json(
+            self.meta("weight_seed"),
+            self.metadata.get("weight_overrides"),
+            self.metadata.get("weight_scales"),
+        )
+        .unwrap_or_else(|e| panic!("{}: procedural weights: {e}", self.name()))
+    }
 }
 
 /// A named tolerance: `|a - e| <= abs + rel * |e|` elementwise.
@@ -220,6 +231,22 @@ pub fn assert_close(name: &str, actual: &Tensor, expected: &Tensor, tol: Toleran
             e[i]
         );
     }
+}
+
+/// `(max |a - e|, max |a - e| / (1 + |e|))`, for report lines.
+pub fn max_errors(actual: &Tensor, expected: &Tensor) -> (f64, f64) {
+    let (a, e) = (to_vec_f64(actual), to_vec_f64(expected));
+    a.iter().zip(&e).fold((0f64, 0f64), |(m, r), (x, y)| {
+        let d = (x - y).abs();
+        (m.max(d), r.max(d / (1.0 + y.abs())))
+    })
+}
+
+/// Prints `name`'s errors (see [`max_errors`]), then [`assert_close`].
+pub fn report_close(name: &str, actual: &Tensor, expected: &Tensor, tol: Tolerance) {
+    let (abs, rel) = max_errors(actual, expected);
+    println!("{name}: max abs err {abs:.3e}, max err/(1+|ref|) {rel:.3e}");
+    assert_close(name, actual, expected, tol);
 }
 
 /// A tensor's values flattened to f64 (any dtype, any layout).
@@ -343,3 +370,4 @@ impl ProjectedLoss {
 pub mod dprompt_cli;
 /// Dataset layouts made of the real frames of `../shared/data`.
 pub mod layouts;
+pub mod official;

@@ -19,6 +19,7 @@ use candle_dprompt::ops::propagation::PropagationOrder;
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
+use dprompt_tests::official::state_dict_rows;
 use dprompt_tests::{assert_close, fixture_files, reference_dir, to_vec_f64, Fixture, Tolerance};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -94,28 +95,14 @@ fn fixture_config(fx: &Fixture) -> DepthPromptConfig {
 }
 
 fn weights_of(fx: &Fixture) -> ProceduralWeights {
-    ProceduralWeights::from_metadata_json(
-        fx.meta("weight_seed"),
-        fx.metadata.get("weight_overrides"),
-        fx.metadata.get("weight_scales"),
-    )
-    .unwrap_or_else(|e| panic!("{}: weights: {e}", fx.name()))
+    fx.procedural_weights()
 }
 
 /// The official state_dict rows: key -> shape.
 fn official_keys() -> BTreeMap<String, Vec<usize>> {
-    let text = std::fs::read_to_string(reference_dir().join("state_dict_nyu.tsv")).expect("tsv");
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let f: Vec<&str> = l.split('\t').collect();
-            let shape = if f[1] == "scalar" {
-                Vec::new()
-            } else {
-                f[1].split('x').map(|d| d.parse().expect("dim")).collect()
-            };
-            (f[0].to_string(), shape)
-        })
+    state_dict_rows("state_dict_nyu.tsv")
+        .into_iter()
+        .map(|r| (r.key, r.shape))
         .collect()
 }
 

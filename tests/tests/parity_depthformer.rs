@@ -15,30 +15,16 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use candle_core::{DType, Device, Shape, Tensor};
+use candle_core::{DType, Device};
 use candle_dprompt::foundation::depthformer::{DepthFormer, DepthFormerConfig};
 use candle_dprompt::foundation::Foundation;
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::weights::recording::RecordingBackend;
-use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
+use dprompt_tests::official::{official_keys, BroadcastZeros};
+use dprompt_tests::report_close;
 use dprompt_tests::BiasVars;
-use dprompt_tests::{assert_close, fixture_files, reference_dir, to_vec_f64, Fixture, Tolerance};
-
-/// Max abs error and max of `|a - e| / (1 + |e|)`, for the report lines.
-fn errors(actual: &Tensor, expected: &Tensor) -> (f64, f64) {
-    let (a, e) = (to_vec_f64(actual), to_vec_f64(expected));
-    a.iter().zip(&e).fold((0f64, 0f64), |(m, r), (x, y)| {
-        let d = (x - y).abs();
-        (m.max(d), r.max(d / (1.0 + y.abs())))
-    })
-}
-
-fn check(name: &str, actual: &Tensor, expected: &Tensor, tol: Tolerance) {
-    assert_close(name, actual, expected, tol);
-    let (abs, rel) = errors(actual, expected);
-    println!("{name}: max abs err {abs:.3e}, max err/(1+|ref|) {rel:.3e}");
-}
+use dprompt_tests::{assert_close, fixture_files, to_vec_f64, Fixture, Tolerance};
 
 /// The official foundation with the file's `max_depth`.
 fn fixture_config(f: &Fixture) -> DepthFormerConfig {
@@ -53,12 +39,7 @@ fn full_depthformer_over_procedural_weights_matches_fixtures() -> candle_core::R
     for path in fixture_files("full_") {
         let f = Fixture::load(&path);
         let name = f.name();
-        let weights = ProceduralWeights::from_metadata_json(
-            f.meta("weight_seed"),
-            f.metadata.get("weight_overrides"),
-            f.metadata.get("weight_scales"),
-        )
-        .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let weights = f.procedural_weights();
         let start = Instant::now();
         let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
         let model = DepthFormer::new(&fixture_config(&f), vb)?;
@@ -75,11 +56,11 @@ fn full_depthformer_over_procedural_weights_matches_fixtures() -> candle_core::R
             assert_eq!(maps.len(), 5, "{name}: {part}");
             for (i, t) in maps.iter().enumerate() {
                 let key = format!("{part}.out{i}");
-                check(&format!("{name}: {key}"), t, &f.get(&key, DType::F32), tol);
+                report_close(&format!("{name}: {key}"), t, &f.get(&key, DType::F32), tol);
             }
         }
         let want = f.get("decode_head.out", DType::F32);
-        check(&format!("{name}: decode_head.out"), &out.depth, &want, tol);
+        report_close(&format!("{name}: decode_head.out"), &out.depth, &want, tol);
 
         // The trait's view is the same computation.
         let fo = Foundation::forward_t(&model, &rgb, false)?;
@@ -101,61 +82,7 @@ fn full_depthformer_over_procedural_weights_matches_fixtures() -> candle_core::R
     Ok(())
 }
 
-/// Serves a stride-0 broadcast zero of any shape: building a model costs no memory.
-struct BroadcastZeros;
-
-impl SimpleBackend for BroadcastZeros {
-    fn get(
-        &self,
-        s: Shape,
-        _: &str,
-        _: candle_nn::Init,
-        dtype: DType,
-        dev: &Device,
-    ) -> candle_core::Result<Tensor> {
-        Tensor::zeros((), dtype, dev)?.broadcast_as(s)
-    }
-    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
-        candle_core::bail!("BroadcastZeros: '{name}' without a shape")
-    }
-    fn contains_tensor(&self, _: &str) -> bool {
-        true
-    }
-}
-
 const PARTS: [&str; 3] = ["backbone.", "neck.", "decode_head."];
-
-/// `(shape, trainable)` of every foundation row of the official NYU state_dict, less the
-/// keys the port does not load.
-fn official_foundation_keys() -> BTreeMap<String, (Vec<usize>, bool)> {
-    let tsv = reference_dir().join("state_dict_nyu.tsv");
-    let text = std::fs::read_to_string(&tsv)
-        .unwrap_or_else(|e| panic!("cannot read {}: {e}", tsv.display()));
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().expect("header").split('\t').collect();
-    let col = |n: &str| {
-        header
-            .iter()
-            .position(|h| *h == n)
-            .unwrap_or_else(|| panic!("{}: no column '{n}'", tsv.display()))
-    };
-    let (k, s, t) = (col("key"), col("shape"), col("trainable"));
-    lines
-        .map(|l| l.split('\t').collect::<Vec<_>>())
-        .filter(|r| PARTS.iter().any(|p| r[k].starts_with(p)))
-        .filter(|r| {
-            !r[k].ends_with(".num_batches_tracked") && !r[k].ends_with("relative_position_index")
-        })
-        .map(|r| {
-            let shape = r[s]
-                .split('x')
-                .filter(|d| !d.is_empty())
-                .map(|d| d.parse().expect("shape dim"))
-                .collect();
-            (r[k].to_string(), (shape, r[t] == "yes"))
-        })
-        .collect()
-}
 
 /// The official foundation built over zeros, and the variables it asked for.
 fn requested_official() -> candle_core::Result<(DepthFormer, BTreeMap<String, Vec<usize>>)> {
@@ -182,7 +109,9 @@ fn bias_tuned_values(
 
 #[test]
 fn requested_variables_are_the_official_foundation_keys() -> candle_core::Result<()> {
-    let official = official_foundation_keys();
+    let official = official_keys(|k| {
+        PARTS.iter().any(|p| k.starts_with(p)) && !k.ends_with("relative_position_index")
+    });
     let (model, ours) = requested_official()?;
     let missing: Vec<_> = official.keys().filter(|k| !ours.contains_key(*k)).collect();
     let extra: Vec<_> = ours.keys().filter(|k| !official.contains_key(*k)).collect();

@@ -14,29 +14,15 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use candle_core::{DType, Device, Shape, Tensor, Var};
+use candle_core::{DType, Device, Tensor, Var};
 use candle_dprompt::foundation::depthformer::head::{DenseDepthHead, HeadConfig};
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::weights::recording::RecordingBackend;
-use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
+use dprompt_tests::official::{official_keys, BroadcastZeros};
+use dprompt_tests::report_close;
 use dprompt_tests::BiasVars;
-use dprompt_tests::{assert_close, fixture_files, reference_dir, to_vec_f64, Fixture, Tolerance};
-
-/// Max abs error and max of `|a - e| / (1 + |e|)`, for the report lines.
-fn errors(actual: &Tensor, expected: &Tensor) -> (f64, f64) {
-    let (a, e) = (to_vec_f64(actual), to_vec_f64(expected));
-    a.iter().zip(&e).fold((0f64, 0f64), |(m, r), (x, y)| {
-        let d = (x - y).abs();
-        (m.max(d), r.max(d / (1.0 + y.abs())))
-    })
-}
-
-fn check(name: &str, actual: &Tensor, expected: &Tensor, tol: Tolerance) {
-    assert_close(name, actual, expected, tol);
-    let (abs, rel) = errors(actual, expected);
-    println!("{name}: max abs err {abs:.3e}, max err/(1+|ref|) {rel:.3e}");
-}
+use dprompt_tests::{fixture_files, to_vec_f64, Fixture, Tolerance};
 
 fn meta_array(f: &Fixture, key: &str) -> [usize; 5] {
     serde_json::from_value(f.meta(key).clone())
@@ -67,7 +53,7 @@ fn head_small_matches_fixtures() -> candle_core::Result<()> {
         let want = f.get("out", DType::F32);
         for train in [false, true] {
             let out = head.forward_t(&ins, train)?;
-            check(
+            report_close(
                 &format!("{name}: out (train {train})"),
                 &out,
                 &want,
@@ -101,12 +87,7 @@ fn official_head_over_procedural_weights_matches_full_fixtures() -> candle_core:
     for path in fixture_files("full_") {
         let f = Fixture::load(&path);
         let name = f.name();
-        let weights = ProceduralWeights::from_metadata_json(
-            f.meta("weight_seed"),
-            f.metadata.get("weight_overrides"),
-            f.metadata.get("weight_scales"),
-        )
-        .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let weights = f.procedural_weights();
         let start = Instant::now();
         let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
         let head = DenseDepthHead::new(&HeadConfig::official(), vb.pp("decode_head"))?;
@@ -121,7 +102,7 @@ fn official_head_over_procedural_weights_matches_full_fixtures() -> candle_core:
             (start.elapsed() - built).as_secs_f64()
         );
         let want = f.get("decode_head.out", DType::F32);
-        check(
+        report_close(
             &format!("{name}: decode_head.out"),
             &out,
             &want,
@@ -131,59 +112,9 @@ fn official_head_over_procedural_weights_matches_full_fixtures() -> candle_core:
     Ok(())
 }
 
-/// Serves a stride-0 broadcast zero of any shape: building a model costs no memory.
-struct BroadcastZeros;
-
-impl SimpleBackend for BroadcastZeros {
-    fn get(
-        &self,
-        s: Shape,
-        _: &str,
-        _: candle_nn::Init,
-        dtype: DType,
-        dev: &Device,
-    ) -> candle_core::Result<Tensor> {
-        Tensor::zeros((), dtype, dev)?.broadcast_as(s)
-    }
-    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
-        candle_core::bail!("BroadcastZeros: '{name}' without a shape")
-    }
-    fn contains_tensor(&self, _: &str) -> bool {
-        true
-    }
-}
-
-/// `(shape, trainable)` of every row of the official NYU state_dict under `prefix`.
-fn official_keys(prefix: &str) -> BTreeMap<String, (Vec<usize>, bool)> {
-    let tsv = reference_dir().join("state_dict_nyu.tsv");
-    let text = std::fs::read_to_string(&tsv)
-        .unwrap_or_else(|e| panic!("cannot read {}: {e}", tsv.display()));
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().expect("header").split('\t').collect();
-    let col = |n: &str| {
-        header
-            .iter()
-            .position(|h| *h == n)
-            .unwrap_or_else(|| panic!("{}: no column '{n}'", tsv.display()))
-    };
-    let (k, s, t) = (col("key"), col("shape"), col("trainable"));
-    lines
-        .map(|l| l.split('\t').collect::<Vec<_>>())
-        .filter(|r| r[k].starts_with(prefix))
-        .map(|r| {
-            let shape = r[s]
-                .split('x')
-                .filter(|d| !d.is_empty())
-                .map(|d| d.parse().expect("shape dim"))
-                .collect();
-            (r[k].to_string(), (shape, r[t] == "yes"))
-        })
-        .collect()
-}
-
 #[test]
 fn requested_variables_are_the_official_head_keys() -> candle_core::Result<()> {
-    let official = official_keys("decode_head.");
+    let official = official_keys(|k| k.starts_with("decode_head."));
     assert!(!official.is_empty(), "no decode_head rows");
     let (vb, log) = RecordingBackend::var_builder(BroadcastZeros, DType::F32, &Device::Cpu);
     DenseDepthHead::new(&HeadConfig::official(), vb.pp("decode_head"))?;

@@ -120,12 +120,7 @@ fn fixture_foundation(fx: &Fixture, copies: usize) -> FixtureFoundation {
 }
 
 fn build(fx: &Fixture, cfg: &DepthPromptConfig) -> DepthPrompting {
-    let weights = ProceduralWeights::from_metadata_json(
-        fx.meta("weight_seed"),
-        fx.metadata.get("weight_overrides"),
-        fx.metadata.get("weight_scales"),
-    )
-    .unwrap_or_else(|e| panic!("{}: weights: {e}", fx.name()));
+    let weights = fx.procedural_weights();
     let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
     DepthPrompting::with_foundation(Box::new(fixture_foundation(fx, 1)), cfg, vb)
         .unwrap_or_else(|e| panic!("{}: build: {e}", fx.name()))
@@ -516,12 +511,7 @@ fn official_model_from_rgb_matches_every_full_fixture() {
         let mut df = DepthFormerConfig::official_nyu();
         (df.min_depth, df.max_depth) = depth_range(&fx);
         cfg.foundation = FoundationConfig::from_depthformer(df);
-        let weights = ProceduralWeights::from_metadata_json(
-            fx.meta("weight_seed"),
-            fx.metadata.get("weight_overrides"),
-            fx.metadata.get("weight_scales"),
-        )
-        .unwrap_or_else(|e| panic!("{n}: weights: {e}"));
+        let weights = fx.procedural_weights();
         let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
         let model = DepthPrompting::new(&cfg, vb).unwrap_or_else(|e| panic!("{n}: build: {e}"));
         let rgb = fx.get("rgb", DType::F32);

@@ -17,30 +17,16 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use candle_core::{DType, Device, Shape, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_dprompt::foundation::depthformer::neck::{HahiNeck, NeckConfig};
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::weights::recording::RecordingBackend;
-use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
+use dprompt_tests::official::{official_keys, BroadcastZeros};
 use dprompt_tests::uniform;
-use dprompt_tests::{assert_close, fixture_files, reference_dir, to_vec_f64, Fixture, Tolerance};
+use dprompt_tests::{fixture_files, to_vec_f64, Fixture, Tolerance};
+use dprompt_tests::{max_errors, report_close};
 use dprompt_tests::{BiasVars, ProjectedLoss};
-
-/// Max abs error and max of `|a - e| / (1 + |e|)`, for the report lines.
-fn errors(actual: &Tensor, expected: &Tensor) -> (f64, f64) {
-    let (a, e) = (to_vec_f64(actual), to_vec_f64(expected));
-    a.iter().zip(&e).fold((0f64, 0f64), |(m, r), (x, y)| {
-        let d = (x - y).abs();
-        (m.max(d), r.max(d / (1.0 + y.abs())))
-    })
-}
-
-fn check(name: &str, actual: &Tensor, expected: &Tensor, tol: Tolerance) {
-    let (abs, rel) = errors(actual, expected);
-    println!("{name}: max abs err {abs:.3e}, max err/(1+|ref|) {rel:.3e}");
-    assert_close(name, actual, expected, tol);
-}
 
 fn meta_array(f: &Fixture, key: &str) -> [usize; 5] {
     serde_json::from_value(f.meta(key).clone())
@@ -87,7 +73,7 @@ fn neck_small_matches_fixtures() -> candle_core::Result<()> {
         assert_eq!(outs.len(), 5);
         for (i, out) in outs.iter().enumerate() {
             let want = f.get(&format!("out{i}"), DType::F32);
-            check(&format!("{name}: out{i}"), out, &want, NECK_F32);
+            report_close(&format!("{name}: out{i}"), out, &want, NECK_F32);
         }
         // The same weights in f64 land on the f32 reference too (a check that nothing in
         // the f32 path, e.g. the fast conv, hides an error behind its rounding).
@@ -98,7 +84,7 @@ fn neck_small_matches_fixtures() -> candle_core::Result<()> {
             .collect();
         for (i, out) in neck64.forward_t(&ins64, false)?.iter().enumerate() {
             let want = f.get(&format!("out{i}"), DType::F32);
-            check(&format!("{name}: out{i} (f64)"), out, &want, NECK_F32);
+            report_close(&format!("{name}: out{i} (f64)"), out, &want, NECK_F32);
         }
     }
     Ok(())
@@ -109,12 +95,7 @@ fn full_neck_over_procedural_weights_matches_fixtures() -> candle_core::Result<(
     for path in fixture_files("full_") {
         let f = Fixture::load(&path);
         let name = f.name();
-        let weights = ProceduralWeights::from_metadata_json(
-            f.meta("weight_seed"),
-            f.metadata.get("weight_overrides"),
-            f.metadata.get("weight_scales"),
-        )
-        .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let weights = f.procedural_weights();
         let start = Instant::now();
         let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
         let neck = HahiNeck::new(&NeckConfig::official(), vb.pp("neck"))?;
@@ -130,7 +111,7 @@ fn full_neck_over_procedural_weights_matches_fixtures() -> candle_core::Result<(
         );
         for (i, out) in outs.iter().enumerate() {
             let want = f.get(&format!("neck.out{i}"), DType::F32);
-            check(&format!("{name}: neck.out{i}"), out, &want, NECK_F32);
+            report_close(&format!("{name}: neck.out{i}"), out, &want, NECK_F32);
         }
     }
     Ok(())
@@ -169,7 +150,7 @@ fn train_mode_normalises_with_batch_statistics_and_updates_running_ones() -> can
         let outs = neck.forward_t(&ins, false)?;
         for (i, out) in outs.iter().enumerate() {
             let want = f.get(&format!("out{i}"), DType::F32);
-            check(
+            report_close(
                 &format!("{name}: out{i} (Var parameters)"),
                 out,
                 &want,
@@ -190,13 +171,13 @@ fn train_mode_normalises_with_batch_statistics_and_updates_running_ones() -> can
         let train_outs = neck.forward_t(&ins, true)?;
         let after = var_value(&map, key);
         let want = ((&before * 0.9)? + (&batch_mean * 0.1)?)?;
-        check(
+        report_close(
             &format!("{name}: {key} after one train step"),
             &after,
             &want,
             Tolerance::SINGLE_OP_F32,
         );
-        let moved = errors(&after, &before).0;
+        let moved = max_errors(&after, &before).0;
         assert!(
             moved > 1e-4,
             "{name}: running mean did not move ({moved:e})"
@@ -208,67 +189,16 @@ fn train_mode_normalises_with_batch_statistics_and_updates_running_ones() -> can
                 v.iter().all(|x| x.is_finite()),
                 "{name}: train out{i} not finite"
             );
-            let diff = errors(t, e).0;
+            let diff = max_errors(t, e).0;
             assert!(diff > 1e-3, "{name}: train out{i} equals eval ({diff:e})");
         }
     }
     Ok(())
 }
 
-/// Serves a stride-0 broadcast zero of any shape: building a model costs no memory.
-struct BroadcastZeros;
-
-impl SimpleBackend for BroadcastZeros {
-    fn get(
-        &self,
-        s: Shape,
-        _: &str,
-        _: candle_nn::Init,
-        dtype: DType,
-        dev: &Device,
-    ) -> candle_core::Result<Tensor> {
-        Tensor::zeros((), dtype, dev)?.broadcast_as(s)
-    }
-    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
-        candle_core::bail!("BroadcastZeros: '{name}' without a shape")
-    }
-    fn contains_tensor(&self, _: &str) -> bool {
-        true
-    }
-}
-
-/// `(shape, trainable)` of every `neck.*` row of the official NYU state_dict, less
-/// `num_batches_tracked`.
-fn official_neck_keys() -> BTreeMap<String, (Vec<usize>, bool)> {
-    let tsv = reference_dir().join("state_dict_nyu.tsv");
-    let text = std::fs::read_to_string(&tsv)
-        .unwrap_or_else(|e| panic!("cannot read {}: {e}", tsv.display()));
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().expect("header").split('\t').collect();
-    let col = |n: &str| {
-        header
-            .iter()
-            .position(|h| *h == n)
-            .unwrap_or_else(|| panic!("{}: no column '{n}'", tsv.display()))
-    };
-    let (k, s, t) = (col("key"), col("shape"), col("trainable"));
-    lines
-        .map(|l| l.split('\t').collect::<Vec<_>>())
-        .filter(|r| r[k].starts_with("neck.") && !r[k].ends_with(".num_batches_tracked"))
-        .map(|r| {
-            let shape = r[s]
-                .split('x')
-                .filter(|d| !d.is_empty() && *d != "scalar")
-                .map(|d| d.parse().expect("shape dim"))
-                .collect();
-            (r[k].to_string(), (shape, r[t] == "yes"))
-        })
-        .collect()
-}
-
 #[test]
 fn requested_variables_are_the_official_neck_keys() -> candle_core::Result<()> {
-    let official = official_neck_keys();
+    let official = official_keys(|k| k.starts_with("neck."));
     assert!(
         !official.is_empty(),
         "no neck rows in the state_dict listing"

@@ -13,20 +13,12 @@ use candle_dprompt::prompt::DepthPrompt;
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::weights::recording::RecordingBackend;
 use candle_nn::{VarBuilder, VarMap};
-use dprompt_tests::{assert_close, fixture_files, reference_dir, to_vec_f64, Fixture, Tolerance};
+use dprompt_tests::max_errors;
+use dprompt_tests::official::official_keys;
+use dprompt_tests::{assert_close, fixture_files, to_vec_f64, Fixture, Tolerance};
 
 /// Full-model tensors (fixtures README: about 1e-3 relative; activations reach a few hundred).
 const TOL: Tolerance = Tolerance::CHAIN_F32;
-
-/// max |a - e| and max |a - e| / (1 + |e|).
-fn max_errors(actual: &Tensor, expected: &Tensor) -> (f64, f64) {
-    let a = to_vec_f64(actual);
-    let e = to_vec_f64(expected);
-    a.iter().zip(&e).fold((0f64, 0f64), |(ma, mr), (x, y)| {
-        let d = (x - y).abs();
-        (ma.max(d), mr.max(d / (1.0 + y.abs())))
-    })
-}
 
 /// The model config of a fixture: the official branch, image channels from the stored neck
 /// maps, k and the confidence head from the metadata.
@@ -45,12 +37,7 @@ fn fixture_config(fx: &Fixture) -> DepthPromptConfig {
 }
 
 fn fixture_weights(fx: &Fixture) -> ProceduralWeights {
-    ProceduralWeights::from_metadata_json(
-        fx.meta("weight_seed"),
-        fx.metadata.get("weight_overrides"),
-        fx.metadata.get("weight_scales"),
-    )
-    .unwrap_or_else(|e| panic!("{}: weights: {e}", fx.name()))
+    fx.procedural_weights()
 }
 
 /// The branch of `fx` over its procedural weights.
@@ -243,47 +230,13 @@ fn sizes_that_are_not_multiples_of_32_give_the_reference_crops() {
     }
 }
 
-/// The prompt-branch rows of the official state_dict (not backbone/neck/decode_head), without
-/// `num_batches_tracked`: key -> (shape, trainable).
-fn official_prompt_rows() -> BTreeMap<String, (Vec<usize>, bool)> {
-    let tsv = reference_dir().join("state_dict_nyu.tsv");
-    let text = std::fs::read_to_string(&tsv)
-        .unwrap_or_else(|e| panic!("cannot read {}: {e}", tsv.display()));
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let header: Vec<&str> = lines.next().unwrap_or_default().split('\t').collect();
-    let col = |name: &str| {
-        header
-            .iter()
-            .position(|h| *h == name)
-            .unwrap_or_else(|| panic!("{}: no column '{name}'", tsv.display()))
-    };
-    let (ck, cs, ct) = (col("key"), col("shape"), col("trainable"));
-    let mut rows = BTreeMap::new();
-    for line in lines {
-        let f: Vec<&str> = line.split('\t').collect();
-        let key = f[ck];
-        if ["backbone.", "neck.", "decode_head."]
-            .iter()
-            .any(|p| key.starts_with(p))
-            || key.ends_with("num_batches_tracked")
-        {
-            continue;
-        }
-        let shape: Vec<usize> = match f[cs] {
-            "scalar" => vec![],
-            s => s
-                .split('x')
-                .map(|d| d.parse().unwrap_or_else(|e| panic!("{line}: {e}")))
-                .collect(),
-        };
-        rows.insert(key.to_string(), (shape, f[ct] == "yes"));
-    }
-    rows
-}
-
 #[test]
 fn requested_variables_are_the_official_prompt_keys() {
-    let official = official_prompt_rows();
+    let official = official_keys(|k| {
+        !["backbone.", "neck.", "decode_head."]
+            .iter()
+            .any(|p| k.starts_with(p))
+    });
     assert_eq!(official.len(), 226, "prompt rows of state_dict_nyu.tsv");
     let (vb, log) =
         RecordingBackend::var_builder(ProceduralWeights::fixtures(1001), DType::F32, &Device::Cpu);
@@ -329,7 +282,11 @@ fn requested_variables_are_the_official_prompt_keys() {
 
 #[test]
 fn trainable_vars_are_the_official_trainable_rows() {
-    let official = official_prompt_rows();
+    let official = official_keys(|k| {
+        !["backbone.", "neck.", "decode_head."]
+            .iter()
+            .any(|p| k.starts_with(p))
+    });
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let branch = DepthPrompt::new(&DepthPromptConfig::nyu(), vb).expect("build");
@@ -362,13 +319,17 @@ fn trainable_vars_are_the_official_trainable_rows() {
 /// Every official prompt tensor, generated, in a plain map (the safetensors-like backend).
 fn official_tensors() -> HashMap<String, Tensor> {
     let w = ProceduralWeights::fixtures(1001);
-    official_prompt_rows()
-        .into_iter()
-        .map(|(k, (s, _))| {
-            let t = w.tensor(&k, &s, &Device::Cpu).expect("generate");
-            (k, t)
-        })
-        .collect()
+    official_keys(|k| {
+        !["backbone.", "neck.", "decode_head."]
+            .iter()
+            .any(|p| k.starts_with(p))
+    })
+    .into_iter()
+    .map(|(k, (s, _))| {
+        let t = w.tensor(&k, &s, &Device::Cpu).expect("generate");
+        (k, t)
+    })
+    .collect()
 }
 
 #[test]
@@ -434,7 +395,11 @@ fn resnet34_initialiser_sets_conv2_to_conv5() {
     // layer1..layer4, plus stem, fc and num_batches_tracked entries.
     let w = ProceduralWeights::bare(42);
     let mut state = HashMap::new();
-    for (k, (s, _)) in official_prompt_rows() {
+    for (k, (s, _)) in official_keys(|k| {
+        !["backbone.", "neck.", "decode_head."]
+            .iter()
+            .any(|p| k.starts_with(p))
+    }) {
         if let Some(rk) = candle_dprompt::prompt::resnet_init::resnet_key(&k) {
             state.insert(rk.clone(), w.tensor(&rk, &s, &dev).expect("gen"));
         }

@@ -21,7 +21,7 @@ use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use candle_core::{DType, Device, Module, Shape, Tensor};
+use candle_core::{DType, Device, Module, Tensor};
 use candle_dprompt::foundation::depthformer::swin::block::{BlockConfig, SwinBlock};
 use candle_dprompt::foundation::depthformer::swin::drop_path::drop_path_rates;
 use candle_dprompt::foundation::depthformer::swin::patch_merging::PatchMerging;
@@ -29,26 +29,12 @@ use candle_dprompt::foundation::depthformer::swin::window::relative_position_ind
 use candle_dprompt::foundation::depthformer::swin::{DepthFormerSwin, SwinConfig};
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::weights::recording::RecordingBackend;
-use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
+use dprompt_tests::official::{official_keys, BroadcastZeros};
+use dprompt_tests::report_close;
 use dprompt_tests::uniform;
-use dprompt_tests::{assert_close, fixture_files, reference_dir, to_vec_f64, Fixture, Tolerance};
+use dprompt_tests::{fixture_files, to_vec_f64, Fixture, Tolerance};
 use dprompt_tests::{BiasVars, ProjectedLoss};
-
-/// Max abs error and max of `|a - e| / (1 + |e|)`, for the report lines.
-fn errors(actual: &Tensor, expected: &Tensor) -> (f64, f64) {
-    let (a, e) = (to_vec_f64(actual), to_vec_f64(expected));
-    a.iter().zip(&e).fold((0f64, 0f64), |(m, r), (x, y)| {
-        let d = (x - y).abs();
-        (m.max(d), r.max(d / (1.0 + y.abs())))
-    })
-}
-
-fn check(name: &str, actual: &Tensor, expected: &Tensor, tol: Tolerance) {
-    assert_close(name, actual, expected, tol);
-    let (abs, rel) = errors(actual, expected);
-    println!("{name}: max abs err {abs:.3e}, max err/(1+|ref|) {rel:.3e}");
-}
 
 fn stored_var_builder(f: &Fixture) -> VarBuilder<'static> {
     VarBuilder::from_tensors(f.tensors.clone(), DType::F32, &Device::Cpu)
@@ -89,11 +75,11 @@ fn swin_blocks_and_patch_merging_match_fixtures() -> candle_core::Result<()> {
         let tol = Tolerance::SINGLE_OP_F32;
         // Each module on the stored input of its step...
         let y0 = plain.forward(&x, (h, w))?;
-        check(&format!("{name}: block_noshift_out"), &y0, &want0, tol);
+        report_close(&format!("{name}: block_noshift_out"), &y0, &want0, tol);
         let y1 = shifted.forward(&want0, (h, w))?;
-        check(&format!("{name}: block_shift_out"), &y1, &want1, tol);
+        report_close(&format!("{name}: block_shift_out"), &y1, &want1, tol);
         let (y2, hw2) = merge.forward(&want1, (h, w))?;
-        check(&format!("{name}: patch_merging_out"), &y2, &want2, tol);
+        report_close(&format!("{name}: patch_merging_out"), &y2, &want2, tol);
         if f.has("patch_merging_out") && f.metadata.contains_key("patch_merging_out_hw") {
             let want_hw: Vec<usize> =
                 serde_json::from_value(f.meta("patch_merging_out_hw").clone())
@@ -102,7 +88,7 @@ fn swin_blocks_and_patch_merging_match_fixtures() -> candle_core::Result<()> {
         }
         // ... and the chain x -> noshift -> shift -> merge.
         let chain = merge.forward(&shifted.forward(&y0, (h, w))?, (h, w))?.0;
-        check(
+        report_close(
             &format!("{name}: chained patch_merging_out"),
             &chain,
             &want2,
@@ -161,7 +147,7 @@ fn backbone_small_matches_fixtures() -> candle_core::Result<()> {
         assert_eq!(outs.len(), 5);
         for (i, out) in outs.iter().enumerate() {
             let want = f.get(&format!("out{i}"), DType::F32);
-            check(
+            report_close(
                 &format!("{name}: out{i}"),
                 out,
                 &want,
@@ -177,12 +163,7 @@ fn full_swin_large_over_procedural_weights_matches_fixtures() -> candle_core::Re
     for path in fixture_files("full_") {
         let f = Fixture::load(&path);
         let name = f.name();
-        let weights = ProceduralWeights::from_metadata_json(
-            f.meta("weight_seed"),
-            f.metadata.get("weight_overrides"),
-            f.metadata.get("weight_scales"),
-        )
-        .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let weights = f.procedural_weights();
         let start = Instant::now();
         let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
         let model = DepthFormerSwin::new(&SwinConfig::large_w7(), vb.pp("backbone"))?;
@@ -196,7 +177,7 @@ fn full_swin_large_over_procedural_weights_matches_fixtures() -> candle_core::Re
         );
         for (i, out) in outs.iter().enumerate() {
             let want = f.get(&format!("backbone.out{i}"), DType::F32);
-            check(
+            report_close(
                 &format!("{name}: backbone.out{i}"),
                 out,
                 &want,
@@ -207,63 +188,10 @@ fn full_swin_large_over_procedural_weights_matches_fixtures() -> candle_core::Re
     Ok(())
 }
 
-/// Serves a stride-0 broadcast zero of any shape: building a model costs no memory.
-struct BroadcastZeros;
-
-impl SimpleBackend for BroadcastZeros {
-    fn get(
-        &self,
-        s: Shape,
-        _: &str,
-        _: candle_nn::Init,
-        dtype: DType,
-        dev: &Device,
-    ) -> candle_core::Result<Tensor> {
-        Tensor::zeros((), dtype, dev)?.broadcast_as(s)
-    }
-    fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
-        candle_core::bail!("BroadcastZeros: '{name}' without a shape")
-    }
-    fn contains_tensor(&self, _: &str) -> bool {
-        true
-    }
-}
-
-/// `(shape, trainable)` of every `backbone.*` row of the official NYU state_dict, less the
-/// keys the port does not load.
-fn official_backbone_keys() -> BTreeMap<String, (Vec<usize>, bool)> {
-    let tsv = reference_dir().join("state_dict_nyu.tsv");
-    let text = std::fs::read_to_string(&tsv)
-        .unwrap_or_else(|e| panic!("cannot read {}: {e}", tsv.display()));
-    let mut lines = text.lines();
-    let header: Vec<&str> = lines.next().expect("header").split('\t').collect();
-    let col = |n: &str| {
-        header
-            .iter()
-            .position(|h| *h == n)
-            .unwrap_or_else(|| panic!("{}: no column '{n}'", tsv.display()))
-    };
-    let (k, s, t) = (col("key"), col("shape"), col("trainable"));
-    lines
-        .map(|l| l.split('\t').collect::<Vec<_>>())
-        .filter(|r| r[k].starts_with("backbone."))
-        .filter(|r| {
-            !r[k].ends_with(".num_batches_tracked") && !r[k].ends_with("relative_position_index")
-        })
-        .map(|r| {
-            let shape = r[s]
-                .split('x')
-                .filter(|d| !d.is_empty())
-                .map(|d| d.parse().expect("shape dim"))
-                .collect();
-            (r[k].to_string(), (shape, r[t] == "yes"))
-        })
-        .collect()
-}
-
 #[test]
 fn requested_variables_are_the_official_backbone_keys() -> candle_core::Result<()> {
-    let official = official_backbone_keys();
+    let official =
+        official_keys(|k| k.starts_with("backbone.") && !k.ends_with("relative_position_index"));
     let (vb, log) = RecordingBackend::var_builder(BroadcastZeros, DType::F32, &Device::Cpu);
     DepthFormerSwin::new(&SwinConfig::large_w7(), vb.pp("backbone"))?;
     let req = log.requests();

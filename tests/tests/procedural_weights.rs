@@ -13,6 +13,7 @@ use std::time::{Duration, Instant};
 use candle_core::{DType, Device, Tensor};
 use candle_dprompt::weights::procedural::{ProceduralWeights, Values};
 use candle_dprompt::weights::recording::RecordingBackend;
+use dprompt_tests::official::state_dict_rows;
 use dprompt_tests::{fixtures_dir, reference_dir, Fixture};
 use serde_json::Value;
 
@@ -237,29 +238,10 @@ fn available_cores() -> usize {
 fn check_keys_are_the_official_state_dict() {
     let check = load_check();
     let tsv = reference_dir().join("state_dict_nyu.tsv");
-    let text = std::fs::read_to_string(&tsv)
-        .unwrap_or_else(|e| panic!("cannot read {}: {e}", tsv.display()));
-    let mut lines = text.lines().filter(|l| !l.trim().is_empty());
-    let header: Vec<&str> = lines.next().unwrap_or_default().split('\t').collect();
-    let col = |name: &str| {
-        header
-            .iter()
-            .position(|h| *h == name)
-            .unwrap_or_else(|| panic!("{}: no column '{name}'", tsv.display()))
-    };
-    let (ck, cs, cd) = (col("key"), col("shape"), col("dtype"));
-    let mut official = BTreeMap::new();
-    for line in lines {
-        let f: Vec<&str> = line.split('\t').collect();
-        let shape: Vec<usize> = match f[cs] {
-            "scalar" => vec![],
-            s => s
-                .split('x')
-                .map(|d| d.parse().unwrap_or_else(|e| panic!("{line}: {e}")))
-                .collect(),
-        };
-        official.insert(f[ck].to_string(), (shape, f[cd].to_string()));
-    }
+    let official: BTreeMap<String, (Vec<usize>, String)> = state_dict_rows("state_dict_nyu.tsv")
+        .into_iter()
+        .map(|r| (r.key, (r.shape, r.dtype)))
+        .collect();
     let ours: BTreeMap<String, (Vec<usize>, String)> = check
         .tensors
         .iter()

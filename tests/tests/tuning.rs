@@ -282,18 +282,14 @@ fn trainable_sets_freeze_exactly_what_they_exclude() {
 
 #[test]
 fn the_reference_rule_selects_the_trainable_rows_of_the_official_state_dict() {
-    let path = dprompt_tests::reference_dir().join("state_dict_nyu.tsv");
-    let text = std::fs::read_to_string(&path).expect("state_dict_nyu.tsv");
     let mut numel = 0u64;
     let mut rows = 0;
-    for line in text.lines().skip(1) {
-        let f: Vec<&str> = line.split('\t').collect();
-        let (key, n, trainable, kind) = (f[0], f[3], f[4] == "yes", f[5]);
-        let role = TrainableSet::Reference.role(key);
-        assert_eq!(role == VarRole::Trainable, trainable, "{key}");
-        assert_eq!(role == VarRole::Buffer, kind == "buffer", "{key}");
-        if trainable {
-            numel += n.parse::<u64>().expect("numel");
+    for row in dprompt_tests::official::state_dict_rows("state_dict_nyu.tsv") {
+        let role = TrainableSet::Reference.role(&row.key);
+        assert_eq!(role == VarRole::Trainable, row.trainable, "{}", row.key);
+        assert_eq!(role == VarRole::Buffer, row.kind == "buffer", "{}", row.key);
+        if row.trainable {
+            numel += row.numel;
         }
         rows += 1;
     }
