@@ -26,7 +26,6 @@ mod planes;
 mod scratch;
 mod simd;
 mod transposed;
-mod transposed4;
 mod winograd;
 
 pub use winograd::Variant as WinogradVariant;
@@ -176,23 +175,9 @@ pub struct PreparedConv {
     /// The Winograd variant and weight `G g G^T` (a^2, Cout, Cin), for the 3x3 / stride 1 /
     /// padding 1 convs it serves.
     winograd: Option<Arc<(WinogradVariant, LazyTransform)>>,
-    /// For the stride-2 transposed convs: the tile size and phase weights (25 or 81, Cout,
-    /// Cin).
-    transposed: Option<Arc<(TransposedTile, LazyTransform)>>,
+    /// For the stride-2 transposed convs: the F(2, 2) phase weights (25, Cout, Cin).
+    transposed: Option<Arc<LazyTransform>>,
 }
-
-/// The input tile of the stride-2 transposed convs' Winograd path.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum TransposedTile {
-    /// 2x2 input tiles, F(2, 2) on the odd phases: 25 components per tile (6.25 per input
-    /// pixel), coefficients 0 and 1 only.
-    F2,
-    /// 4x4 input tiles, F(4, 2) on the odd phases: 81 components per tile (5.06 per input
-    /// pixel).
-    #[default]
-    F4,
-}
-
 
 /// A transformed weight (Winograd's `G g G^T`, the transposed conv's phase weights), built
 /// the first time an input with at least `min_tiles` tiles arrives. Smaller inputs run the
@@ -383,8 +368,7 @@ impl PreparedConv {
         if let Geom::TransposedS2K3 { .. } = geom {
             // Exact-coefficient transforms: used under every policy but Off.
             if winograd != Winograd::Off && cin * cout >= WINOGRAD_MIN_CHANNELS {
-                let lazy = LazyTransform::new(TRANSPOSED_MIN_TILES);
-                out.transposed = Some(Arc::new((TransposedTile::default(), lazy)));
+                out.transposed = Some(Arc::new(LazyTransform::new(TRANSPOSED_MIN_TILES)));
             }
         }
         Ok(out)
@@ -404,23 +388,10 @@ impl PreparedConv {
 
     /// The same transposed conv with F(2, 2) whatever the input size (where it has it).
     pub fn always_transposed_winograd(mut self) -> Self {
-        if let Some(t) = &self.transposed {
-            self.transposed = Some(Arc::new((t.0, LazyTransform::new(0))));
+        if self.transposed.is_some() {
+            self.transposed = Some(Arc::new(LazyTransform::new(0)));
         }
         self
-    }
-
-    /// The same transposed conv with the given Winograd tile (where it has that path).
-    pub fn with_transposed_tile(mut self, tile: TransposedTile) -> Self {
-        if let Some(t) = &self.transposed {
-            self.transposed = Some(Arc::new((tile, LazyTransform::new(t.1.min_tiles))));
-        }
-        self
-    }
-
-    /// The Winograd tile this stride-2 transposed conv runs with, if any.
-    pub fn transposed_tile(&self) -> Option<TransposedTile> {
-        self.transposed.as_ref().map(|t| t.0)
     }
 
     /// The same conv with the given Winograd variant whatever the input size (where the conv
@@ -451,9 +422,9 @@ impl PreparedConv {
     /// Floats held by the transformed weights built so far (0 until an input needs them).
     pub fn transformed_floats(&self) -> usize {
         let w = self.winograd.as_ref().filter(|w| w.1.is_built());
-        let t = self.transposed.as_ref().filter(|t| t.1.is_built());
+        let t = self.transposed.as_ref().filter(|t| t.is_built());
         w.and_then(|w| w.1.weight.get().map(Vec::len)).unwrap_or(0)
-            + t.and_then(|t| t.1.weight.get().map(Vec::len)).unwrap_or(0)
+            + t.and_then(|t| t.weight.get().map(Vec::len)).unwrap_or(0)
     }
 
     /// Whether `x` is an input these kernels take: (B, Cin, H, W) f32 on the CPU, at least
@@ -736,9 +707,8 @@ struct ConvOp {
     act: Option<Activation>,
     /// [`winograd::transform_weight`] of the weight input, when that path runs.
     winograd: Option<Arc<(WinogradVariant, LazyTransform)>>,
-    /// [`transposed::transform_weight`] or [`transposed4::transform_weight`] of the weight
-    /// input, when that path runs.
-    transposed: Option<Arc<(TransposedTile, LazyTransform)>>,
+    /// [`transposed::transform_weight`] of the weight input, when that path runs.
+    transposed: Option<Arc<LazyTransform>>,
 }
 
 impl ConvOp {
@@ -771,12 +741,9 @@ impl ConvOp {
             _ => None,
         };
         let phases = match self.transposed.as_deref() {
-            Some((tile, lazy)) => lazy
-                .for_tiles(h.div_ceil(2) * wd.div_ceil(2), || match tile {
-                    TransposedTile::F2 => transposed::transform_weight(w, cout, cin),
-                    TransposedTile::F4 => transposed4::transform_weight(w, cout, cin),
-                })
-                .map(|u| (*tile, u)),
+            Some(lazy) => lazy.for_tiles(h.div_ceil(2) * wd.div_ceil(2), || {
+                transposed::transform_weight(w, cout, cin)
+            }),
             None => None,
         };
         match (self.geom, wino) {
@@ -785,12 +752,7 @@ impl ConvOp {
                 kernels::conv(x, w, cout, k, stride, padding, epi, ys)
             }
             (Geom::TransposedS2K3 { output_padding }, _) => match phases {
-                Some((TransposedTile::F2, u)) => {
-                    transposed::conv_transpose(x, u, cout, output_padding, epi, ys)
-                }
-                Some((TransposedTile::F4, u)) => {
-                    transposed4::conv_transpose(x, u, cout, output_padding, epi, ys)
-                }
+                Some(u) => transposed::conv_transpose(x, u, cout, output_padding, epi, ys),
                 None => kernels::conv_transpose_s2k3(x, w, cout, output_padding, epi, ys),
             },
         }

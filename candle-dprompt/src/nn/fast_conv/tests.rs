@@ -334,9 +334,6 @@ fn transposed_winograd_matches_candle_and_the_direct_phases() -> Result<()> {
         (96, 40, 23, 19, 1),
         (448, 128, 15, 19, 1),
         (64, 32, 24, 25, 0),
-        (40, 24, 13, 6, 1),
-        (40, 24, 6, 13, 0),
-        (33, 17, 17, 23, 1),
     ] {
         let x = randn(0f32, 1.0, (2, cin, h, w), &dev)?;
         let std = (2.0 / (9.0 * cin as f64)).sqrt();
@@ -351,19 +348,7 @@ fn transposed_winograd_matches_candle_and_the_direct_phases() -> Result<()> {
             act,
         )?;
         for (name, p) in [
-            ("default", p.clone()),
-            (
-                "F(4,2)",
-                p.clone()
-                    .with_transposed_tile(TransposedTile::F4)
-                    .always_transposed_winograd(),
-            ),
-            (
-                "F(2,2)",
-                p.clone()
-                    .with_transposed_tile(TransposedTile::F2)
-                    .always_transposed_winograd(),
-            ),
+            ("F(2,2)", p.clone()),
             ("direct", p.without_transposed_winograd()),
         ] {
             let got = p.forward(&x, act)?;
@@ -409,13 +394,13 @@ fn transformed_weights_are_built_only_for_inputs_that_use_them() -> Result<()> {
     assert_eq!(p.transformed_floats(), 0);
     let got = p.forward(&randn(0f32, 1.0, (1, cin, 24, 24), &dev)?, act)?;
     assert_eq!(got.dims(), [1, cout, 48, 48]);
-    assert_eq!(p.transformed_floats(), 81 * cin * cout);
+    assert_eq!(p.transformed_floats(), 25 * cin * cout);
     Ok(())
 }
 
 /// Reading a cropped channel concatenation in place gives exactly the conv of the copied
 /// concatenation, for every kernel family (Winograd F4 / F2, direct, stride 2, transposed
-/// F(2,2), F(4,2) and phases), parts larger than the last one included.
+/// F(2,2) and phases), parts larger than the last one included.
 #[test]
 fn forward_cat_equals_the_conv_of_the_concatenation() -> Result<()> {
     let dev = Device::Cpu;
@@ -446,17 +431,7 @@ fn forward_cat_equals_the_conv_of_the_concatenation() -> Result<()> {
         ("stride 2", some(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?),
         (
             "transposed F(2,2)",
-            transposed
-                .clone()
-                .with_transposed_tile(TransposedTile::F2)
-                .always_transposed_winograd(),
-        ),
-        (
-            "transposed F(4,2)",
-            transposed
-                .clone()
-                .with_transposed_tile(TransposedTile::F4)
-                .always_transposed_winograd(),
+            transposed.clone().always_transposed_winograd(),
         ),
         (
             "transposed phases",

@@ -289,7 +289,6 @@ pub(super) fn conv_transpose(
         th,
         tw,
         u,
-        min_tiles: super::winograd::MIN_TILES,
     };
     // SAFETY: each transform writes only its channel's V rows / output rows of its block.
     tiles.run(

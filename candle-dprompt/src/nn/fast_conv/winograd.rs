@@ -28,7 +28,7 @@ use super::scratch::with_buffer;
 use super::simd::{multiversion, multiversion_unsafe};
 
 /// Tiles per block at least (gemm efficiency: U[xi] is repacked for every block).
-pub(super) const MIN_TILES: usize = 512;
+const MIN_TILES: usize = 512;
 /// Floats of V + M per block at most, when that still allows MIN_TILES.
 const BLOCK_FLOATS: usize = 512 * 1024;
 
@@ -538,7 +538,6 @@ pub(super) fn conv3x3(
         th,
         tw,
         u,
-        min_tiles: MIN_TILES,
     };
     // SAFETY: the transforms write V rows of their channel / output rows of their channel
     // and block only (the contract `run` relies on).
@@ -570,8 +569,6 @@ pub(super) struct TileGemms<'a> {
     pub tw: usize,
     /// (comps, cout, cin).
     pub u: &'a [f32],
-    /// Tiles per block at least (when the image has them).
-    pub min_tiles: usize,
 }
 
 impl TileGemms<'_> {
@@ -587,7 +584,7 @@ impl TileGemms<'_> {
         assert_eq!(self.u.len(), comps * cout * cin, "winograd: weight size");
         let u = self.u;
         let per_tile = comps * (cin + cout);
-        let want = (BLOCK_FLOATS / per_tile).max(self.min_tiles);
+        let want = (BLOCK_FLOATS / per_tile).max(MIN_TILES);
         let rows = want.div_ceil(tw).clamp(1, th);
         let blocks = th.div_ceil(rows);
         let threads = rayon::current_num_threads();
