@@ -334,6 +334,8 @@ fn transposed_winograd_matches_candle_and_the_direct_phases() -> Result<()> {
         (96, 40, 23, 19, 1),
         (448, 128, 15, 19, 1),
         (64, 32, 24, 25, 0),
+        (40, 24, 13, 6, 1),
+        (33, 17, 6, 13, 0),
     ] {
         let x = randn(0f32, 1.0, (2, cin, h, w), &dev)?;
         let std = (2.0 / (9.0 * cin as f64)).sqrt();
@@ -347,8 +349,10 @@ fn transposed_winograd_matches_candle_and_the_direct_phases() -> Result<()> {
             conv_transpose2d_reference(&x, &wt, Some(&b), 2, 1, op)?,
             act,
         )?;
+        // The default runs F(2,2) only from 128 tiles of 2x2 on: force it on the small ones.
         for (name, p) in [
-            ("F(2,2)", p.clone()),
+            ("default", p.clone()),
+            ("F(2,2)", p.clone().always_transposed_winograd()),
             ("direct", p.without_transposed_winograd()),
         ] {
             let got = p.forward(&x, act)?;

@@ -97,45 +97,75 @@ multiversion! {
     }
 }
 
+// The element loops below each write one slice: with all 25 (or 16) output slices in one
+// loop, LLVM cannot prove them disjoint (slices inside an array carry no `noalias`) and left
+// the loop scalar.
+
+/// `out = a - b`.
+#[inline(always)]
+fn sub(a: &[f32], b: &[f32], out: &mut [f32]) {
+    for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+        *o = x - y;
+    }
+}
+
+/// `out = a + b`.
+#[inline(always)]
+fn add2(a: &[f32], b: &[f32], out: &mut [f32]) {
+    for ((o, &x), &y) in out.iter_mut().zip(a).zip(b) {
+        *o = x + y;
+    }
+}
+
+/// `out = ((a + b) + c) + d`.
+#[inline(always)]
+fn add4(a: &[f32], b: &[f32], c: &[f32], d: &[f32], out: &mut [f32]) {
+    for ((((o, &x), &y), &z), &w) in out.iter_mut().zip(a).zip(b).zip(c).zip(d) {
+        *o = x + y + z + w;
+    }
+}
+
 multiversion! {
     /// The 25 components of one tile row of one channel from its three input rows (split):
-    /// `rows[r] = (even, odd)` of input row `2 ti + r`.
-    fn input_row(rows: [(&[f32], &[f32]); 3], v: [&mut [f32]; COMPS], n: usize) {
+    /// `rows[r] = (even, odd)` of input row `2 ti + r`. `scratch`: 9 n floats.
+    fn input_row(rows: [(&[f32], &[f32]); 3], v: [&mut [f32]; COMPS], n: usize, scratch: &mut [f32]) {
         let [(e0, o0), (e1, o1), (e2, o2)] = rows;
         let (e0n, e1n, e2n) = (&e0[1..=n], &e1[1..=n], &e2[1..=n]);
         let (e0, o0, e1, o1, e2, o2) = (&e0[..n], &o0[..n], &e1[..n], &o1[..n], &e2[..n], &o2[..n]);
         let v = v.map(|s| &mut s[..n]);
-        for j in 0..n {
-            // Per row r: R = (x0, x1) raw, C = (x0 - x1, x1, x2 - x1) columns transformed.
-            let (a0, a1, a2) = (e0[j], o0[j], e0n[j]);
-            let (b0, b1, b2) = (e1[j], o1[j], e1n[j]);
-            let (c0, c1, c2) = (e2[j], o2[j], e2n[j]);
-            let ca = [a0 - a1, a1, a2 - a1];
-            let cb = [b0 - b1, b1, b2 - b1];
-            let cc = [c0 - c1, c1, c2 - c1];
-            // Phase (0,0): rows 0, 1 raw.
-            v[0][j] = a0;
-            v[1][j] = a1;
-            v[2][j] = b0;
-            v[3][j] = b1;
-            // Phase (0,1): rows 0, 1, columns transformed.
-            for s in 0..3 {
-                v[4 + s][j] = ca[s];
-                v[7 + s][j] = cb[s];
-            }
-            // Phase (1,0): rows transformed, columns raw.
-            v[10][j] = a0 - b0;
-            v[11][j] = a1 - b1;
-            v[12][j] = b0;
-            v[13][j] = b1;
-            v[14][j] = c0 - b0;
-            v[15][j] = c1 - b1;
-            // Phase (1,1): both.
-            for t in 0..3 {
-                v[16 + t][j] = ca[t] - cb[t];
-                v[19 + t][j] = cb[t];
-                v[22 + t][j] = cc[t] - cb[t];
-            }
+        // Per row r: C = (x0 - x1, x1, x2 - x1), columns transformed (rows 0, 1, 2 = a, b, c).
+        let (ca, rest) = scratch[..9 * n].split_at_mut(3 * n);
+        let (cb, cc) = rest.split_at_mut(3 * n);
+        for (c, (e, o, en)) in [(&mut *ca, (e0, o0, e0n)), (&mut *cb, (e1, o1, e1n)), (&mut *cc, (e2, o2, e2n))] {
+            let (c0, rest) = c.split_at_mut(n);
+            let (c1, c2) = rest.split_at_mut(n);
+            sub(e, o, c0);
+            c1.copy_from_slice(o);
+            sub(en, o, c2);
+        }
+        let (ca, cb, cc): (&[f32], &[f32], &[f32]) = (ca, cb, cc);
+        // Phase (0,0): rows 0, 1 raw.
+        v[0].copy_from_slice(e0);
+        v[1].copy_from_slice(o0);
+        v[2].copy_from_slice(e1);
+        v[3].copy_from_slice(o1);
+        // Phase (0,1): rows 0, 1, columns transformed.
+        for s in 0..3 {
+            v[4 + s].copy_from_slice(&ca[s * n..(s + 1) * n]);
+            v[7 + s].copy_from_slice(&cb[s * n..(s + 1) * n]);
+        }
+        // Phase (1,0): rows transformed, columns raw.
+        sub(e0, e1, v[10]);
+        sub(o0, o1, v[11]);
+        v[12].copy_from_slice(e1);
+        v[13].copy_from_slice(o1);
+        sub(e2, e1, v[14]);
+        sub(o2, o1, v[15]);
+        // Phase (1,1): both.
+        for t in 0..3 {
+            sub(&ca[t * n..(t + 1) * n], &cb[t * n..(t + 1) * n], v[16 + t]);
+            v[19 + t].copy_from_slice(&cb[t * n..(t + 1) * n]);
+            sub(&cc[t * n..(t + 1) * n], &cb[t * n..(t + 1) * n], v[22 + t]);
         }
     }
 }
@@ -144,21 +174,21 @@ multiversion! {
     /// The 4x4 output blocks of one tile row of one channel as 16 planes `p[r * 4 + q][j]`
     /// (output row `4 ti + r`, column `4 j + q`) from the 25 components `m`.
     fn output_row(m: [&[f32]; COMPS], p: [&mut [f32]; 16], n: usize) {
-        let m = m.map(|s| &s[..n]);
+        let x = m.map(|s| &s[..n]);
         let p = p.map(|s| &mut s[..n]);
-        for j in 0..n {
-            let x: [f32; COMPS] = std::array::from_fn(|k| m[k][j]);
-            for i in 0..2 {
-                for c in 0..2 {
-                    // a = 0, b = 0 / 1; a = 1, b = 0 / 1 (A^T = [1 1 0; 0 1 1]).
-                    p[(2 * i) * 4 + 2 * c][j] = x[i * 2 + c];
-                    p[(2 * i) * 4 + 2 * c + 1][j] = x[4 + i * 3 + c] + x[4 + i * 3 + c + 1];
-                    p[(2 * i + 1) * 4 + 2 * c][j] = x[10 + i * 2 + c] + x[10 + (i + 1) * 2 + c];
-                    p[(2 * i + 1) * 4 + 2 * c + 1][j] = x[16 + i * 3 + c]
-                        + x[16 + i * 3 + c + 1]
-                        + x[16 + (i + 1) * 3 + c]
-                        + x[16 + (i + 1) * 3 + c + 1];
-                }
+        for i in 0..2 {
+            for c in 0..2 {
+                // a = 0, b = 0 / 1; a = 1, b = 0 / 1 (A^T = [1 1 0; 0 1 1]).
+                p[(2 * i) * 4 + 2 * c].copy_from_slice(x[i * 2 + c]);
+                add2(x[4 + i * 3 + c], x[4 + i * 3 + c + 1], p[(2 * i) * 4 + 2 * c + 1]);
+                add2(x[10 + i * 2 + c], x[10 + (i + 1) * 2 + c], p[(2 * i + 1) * 4 + 2 * c]);
+                add4(
+                    x[16 + i * 3 + c],
+                    x[16 + i * 3 + c + 1],
+                    x[16 + (i + 1) * 3 + c],
+                    x[16 + (i + 1) * 3 + c + 1],
+                    p[(2 * i + 1) * 4 + 2 * c + 1],
+                );
             }
         }
     }
@@ -188,6 +218,7 @@ multiversion_unsafe! {
         let seg = tw + 1;
         let (base, stride) = x.plane(ci);
         let mut split_rows = vec![0f32; 6 * seg];
+        let mut scratch = vec![0f32; 9 * tw];
         for ti in 0..rows {
             let r0 = 2 * (i0 + ti);
             for (r, chunk) in split_rows.chunks_exact_mut(2 * seg).enumerate() {
@@ -204,7 +235,7 @@ multiversion_unsafe! {
             let out: [&mut [f32]; COMPS] = std::array::from_fn(|xi| unsafe {
                 std::slice::from_raw_parts_mut(v.0.add((xi * t.cin + ci) * nt + tile0), tw)
             });
-            input_row([row(0), row(1), row(2)], out, tw);
+            input_row([row(0), row(1), row(2)], out, tw, &mut scratch);
         }
     }
 }
