@@ -15,6 +15,7 @@
 use super::{check_inputs, rows, run3, stencil, zeros_par, Dims, Kernel3, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
+use std::mem::MaybeUninit;
 
 /// Where the sparse points are re-imposed relative to each propagation step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -114,6 +115,26 @@ fn split_pack<T: Real>(d: Dims, pack: &[T]) -> (Vec<T>, Vec<T>) {
         keep.extend_from_slice(&pack[(2 * b + 1) * plane..][..plane]);
     }
     (imposed, keep)
+}
+
+/// `row` set to zeros, as initialised values.
+fn zeroed<T: Real>(row: &mut [MaybeUninit<T>]) -> &mut [T] {
+    row.fill(MaybeUninit::new(T::zero()));
+    // SAFETY: every element was just initialised, and `MaybeUninit<T>` has `T`'s layout.
+    unsafe { &mut *(row as *mut [MaybeUninit<T>] as *mut [T]) }
+}
+
+/// `v` as initialised values.
+///
+/// # Safety
+/// Every element of `v` must have been initialised (here: through [`zeroed`]).
+unsafe fn assume_init<T: Real>(v: Vec<MaybeUninit<T>>) -> Vec<T> {
+    let mut v = std::mem::ManuallyDrop::new(v);
+    let (ptr, len, cap) = (v.as_mut_ptr(), v.len(), v.capacity());
+    // SAFETY: all `len` elements are initialised (the caller's contract); the pointer, length
+    // and capacity come from a `Vec` of a type with `T`'s layout and alignment, which is not
+    // dropped (ManuallyDrop).
+    unsafe { Vec::from_raw_parts(ptr.cast::<T>(), len, cap) }
 }
 
 /// `out = a + keep * x`, elementwise.
@@ -554,8 +575,12 @@ impl FusedPropagation {
 
         // The guide gradient, one output row (b, y) per task: its k*k tap rows (about 100 KB at
         // W = 304) stay in L2 while all T steps are accumulated into them.
-        let mut grad_guide = zeros_par(d.b * taps * d.plane());
-        let mut by_row: Vec<Vec<&mut [T]>> =
+        // Left uninitialised here and zeroed row by row inside the tasks, just before the
+        // kernel writes each row (in L1), instead of in a separate pass over its 22 MB.
+        let mut grad_guide: Vec<MaybeUninit<T>> = Vec::with_capacity(d.b * taps * d.plane());
+        // SAFETY: `MaybeUninit` values need no initialisation, and the capacity is the length.
+        unsafe { grad_guide.set_len(d.b * taps * d.plane()) };
+        let mut by_row: Vec<Vec<&mut [MaybeUninit<T>]>> =
             (0..d.b * d.h).map(|_| Vec::with_capacity(taps)).collect();
         for (bt, plane) in grad_guide.chunks_exact_mut(d.plane()).enumerate() {
             let b = bt / taps;
@@ -566,15 +591,17 @@ impl FusedPropagation {
         by_row
             .par_iter_mut()
             .enumerate()
-            .for_each(|(row, tap_rows)| {
+            .for_each(|(row, uninit_rows)| {
                 let (b, y) = (row / d.h, row % d.h);
                 let at = row * w;
+                let mut tap_rows: Vec<&mut [T]> =
+                    uninit_rows.iter_mut().map(|r| zeroed(r)).collect();
                 let q_b = &qs[b * d.plane()..];
                 let in_b = match ptr {
                     true => &res[b * d.plane()..],
                     false => &inputs[b * d.plane()..],
                 };
-                stencil::guide_grad_row(d, tap_rows, q_b, in_b, n, steps, y);
+                stencil::guide_grad_row(d, &mut tap_rows, q_b, in_b, n, steps, y);
                 rows::mul(
                     tap_rows[d.centre()],
                     &q_sum[at..at + w],
@@ -582,6 +609,9 @@ impl FusedPropagation {
                 );
             });
         drop(by_row);
+        // SAFETY: every element was initialised: each row of every tap plane went to exactly
+        // one task, which zeroed it (`zeroed`) before the kernels wrote it.
+        let grad_guide = unsafe { assume_init(grad_guide) };
         let mut grad_depth0 = lam;
         for b in 0..d.b {
             let g_c = &guide[(b * taps + d.centre()) * d.plane()..][..d.plane()];
@@ -805,7 +835,17 @@ mod tests {
         // two in the forward and one in the backward (its guide rows no longer fit the L2
         // budget); T = 5 leaves a shorter last block, and the thread counts give 1, 2 or 3
         // bands per sample (2 or 3 in the two-step forward, 4 to 12 in the one-step backward).
-        for size in [(2, 9, 13, 16, 5), (2, 9, 35, 240, 5), (1, 3, 7, 5, 4)] {
+        // The last three test the edges of the transposed row and of the guide gradient: a
+        // row exactly 2r wide (masked edge tiles), one narrower than 2r and k = 11 (both the
+        // generic per-tap edge paths, k = 11 also the per-tap guide gradient).
+        for size in [
+            (2, 9, 13, 16, 5),
+            (2, 9, 35, 240, 5),
+            (1, 3, 7, 5, 4),
+            (1, 5, 6, 4, 3),
+            (1, 7, 9, 5, 3),
+            (1, 11, 8, 29, 3),
+        ] {
             for order in [
                 PropagationOrder::PropagateThenReimpose,
                 PropagationOrder::ReimposeThenPropagate,

@@ -294,32 +294,102 @@ fn scatter_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
     let hi = scatter_tiles::<T, 16, FUSED>(a, out, hi);
     let hi = scatter_tiles::<T, 8, FUSED>(a, out, hi);
     let hi = scatter_tiles::<T, 4, FUSED>(a, out, hi);
-    // The edges, one column at a time: per column, the taps in the same order as the tiles.
-    for xx in (0..lo).chain(hi..w) {
-        let mut acc = T::zero();
+    let hi = scatter_tiles::<T, 2, FUSED>(a, out, hi);
+    let hi = scatter_tiles::<T, 1, FUSED>(a, out, hi);
+    // The r columns at each edge in one masked tile each, where k has one.
+    let e = (d, q_b, first, guide_b, yy);
+    let edges_done = hi == end
+        && match r {
+            1 => scatter_edges::<T, 1, FUSED>(e, out),
+            2 => scatter_edges::<T, 2, FUSED>(e, out),
+            3 => scatter_edges::<T, 3, FUSED>(e, out),
+            4 => scatter_edges::<T, 4, FUSED>(e, out),
+            _ => false,
+        };
+    if edges_done {
+        return;
+    }
+    // Else per tap on the columns whose source lies inside the row (tap dx reads column
+    // xx + r - dx, the forward's source for tap k-1-dx): every column still sees its taps in
+    // the tiles' order, one fused multiply-add each, from zero.
+    for (a, b) in [(0, lo), (hi, w)] {
+        if a >= b {
+            continue;
+        }
+        let out = &mut out[a..b];
+        out.fill(T::zero());
         for dy in 0..d.k {
             let Some(y) = rows(dy) else {
                 continue;
             };
-            for dx in 0..d.k {
-                // Output column xx reads column xx + r - dx, if inside the row.
-                let Some(x) = (xx + r).checked_sub(dx).filter(|&x| x < w) else {
+            let q_row = &q_b[(y - first) * w..][..w];
+            for dx in (0..d.k).filter(|&dx| dy * d.k + dx != c) {
+                let Some((l, h, x)) = clipped(d, d.k - 1 - dx, a, b) else {
                     continue;
                 };
-                let t = dy * d.k + dx;
-                if t == c {
-                    continue;
-                }
-                let (q, g) = (q_b[(y - first) * w + x], guide_b[t * d.plane() + y * w + x]);
-                acc = if FUSED {
-                    q.mul_add_fused(g, acc)
-                } else {
-                    acc + q * g
-                };
+                let g = &guide_b[(dy * d.k + dx) * d.plane() + y * w + x..][..h - l];
+                fma_slice::<T, FUSED>(&mut out[l - a..h - a], &q_row[x..x + (h - l)], g);
             }
         }
-        out[xx] = acc;
     }
+}
+
+/// The read-only arguments of [`scatter_edges`]: `(d, q_b, first, guide_b, yy)`.
+type EdgeArgs<'a, T> = (Dims, &'a [T], usize, &'a [T], usize);
+
+/// The `R = r` columns at either edge of [`scatter_row`], each edge as one tile of R lanes.
+/// Lane i of the left edge (column i) reads column `i + R - dx`, of the right edge (column
+/// `w - R + i`) column `w + i - dx`; a lane whose column lies outside the row takes `0 * 0`
+/// instead of its tap (an exact no-op), so every column sees the taps in the tiles' order.
+/// The q values come from a zero-padded local copy of the 2R columns at the edge; the guide
+/// is read where the lane's flat index lands (inside the guide, see below) and masked.
+/// Returns false, computing nothing, where the row is too narrow (w < 2R) for this.
+#[inline(always)]
+fn scatter_edges<T: Real, const R: usize, const FUSED: bool>(
+    (d, q_b, first, guide_b, yy): EdgeArgs<'_, T>,
+    out: &mut [T],
+) -> bool {
+    let (w, k, c, plane) = (d.w, d.k, d.centre(), d.plane());
+    if w < 2 * R || d.k != 2 * R + 1 {
+        return false;
+    }
+    for right in [false, true] {
+        let mut acc = [T::zero(); R];
+        // Column x of the row sits at qloc[x - x_lo] (zeros outside the row).
+        let x_lo = if right { w - 2 * R } else { 0 };
+        for dy in 0..k {
+            let Some(y) = d.source_row(yy, k - 1 - dy) else {
+                continue;
+            };
+            let q_row = &q_b[(y - first) * w..][..w];
+            let mut qloc = [[T::zero(); R]; 3];
+            let (q0, q1) = if right { (0, 1) } else { (1, 2) };
+            qloc[q0].copy_from_slice(&q_row[x_lo..x_lo + R]);
+            qloc[q1].copy_from_slice(&q_row[x_lo + R..x_lo + 2 * R]);
+            let qloc = qloc.as_flattened();
+            for dx in (0..k).filter(|&dx| dy * k + dx != c) {
+                // Lane i reads column x_lo + (2R - dx + i) - R_left, with R_left = R on the left.
+                let q = &qloc[2 * R - dx..][..R];
+                // Flat guide index of lane 0: t * plane + y * w + (column of lane 0), which is
+                // at least plane - R >= 0 on the left (dx > R needs t >= 1) and ends before the
+                // last tap plane on the right (dx < R needs t < k*k - 1): inside `guide_b`.
+                let base = (dy * k + dx) * plane + y * w + if right { w } else { R };
+                let g = &guide_b[base - dx..][..R];
+                let g: [T; R] = std::array::from_fn(|i| {
+                    let inside = if right { i < dx } else { i + R >= dx };
+                    if inside {
+                        g[i]
+                    } else {
+                        T::zero()
+                    }
+                });
+                fma_slice::<T, FUSED>(&mut acc, q, &g);
+            }
+        }
+        let at = if right { w - R } else { 0 };
+        out[at..at + R].copy_from_slice(&acc);
+    }
+    true
 }
 
 /// The read-only arguments of [`scatter_tiles`]: `(d, q_b, first, guide_b, yy, end)`.
@@ -332,18 +402,22 @@ fn scatter_tiles<T: Real, const TILE: usize, const FUSED: bool>(
     out: &mut [T],
     mut x0: usize,
 ) -> usize {
-    let (w, r, c) = (d.w, d.k / 2, d.centre());
+    let (w, r, c, plane) = (d.w, d.k / 2, d.centre(), d.plane());
     while x0 + TILE <= end {
         let mut acc = [T::zero(); TILE];
         for dy in 0..d.k {
             let Some(y) = d.source_row(yy, d.k - 1 - dy) else {
                 continue;
             };
-            let q_row = &q_b[(y - first) * w..][..w];
+            // Columns x0 - r .. x0 + r + TILE of row y of q and of the guide's tap row dy
+            // (sliced once per row, which spares most per-tap bounds checks): tap dx reads
+            // them from offset 2r - dx, i.e. column x0 + r - dx.
+            let q_win = &q_b[(y - first) * w + x0 - r..][..TILE + 2 * r];
+            let g_dy = &guide_b[dy * d.k * plane + y * w + x0 - r..];
             for dx in (0..d.k).filter(|&dx| dy * d.k + dx != c) {
-                let x = x0 + r - dx;
-                let g = &guide_b[(dy * d.k + dx) * d.plane() + y * w..][x..x + TILE];
-                fma_slice::<T, FUSED>(&mut acc, &q_row[x..x + TILE], g);
+                let o = 2 * r - dx;
+                let g = &g_dy[dx * plane + o..][..TILE];
+                fma_slice::<T, FUSED>(&mut acc, &q_win[o..o + TILE], g);
             }
         }
         out[x0..x0 + TILE].copy_from_slice(&acc);
@@ -384,7 +458,7 @@ fn guide_grad_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
     for dy in 0..d.k {
         let yy = d.source_row(y, dy);
         // The interior of all k taps of this tap row at once, where k has a grouped kernel.
-        let grouped = yy.and_then(|yy| {
+        let grouped = yy.map(|yy| {
             let a = (
                 d,
                 &mut *tap_rows,
@@ -400,6 +474,9 @@ fn guide_grad_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
             );
             guide_grad_grouped::<T, FUSED>(a)
         });
+        if grouped == Some(true) {
+            continue;
+        }
         for dx in (0..d.k).filter(|&dx| dy * d.k + dx != c) {
             let out = &mut *tap_rows[dy * d.k + dx];
             let Some(yy) = yy else {
@@ -410,8 +487,8 @@ fn guide_grad_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
             let src = |s: usize, x0: usize, len: usize| {
                 &inputs[s * stride + yy * w + x0 + dx - r..][..len]
             };
-            let mut hi = grouped.unwrap_or(lo);
-            while grouped.is_none() && hi + TILE <= end {
+            let mut hi = lo;
+            while hi + TILE <= end {
                 let mut acc = [T::zero(); TILE];
                 for s in 0..steps {
                     fma_slice::<T, FUSED>(&mut acc, qs_row(s, hi, TILE), src(s, hi, TILE));
@@ -419,7 +496,7 @@ fn guide_grad_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
                 out[hi..hi + TILE].copy_from_slice(&acc);
                 hi += TILE;
             }
-            while grouped.is_none() && hi + SMALL_TILE <= end {
+            while hi + SMALL_TILE <= end {
                 let mut acc = [T::zero(); SMALL_TILE];
                 for s in 0..steps {
                     fma_slice::<T, FUSED>(
@@ -465,11 +542,11 @@ type GroupArgs<'a, 'b, T> = (
 );
 
 /// [`guide_grad_group`] for k = 3, 5, 7, 9 (the group is the whole tap row), with one vector
-/// register of columns per tap; `None` for other k. Returns where the interior stopped.
+/// register of columns per tap: true when done, false (nothing done) for other k.
 #[inline(always)]
-fn guide_grad_grouped<T: Real, const FUSED: bool>(a: GroupArgs<'_, '_, T>) -> Option<usize> {
+fn guide_grad_grouped<T: Real, const FUSED: bool>(a: GroupArgs<'_, '_, T>) -> bool {
     let f32 = std::mem::size_of::<T>() == 4;
-    Some(match (a.0.k, f32) {
+    match (a.0.k, f32) {
         (3, true) => guide_grad_group::<T, 3, 8, FUSED>(a),
         (5, true) => guide_grad_group::<T, 5, 8, FUSED>(a),
         (7, true) => guide_grad_group::<T, 7, 8, FUSED>(a),
@@ -478,19 +555,22 @@ fn guide_grad_grouped<T: Real, const FUSED: bool>(a: GroupArgs<'_, '_, T>) -> Op
         (5, false) => guide_grad_group::<T, 5, 4, FUSED>(a),
         (7, false) => guide_grad_group::<T, 7, 4, FUSED>(a),
         (9, false) => guide_grad_group::<T, 9, 4, FUSED>(a),
-        _ => return None,
-    })
+        _ => return false,
+    }
+    true
 }
 
-/// The interior columns `[lo, end)` (in blocks of `V`) of the `G = k` tap rows `dy * k + dx`
-/// of the guide gradient (source row `yy`), the centre excepted: every tap shares the loads
-/// of `q_s`, and tap dx reads the source shifted by dx, so that each step costs about one
-/// load per multiply-add instead of two. Per element, the same fused multiply-adds in the
-/// same step order as the one-tap loop: identical results.
+/// The `G = k` tap rows `dy * k + dx` of the guide gradient (source row `yy`), the centre
+/// excepted, in blocks of `V` columns: every tap shares the loads of `q_s`, and tap dx reads
+/// the source shifted by dx, so that each step costs about one load per multiply-add instead
+/// of two. The interior `[lo, end)` reads the rows in place; the edge blocks read a local copy
+/// of the source with zeros outside the row (a tap reading outside adds `q * 0`, which leaves
+/// its zero sum zero). Per element, the same fused multiply-adds in the same step order as
+/// the one-tap loop: identical results.
 #[inline(always)]
 fn guide_grad_group<T: Real, const G: usize, const V: usize, const FUSED: bool>(
     (d, tap_rows, qs, inputs, stride, steps, y, dy, yy, lo, end): GroupArgs<'_, '_, T>,
-) -> usize {
+) {
     let (w, r, c) = (d.w, d.k / 2, d.centre());
     let mut x0 = lo;
     while x0 + V <= end {
@@ -510,5 +590,39 @@ fn guide_grad_group<T: Real, const G: usize, const V: usize, const FUSED: bool>(
         }
         x0 += V;
     }
-    x0
+    let hi = x0;
+    // The edges: the n <= V columns from x0 read source columns x0 - r .. x0 + n + r, which
+    // fit the 3V-long local copy (G <= 2V + 1 for every (G, V) dispatched above).
+    let edge = |x0: usize, n: usize, tap_rows: &mut [&mut [T]]| {
+        let mut acc = [[T::zero(); V]; G];
+        for s in 0..steps {
+            let mut q = [T::zero(); V];
+            q[..n].copy_from_slice(&qs[s * stride + y * w + x0..][..n]);
+            let row = &inputs[s * stride + yy * w..][..w];
+            let mut src = [[T::zero(); V]; 3];
+            let src = src.as_flattened_mut();
+            for (j, v) in src.iter_mut().enumerate().take(n + G - 1) {
+                if let Some(&x) = (x0 + j).checked_sub(r).and_then(|x| row.get(x)) {
+                    *v = x;
+                }
+            }
+            for (dx, a) in acc.iter_mut().enumerate() {
+                fma_slice::<T, FUSED>(a, &q, &src[dx..dx + V]);
+            }
+        }
+        for (dx, a) in acc.iter().enumerate() {
+            let t = dy * d.k + dx;
+            if t != c {
+                tap_rows[t][x0..x0 + n].copy_from_slice(&a[..n]);
+            }
+        }
+    };
+    for (a, b) in [(0, lo.min(hi)), (hi, w)] {
+        let mut x0 = a;
+        while x0 < b {
+            let n = V.min(b - x0);
+            edge(x0, n, &mut *tap_rows);
+            x0 += n;
+        }
+    }
 }
