@@ -249,6 +249,28 @@ pub fn report_close(name: &str, actual: &Tensor, expected: &Tensor, tol: Toleran
     assert_close(name, actual, expected, tol);
 }
 
+/// The central finite difference `(L(v + eps e_idx) - L(v - eps e_idx)) / (2 eps)` of entry
+/// `idx` of the f64 variable `v` (flat index), with `loss` evaluated at each point; `v` gets
+/// its original values back afterwards.
+pub fn central_difference(
+    v: &candle_core::Var,
+    idx: usize,
+    eps: f64,
+    loss: impl Fn() -> candle_core::Result<f64>,
+) -> candle_core::Result<f64> {
+    let orig = v.as_tensor().flatten_all()?.to_vec1::<f64>()?;
+    let (shape, dev) = (v.as_tensor().shape().clone(), v.device().clone());
+    let at = |delta: f64| -> candle_core::Result<f64> {
+        let mut p = orig.clone();
+        p[idx] += delta;
+        v.set(&Tensor::from_vec(p, &shape, &dev)?)?;
+        loss()
+    };
+    let fd = (at(eps)? - at(-eps)?) / (2.0 * eps);
+    v.set(&Tensor::from_vec(orig, &shape, &dev)?)?;
+    Ok(fd)
+}
+
 /// A tensor's values flattened to f64 (any dtype, any layout).
 pub fn to_vec_f64(t: &Tensor) -> Vec<f64> {
     t.to_dtype(DType::F64)

@@ -102,32 +102,43 @@ fn toy_build(
     DepthPrompting::with_foundation(Box::new(f), cfg, vb)
 }
 
-fn finetune_args(out: &Path, extra: &[&str]) -> FinetuneArgs {
+/// `dprompt finetune` flags: the tiny preset from random init on 3 synthetic `scene`s of
+/// `height x width`, every variable trained, seed 5, quiet, writing `out`; then `extra`.
+fn tiny_synthetic_args(
+    scene: &str,
+    (height, width): (&str, &str),
+    out: &Path,
+    extra: &[&str],
+) -> FinetuneArgs {
     let out = out.display().to_string();
     let mut argv = vec![
         "--random-init",
         "--preset",
         "tiny",
         "--synthetic",
-        "indoor",
+        scene,
         "--scenes",
         "3",
         "--height",
-        "32",
+        height,
         "--width",
-        "64",
+        width,
         "--trainable",
         "all",
         "--seed",
         "5",
-        "--sp-max",
-        "100",
         "--quiet",
         "--out",
         &out,
     ];
     argv.extend_from_slice(extra);
     FinetuneArgs::try_parse_flags(argv).expect("flags")
+}
+
+/// [`tiny_synthetic_args`] on 32 x 64 rooms with at most 100 sparse points.
+fn finetune_args(out: &Path, extra: &[&str]) -> FinetuneArgs {
+    let extra = [&["--sp-max", "100"], extra].concat();
+    tiny_synthetic_args("indoor", ("32", "64"), out, &extra)
 }
 
 /// Every tensor of a safetensors file as (name, raw bytes), sorted.
@@ -390,29 +401,7 @@ fn sparsity_lines_draws_random_line_counts_of_the_frames_own_scan() {
 /// `dprompt finetune` flags on synthetic streets (64 x 96, the tiny preset's size; the
 /// stand-in's pooling needs multiples of 32) with `--sparsity lines`.
 fn street_args(out: &Path, extra: &[&str]) -> FinetuneArgs {
-    let out = out.display().to_string();
-    let mut argv = vec![
-        "--random-init",
-        "--preset",
-        "tiny",
-        "--synthetic",
-        "outdoor",
-        "--scenes",
-        "3",
-        "--height",
-        "64",
-        "--width",
-        "96",
-        "--trainable",
-        "all",
-        "--seed",
-        "5",
-        "--quiet",
-        "--out",
-        &out,
-    ];
-    argv.extend_from_slice(extra);
-    FinetuneArgs::try_parse_flags(argv).expect("flags")
+    tiny_synthetic_args("outdoor", ("64", "96"), out, extra)
 }
 
 #[test]

@@ -20,8 +20,8 @@ use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::weights::recording::RecordingBackend;
 use candle_nn::VarBuilder;
 use dprompt_tests::official::{official_keys, BroadcastZeros};
-use dprompt_tests::report_close;
 use dprompt_tests::BiasVars;
+use dprompt_tests::{central_difference, report_close};
 use dprompt_tests::{fixture_files, to_vec_f64, Fixture, Tolerance};
 
 fn meta_array(f: &Fixture, key: &str) -> [usize; 5] {
@@ -212,19 +212,10 @@ fn every_bias_gets_a_gradient_and_finite_differences_agree() -> candle_core::Res
         ("decode_head.conv_depth.bias", 0),
     ];
     let eps = 1e-5;
-    let dev = Device::Cpu;
     for (name, idx) in probes {
         let v = vars.get(name).unwrap_or_else(|| panic!("no var {name}"));
         let g = grad_of(&grads, v)[idx];
-        let orig = v.as_tensor().flatten_all()?.to_vec1::<f64>()?;
-        let at = |delta: f64| -> candle_core::Result<f64> {
-            let mut p = orig.clone();
-            p[idx] += delta;
-            v.set(&Tensor::from_vec(p, v.as_tensor().shape(), &dev)?)?;
-            loss(&head, &ins, &proj)?.to_scalar::<f64>()
-        };
-        let fd = (at(eps)? - at(-eps)?) / (2.0 * eps);
-        v.set(&Tensor::from_vec(orig, v.as_tensor().shape(), &dev)?)?;
+        let fd = central_difference(v, idx, eps, || loss(&head, &ins, &proj)?.to_scalar::<f64>())?;
         let err = (fd - g).abs() / (1e-6 + g.abs());
         println!("{name}[{idx}]: autodiff {g:.10e}, finite diff {fd:.10e}, rel err {err:.2e}");
         assert!(

@@ -31,8 +31,8 @@ use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::weights::recording::RecordingBackend;
 use candle_nn::VarBuilder;
 use dprompt_tests::official::{official_keys, BroadcastZeros};
-use dprompt_tests::report_close;
 use dprompt_tests::uniform;
+use dprompt_tests::{central_difference, report_close};
 use dprompt_tests::{fixture_files, to_vec_f64, Fixture, Tolerance};
 use dprompt_tests::{BiasVars, ProjectedLoss};
 
@@ -310,15 +310,9 @@ fn every_bias_gets_a_gradient_and_finite_differences_agree() -> candle_core::Res
     for (name, idx) in probes {
         let v = vars.get(name).unwrap_or_else(|| panic!("no var {name}"));
         let g = to_vec_f64(grads.get(v.as_tensor()).expect("grad"))[idx];
-        let orig = v.as_tensor().flatten_all()?.to_vec1::<f64>()?;
-        let at = |delta: f64| -> candle_core::Result<f64> {
-            let mut p = orig.clone();
-            p[idx] += delta;
-            v.set(&Tensor::from_vec(p, v.as_tensor().shape(), &dev)?)?;
+        let fd = central_difference(v, idx, eps, || {
             loss(&model.forward(&rgb)?)?.to_scalar::<f64>()
-        };
-        let fd = (at(eps)? - at(-eps)?) / (2.0 * eps);
-        v.set(&Tensor::from_vec(orig, v.as_tensor().shape(), &dev)?)?;
+        })?;
         let err = (fd - g).abs() / (1e-6 + g.abs());
         println!("{name}[{idx}]: autodiff {g:.10e}, finite diff {fd:.10e}, rel err {err:.2e}");
         assert!(
@@ -478,15 +472,7 @@ fn backbone_drop_path_is_seeded_and_differentiable() -> candle_core::Result<()> 
     for (name, idx) in probes {
         let v = vars.get(name).unwrap_or_else(|| panic!("no var {name}"));
         let g = to_vec_f64(grads.get(v.as_tensor()).expect("grad"))[idx];
-        let orig = v.as_tensor().flatten_all()?.to_vec1::<f64>()?;
-        let at = |delta: f64| -> candle_core::Result<f64> {
-            let mut p = orig.clone();
-            p[idx] += delta;
-            v.set(&Tensor::from_vec(p, v.as_tensor().shape(), &dev)?)?;
-            loss(&run(seed)?)?.to_scalar::<f64>()
-        };
-        let fd = (at(eps)? - at(-eps)?) / (2.0 * eps);
-        v.set(&Tensor::from_vec(orig, v.as_tensor().shape(), &dev)?)?;
+        let fd = central_difference(v, idx, eps, || loss(&run(seed)?)?.to_scalar::<f64>())?;
         let err = (fd - g).abs() / (1e-6 + g.abs());
         println!("{name}[{idx}]: autodiff {g:.10e}, finite diff {fd:.10e}, rel err {err:.2e}");
         assert!(
