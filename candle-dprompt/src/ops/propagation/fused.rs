@@ -765,7 +765,8 @@ mod tests {
     }
 
     fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-        a.sub(b)
+        let [a, b] = [a, b].map(|t| t.to_dtype(DType::F64).expect("f64"));
+        a.sub(&b)
             .and_then(|d| d.abs())
             .and_then(|d| d.flatten_all())
             .and_then(|d| d.max(0))
@@ -776,20 +777,30 @@ mod tests {
     /// The outputs and the gradients of guide, depth0 and imposed of a loss on every
     /// intermediate, through the fused op (`fused`) or the tensor-op reference steps.
     fn run(
+        size: (usize, usize, usize, usize, usize),
+        order: PropagationOrder,
+        fused: bool,
+    ) -> Vec<Tensor> {
+        run_as(size, order, fused, DType::F64)
+    }
+
+    /// [`run`] in `dtype`.
+    fn run_as(
         (b, k, h, w, steps): (usize, usize, usize, usize, usize),
         order: PropagationOrder,
         fused: bool,
+        dtype: DType,
     ) -> Vec<Tensor> {
         let vars = [
             random(&[b, k * k, h, w], 1, -0.3, 0.3),
             random(&[b, 1, h, w], 2, 0.5, 8.0),
             random(&[b, 1, h, w], 3, 0.0, 4.0),
         ]
-        .map(|t| Var::from_tensor(&t).expect("var"));
+        .map(|t| Var::from_tensor(&t.to_dtype(dtype).expect("dtype")).expect("var"));
         let [g, d0, imposed] = vars.each_ref().map(|v| v.as_tensor());
         let keep = random(&[b, 1, h, w], 4, 0.0, 1.0)
             .ge(0.3)
-            .and_then(|m| m.to_dtype(DType::F64))
+            .and_then(|m| m.to_dtype(dtype))
             .expect("keep");
         let out = if fused {
             propagate(g, d0, imposed, &keep, k, steps, order).expect("fused")
@@ -810,7 +821,9 @@ mod tests {
             }
             Tensor::stack(&all, 0).expect("stack")
         };
-        let weights = random(out.dims(), 5, -1.0, 1.0);
+        let weights = random(out.dims(), 5, -1.0, 1.0)
+            .to_dtype(dtype)
+            .expect("dtype");
         let grads = out
             .mul(&weights)
             .and_then(|l| l.sum_all())
@@ -861,6 +874,74 @@ mod tests {
                     for (i, (a, e)) in many.iter().zip(&one).enumerate() {
                         let diff = max_diff(a, e);
                         assert_eq!(diff, 0.0, "{size:?} {order:?} {threads} threads item {i}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn every_simd_level_gives_the_same_values() {
+        use crate::ops::propagation::{forced_level, simd_level, step, SimdLevel};
+        // Widths that take every tile width of both vector builds and their edges (W = 300:
+        // 2 x 128 + 32 + 8 + 4 in f32 under AVX-512), k = 3 and 9, f32 and f64, both orders;
+        // the single step op too. The AVX2 and AVX-512 builds must agree bit for bit (same
+        // multiply-adds in the same order), the portable build (no fused multiply-add) within
+        // rounding. Each level runs in a one-thread pool (the cap is per thread).
+        let detected = simd_level();
+        let levels: Vec<SimdLevel> = [SimdLevel::Baseline, SimdLevel::Avx2, SimdLevel::Avx512]
+            .into_iter()
+            .filter(|&l| l <= detected)
+            .collect();
+        for dtype in [DType::F32, DType::F64] {
+            for size in [(1, 9, 11, 300, 3), (2, 3, 6, 37, 2), (1, 9, 9, 7, 2)] {
+                for order in [
+                    PropagationOrder::PropagateThenReimpose,
+                    PropagationOrder::ReimposeThenPropagate,
+                ] {
+                    let at = |level: SimdLevel| {
+                        in_pool(1, || {
+                            forced_level::with(level, || {
+                                assert_eq!(simd_level(), level);
+                                let mut all = run_as(size, order, true, dtype);
+                                let (b, k, h, w, _) = size;
+                                let [g, d, d0] = [(k * k, 6), (1, 7), (1, 8)].map(|(c, seed)| {
+                                    let t = random(&[b, c, h, w], seed, 0.1, 1.0);
+                                    Var::from_tensor(&t.to_dtype(dtype).expect("dtype"))
+                                        .expect("var")
+                                });
+                                let one = step(g.as_tensor(), d.as_tensor(), d0.as_tensor(), k)
+                                    .expect("step");
+                                let grads = one.sum_all().and_then(|l| l.backward()).expect("bwd");
+                                all.push(one);
+                                for v in [&g, &d, &d0] {
+                                    all.push(grads.get(v).expect("grad").clone());
+                                }
+                                all
+                            })
+                        })
+                    };
+                    let results: Vec<_> = levels.iter().map(|&l| (l, at(l))).collect();
+                    let Some((_, widest)) = results.last() else {
+                        continue;
+                    };
+                    let tol = if dtype == DType::F32 { 1e-4 } else { 1e-11 };
+                    for (level, res) in &results {
+                        for (i, (a, e)) in res.iter().zip(widest).enumerate() {
+                            let diff = max_diff(a, e);
+                            let scale = max_diff(e, &e.zeros_like().expect("zeros")).max(1.0);
+                            if *level == SimdLevel::Baseline {
+                                assert!(
+                                    diff <= tol * scale,
+                                    "{size:?} {order:?} {dtype:?} {level:?} item {i}: {diff}"
+                                );
+                            } else {
+                                assert_eq!(
+                                    diff, 0.0,
+                                    "{size:?} {order:?} {dtype:?} {level:?} item {i}"
+                                );
+                            }
+                        }
                     }
                 }
             }

@@ -55,6 +55,75 @@ pub(super) fn zeros_par<T: Real>(len: usize) -> Vec<T> {
     v
 }
 
+/// The widest x86 vector extension the kernels may use on this CPU (ordered: a level may run
+/// wherever a higher one was detected).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub(super) enum SimdLevel {
+    /// Neither of the below: the portable builds.
+    Baseline,
+    /// AVX2 with FMA.
+    Avx2,
+    /// AVX-512F with AVX2 and FMA.
+    Avx512,
+}
+
+/// This CPU's [`SimdLevel`], detected once (in tests: at most the level a test forced).
+pub(super) fn simd_level() -> SimdLevel {
+    use std::sync::OnceLock;
+    static LEVEL: OnceLock<SimdLevel> = OnceLock::new();
+    let detected = *LEVEL.get_or_init(|| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            let fma = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+            if fma && std::is_x86_feature_detected!("avx512f") {
+                return SimdLevel::Avx512;
+            }
+            if fma {
+                return SimdLevel::Avx2;
+            }
+        }
+        SimdLevel::Baseline
+    });
+    #[cfg(test)]
+    {
+        detected.min(forced_level::get())
+    }
+    #[cfg(not(test))]
+    {
+        detected
+    }
+}
+
+/// Test support: run a closure with the kernels capped at a lower [`SimdLevel`] on the calling
+/// thread, so that one machine tests every build. Per thread, so that tests running beside it
+/// are not affected: run it inside a one-thread rayon pool, where every kernel task of the
+/// closure runs on that same thread.
+#[cfg(test)]
+pub(super) mod forced_level {
+    use super::SimdLevel;
+    use std::cell::Cell;
+
+    thread_local! {
+        static CAP: Cell<SimdLevel> = const { Cell::new(SimdLevel::Avx512) };
+    }
+
+    pub(in crate::ops::propagation) fn get() -> SimdLevel {
+        CAP.with(Cell::get)
+    }
+
+    /// `f()` with this thread's level capped at `level`; lifted afterwards, even on a panic.
+    pub(in crate::ops::propagation) fn with<R>(level: SimdLevel, f: impl FnOnce() -> R) -> R {
+        struct Lift(SimdLevel);
+        impl Drop for Lift {
+            fn drop(&mut self) {
+                CAP.with(|c| c.set(self.0));
+            }
+        }
+        let _lift = Lift(CAP.with(|c| c.replace(level)));
+        f()
+    }
+}
+
 /// Problem size shared by the kernels.
 #[derive(Debug, Clone, Copy)]
 pub(super) struct Dims {

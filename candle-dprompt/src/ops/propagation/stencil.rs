@@ -3,20 +3,27 @@
 //! Each kernel computes one output row. Interior columns (where every tap reads inside the
 //! row) run in register tiles of `TILE` values accumulated over all taps and stored once; the
 //! `r` columns at each edge and the tail take a clipped per-tap path. The default x86-64
-//! target has only SSE2, so every kernel dispatches at run time to a copy compiled with AVX2
-//! and FMA when the CPU has them (the binary still runs on any x86-64 CPU).
+//! target has only SSE2, so every kernel dispatches at run time to a copy compiled with
+//! AVX-512 or AVX2, with FMA, when the CPU has them (the binary still runs on any x86-64 CPU).
+//! Every build does the same multiply-adds per element in the same order: the tile width
+//! changes which columns share a register, not the arithmetic.
 
 use super::{Dims, Real};
 
-/// Register tile width: 8 AVX2 registers of f32 accumulators, 8 of f64; the rest of the
-/// interior runs in tiles of `SMALL_TILE`, and only the edges take the clipped path.
+/// Register tile width: 8 vector registers of accumulators (AVX2: 64 f32 or 32 f64; AVX-512:
+/// 128 or 64). AVX-512 halves the loads and multiply-adds issued where the guide streams fast
+/// enough (240x1216, one thread: forward 146-152 -> 108 ms, backward 298-313 -> 228 ms); at
+/// 228x304 both builds wait on the guide's loads alike (14 ms). The rest of the interior runs
+/// in narrower tiles, and only the edges take the clipped path.
 const TILE_F32: usize = 64;
 const TILE_F64: usize = 32;
+const TILE_F32_512: usize = 128;
+const TILE_F64_512: usize = 64;
 const SMALL_TILE: usize = 8;
 
 /// Defines `pub(super) fn $name<T>(args)` running `$impl::<T, TILE, FUSED>(args)` with the
-/// tile for `T`'s size: under AVX2 + FMA (one fused multiply-add per element) when the CPU has
-/// them, else the portable build.
+/// tile for `T`'s size: under AVX-512F or AVX2, with FMA (one fused multiply-add per element),
+/// when the CPU has them, else the portable build.
 macro_rules! kernel {
     ($(#[$doc:meta])* fn $name:ident => $impl:ident($($arg:ident: $ty:ty),* $(,)?)) => {
         $(#[$doc])*
@@ -24,6 +31,15 @@ macro_rules! kernel {
         pub(super) fn $name<T: Real>($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
+                #[target_feature(enable = "avx512f,avx2,fma")]
+                #[allow(clippy::too_many_arguments)]
+                unsafe fn wide<T: Real>($($arg: $ty),*) {
+                    if std::mem::size_of::<T>() == 4 {
+                        $impl::<T, TILE_F32_512, true>($($arg),*)
+                    } else {
+                        $impl::<T, TILE_F64_512, true>($($arg),*)
+                    }
+                }
                 #[target_feature(enable = "avx2,fma")]
                 #[allow(clippy::too_many_arguments)]
                 unsafe fn fast<T: Real>($($arg: $ty),*) {
@@ -33,10 +49,13 @@ macro_rules! kernel {
                         $impl::<T, TILE_F64, true>($($arg),*)
                     }
                 }
-                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
-                    // SAFETY: the CPU supports AVX2 and FMA (checked just above); the body is
-                    // safe Rust.
-                    return unsafe { fast::<T>($($arg),*) };
+                match super::simd_level() {
+                    // SAFETY: the CPU supports AVX-512F, AVX2 and FMA (simd_level checked);
+                    // the body is safe Rust.
+                    super::SimdLevel::Avx512 => return unsafe { wide::<T>($($arg),*) },
+                    // SAFETY: as above, for AVX2 and FMA.
+                    super::SimdLevel::Avx2 => return unsafe { fast::<T>($($arg),*) },
+                    super::SimdLevel::Baseline => {}
                 }
             }
             if std::mem::size_of::<T>() == 4 {
@@ -204,6 +223,11 @@ fn gather_row_padded_impl<T: Real, const TILE: usize, const FUSED: bool>(
     // Then tiles of every narrower power of two, so that a row of any width takes at most one
     // of each (W = 304 in f32: 4 x 64 + 32 + 16).
     let x = padded_tiles::<T, TILE, FUSED>(a, out, 0);
+    let x = if TILE > 64 {
+        padded_tiles::<T, 64, FUSED>(a, out, x)
+    } else {
+        x
+    };
     let x = if TILE > 32 {
         padded_tiles::<T, 32, FUSED>(a, out, x)
     } else {
@@ -286,6 +310,11 @@ fn scatter_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
     // most one of each (W = 304 in f32: 4 x 64 + 32 + 8).
     let a = (d, q_b, first, guide_b, yy, end);
     let hi = scatter_tiles::<T, TILE, FUSED>(a, out, lo);
+    let hi = if TILE > 64 {
+        scatter_tiles::<T, 64, FUSED>(a, out, hi)
+    } else {
+        hi
+    };
     let hi = if TILE > 32 {
         scatter_tiles::<T, 32, FUSED>(a, out, hi)
     } else {
@@ -472,7 +501,7 @@ fn guide_grad_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
                 lo,
                 end,
             );
-            guide_grad_grouped::<T, FUSED>(a)
+            guide_grad_grouped::<T, TILE, FUSED>(a)
         });
         if grouped == Some(true) {
             continue;
@@ -542,19 +571,27 @@ type GroupArgs<'a, 'b, T> = (
 );
 
 /// [`guide_grad_group`] for k = 3, 5, 7, 9 (the group is the whole tap row), with one vector
-/// register of columns per tap: true when done, false (nothing done) for other k.
+/// register of columns per tap (`TILE / 8` values: the tile is 8 registers): true when done,
+/// false (nothing done) for other k.
 #[inline(always)]
-fn guide_grad_grouped<T: Real, const FUSED: bool>(a: GroupArgs<'_, '_, T>) -> bool {
-    let f32 = std::mem::size_of::<T>() == 4;
-    match (a.0.k, f32) {
-        (3, true) => guide_grad_group::<T, 3, 8, FUSED>(a),
-        (5, true) => guide_grad_group::<T, 5, 8, FUSED>(a),
-        (7, true) => guide_grad_group::<T, 7, 8, FUSED>(a),
-        (9, true) => guide_grad_group::<T, 9, 8, FUSED>(a),
-        (3, false) => guide_grad_group::<T, 3, 4, FUSED>(a),
-        (5, false) => guide_grad_group::<T, 5, 4, FUSED>(a),
-        (7, false) => guide_grad_group::<T, 7, 4, FUSED>(a),
-        (9, false) => guide_grad_group::<T, 9, 4, FUSED>(a),
+fn guide_grad_grouped<T: Real, const TILE: usize, const FUSED: bool>(
+    a: GroupArgs<'_, '_, T>,
+) -> bool {
+    macro_rules! by_k {
+        ($v:literal) => {
+            match a.0.k {
+                3 => guide_grad_group::<T, 3, $v, FUSED>(a),
+                5 => guide_grad_group::<T, 5, $v, FUSED>(a),
+                7 => guide_grad_group::<T, 7, $v, FUSED>(a),
+                9 => guide_grad_group::<T, 9, $v, FUSED>(a),
+                _ => return false,
+            }
+        };
+    }
+    match TILE / 8 {
+        16 => by_k!(16),
+        8 => by_k!(8),
+        4 => by_k!(4),
         _ => return false,
     }
     true
