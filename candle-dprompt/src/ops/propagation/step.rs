@@ -296,15 +296,7 @@ mod tests {
             .expect("test tensor")
     }
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-        a.sub(b)
-            .and_then(|d| d.abs())
-            .and_then(|d| d.flatten_all())
-            .and_then(|d| d.max(0))
-            .and_then(|d| d.to_dtype(DType::F64))
-            .and_then(|d| d.to_scalar::<f64>())
-            .expect("max diff")
-    }
+    use crate::ops::propagation::max_diff;
 
     #[test]
     fn matches_reference_for_many_sizes() {
