@@ -419,15 +419,16 @@ fn scatter_edges<T: Real, const R: usize, const FUSED: bool>(
                 // at least plane - R >= 0 on the left (dx > R needs t >= 1) and ends before the
                 // last tap plane on the right (dx < R needs t < k*k - 1): inside `guide_b`.
                 let base = (dy * k + dx) * plane + y * w + if right { w } else { R };
-                let g = &guide_b[base - dx..][..R];
-                let g: [T; R] = std::array::from_fn(|i| {
+                // A plain loop: `std::array::from_fn` here compiled to an outlined call per
+                // tap (with its result through the stack), a third of this kernel's time.
+                let src = &guide_b[base - dx..][..R];
+                let mut g = [T::zero(); R];
+                for (i, (v, &x)) in g.iter_mut().zip(src).enumerate() {
                     let inside = if right { i < dx } else { i + R >= dx };
                     if inside {
-                        g[i]
-                    } else {
-                        T::zero()
+                        *v = x;
                     }
-                });
+                }
                 fma_slice::<T, FUSED>(&mut acc, q, &g);
             }
         }
