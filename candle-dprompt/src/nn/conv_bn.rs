@@ -566,6 +566,23 @@ impl ConvBn {
         self.forward_t(&fast_conv::cat_cropped(parts)?, train)
     }
 
+    /// `relu(self(x) + residual)` (a ResNet BasicBlock's end). For a layer without its own
+    /// activation, in eval mode with fixed parameters, the fast kernels add the residual and
+    /// apply the ReLU as they write the output; otherwise the layer runs, then
+    /// [`fast_conv::add_relu`].
+    pub fn forward_add_relu_t(&self, x: &Tensor, residual: &Tensor, train: bool) -> Result<Tensor> {
+        let fast_on = matches!(self.imp, ConvImpl::Fast(_));
+        if !train && !self.trainable_params && fast_on && self.cfg.activation.is_none() {
+            self.check_input(x)?;
+            if let Some(f) = self.eval_fast()? {
+                if let Some(y) = f.forward_add_relu(x, residual)? {
+                    return Ok(y);
+                }
+            }
+        }
+        fast_conv::add_relu(self.forward_t(x, train)?, residual)
+    }
+
     fn check_input(&self, x: &Tensor) -> Result<()> {
         match x.dims() {
             [_, c, h, w] if *c == self.cfg.in_channels && *h > 0 && *w > 0 => Ok(()),

@@ -11,7 +11,6 @@ use candle_nn::{ModuleT, VarBuilder};
 
 use crate::config::PromptConfig;
 use crate::nn::conv_bn::{Activation, BnConfig, ConvBn, ConvBnConfig, ConvImpl};
-use crate::nn::fast_conv;
 
 /// torchvision's `BasicBlock` (expansion 1): `relu(bn2(conv2(relu(bn1(conv1(x))))) + identity)`,
 /// with `identity = downsample(x)` (1x1 conv with the block's stride, then BN) where the block
@@ -70,14 +69,12 @@ impl BasicBlock {
 impl ModuleT for BasicBlock {
     /// x: (B, in, H, W) -> (B, out, H', W').
     fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let out = self
-            .conv2
-            .forward_t(&self.conv1.forward_t(x, train)?, train)?;
         let identity = match &self.downsample {
             Some(d) => d.forward_t(x, train)?,
             None => x.clone(),
         };
-        fast_conv::add_relu(out, &identity)
+        let y = self.conv1.forward_t(x, train)?;
+        self.conv2.forward_add_relu_t(&y, &identity, train)
     }
 }
 

@@ -5,7 +5,6 @@
 use anyhow::Result;
 use candle_core::Tensor;
 use candle_dprompt::nn::conv_bn::{ConvBn, ConvKind};
-use candle_dprompt::nn::fast_conv;
 use candle_dprompt::prompt::encoder::ResLayer;
 use candle_dprompt::prompt::DepthPrompt;
 use candle_nn::ModuleT;
@@ -130,15 +129,17 @@ fn conv_cat(s: &mut Steps, name: &str, layer: &ConvBn, parts: &[&Tensor]) -> Res
 fn res_layer(s: &mut Steps, name: &str, layer: &ResLayer, x: &Tensor) -> Result<Tensor> {
     let mut x = x.clone();
     for (i, b) in layer.blocks.iter().enumerate() {
-        let y = conv(s, &format!("{name}.{i}.conv1"), &b.conv1, &x)?;
-        let y = conv(s, &format!("{name}.{i}.conv2"), &b.conv2, &y)?;
         let identity = match &b.downsample {
             Some(d) => conv(s, &format!("{name}.{i}.downsample"), d, &x)?,
             None => x.clone(),
         };
-        x = s.time(&format!("{name}.{i}.add_relu"), 0.0, || {
-            Ok(fast_conv::add_relu(y, &identity)?)
-        })?;
+        let y = conv(s, &format!("{name}.{i}.conv1"), &b.conv1, &x)?;
+        let (_, _, h, w) = y.dims4()?;
+        x = s.time(
+            &format!("{name}.{i}.conv2+add_relu"),
+            layer_flops(&b.conv2, (h, w)),
+            || Ok(b.conv2.forward_add_relu_t(&y, &identity, false)?),
+        )?;
     }
     Ok(x)
 }

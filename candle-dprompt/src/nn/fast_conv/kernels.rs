@@ -14,6 +14,8 @@
 //!   input pixel as the direct definition, none of them on inserted zeros.
 //! - [`weight_grad`]: the conv weight gradient, im2col blocks times the output gradient.
 
+use std::mem::MaybeUninit;
+
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -70,40 +72,114 @@ impl OutPtr {
 unsafe impl Send for OutPtr {}
 unsafe impl Sync for OutPtr {}
 
-/// What is applied to each output value: `act(v + bias[c])`.
+/// What is applied to each output value: `act(v + bias[c] + residual)`.
 #[derive(Clone, Copy)]
 pub(super) struct Epilogue<'a> {
     pub bias: Option<&'a [f32]>,
     pub act: Option<Activation>,
+    /// A map of the output's shape (this sample's) added before the activation: the
+    /// residual of a ResNet block, fused into the conv's output pass.
+    pub residual: Option<&'a [f32]>,
 }
 
 impl Epilogue<'_> {
-    /// Applies the bias of channel `c` and the activation to `src`, writing `dst`.
+    /// The epilogue of output elements `offset..offset + src.len()` (in the sample's output,
+    /// row-major) from their values `src` before bias, written to `out` at `offset`.
+    ///
+    /// # Safety
+    /// As [`out_slice`]`(out, offset, src.len())`.
     #[inline]
-    pub(super) fn row(&self, c: usize, src: &[f32], dst: &mut [f32]) {
-        epilogue_row(self.bias.map_or(0.0, |b| b[c]), self.act, src, dst)
+    pub(super) unsafe fn write(&self, c: usize, src: &[f32], out: OutPtr, offset: usize) {
+        // SAFETY: the caller's contract.
+        let dst = unsafe { out_slice(out, offset, src.len()) };
+        let res = self.residual.map(|r| &r[offset..offset + src.len()]);
+        epilogue_row(self.bias.map_or(0.0, |b| b[c]), self.act, src, res, dst)
+    }
+
+    /// The epilogue of channel `c` into an initialised buffer, with `res` (aligned with
+    /// `src`) as the residual where [`Self::residual`] is set.
+    #[inline]
+    pub(super) fn row_init(&self, c: usize, src: &[f32], res: Option<&[f32]>, dst: &mut [f32]) {
+        // SAFETY: same layout; `epilogue_row` only writes initialised values, so `dst` stays
+        // initialised.
+        let dst = unsafe { &mut *(dst as *mut [f32] as *mut [MaybeUninit<f32>]) };
+        epilogue_row(self.bias.map_or(0.0, |b| b[c]), self.act, src, res, dst)
+    }
+}
+
+/// `len` output floats from `out + offset` as a slice to write.
+///
+/// # Safety
+/// The range must lie in the output allocation `out` points into, and no other thread may
+/// access it while the slice lives.
+#[inline(always)]
+pub(super) unsafe fn out_slice<'a>(
+    out: OutPtr,
+    offset: usize,
+    len: usize,
+) -> &'a mut [MaybeUninit<f32>] {
+    // SAFETY: see the function's contract; MaybeUninit<f32> has f32's layout.
+    unsafe { std::slice::from_raw_parts_mut(out.get().add(offset).cast(), len) }
+}
+
+#[inline(always)]
+fn activation(act: Option<Activation>, v: f32) -> f32 {
+    match act {
+        None => v,
+        Some(Activation::Relu) => v.max(0.0),
+        Some(Activation::LeakyRelu(slope)) => {
+            if v > 0.0 {
+                v
+            } else {
+                v * slope as f32
+            }
+        }
+        Some(Activation::Sigmoid) => 1.0 / (1.0 + (-v).exp()),
+    }
+}
+
+/// `dst = act(src + b)`, or `act((src + b) + res)`, for one activation (a constant, so that
+/// each instance is a plain vectorisable loop).
+#[inline(always)]
+fn epilogue_with(
+    act: Option<Activation>,
+    b: f32,
+    src: &[f32],
+    res: Option<&[f32]>,
+    dst: &mut [MaybeUninit<f32>],
+) {
+    match res {
+        None => dst.iter_mut().zip(src).for_each(|(d, &s)| {
+            d.write(activation(act, s + b));
+        }),
+        Some(r) => dst.iter_mut().zip(src).zip(r).for_each(|((d, &s), &r)| {
+            d.write(activation(act, (s + b) + r));
+        }),
     }
 }
 
 multiversion! {
-    /// `dst = act(src + b)`.
-    fn epilogue_row(b: f32, act: Option<Activation>, src: &[f32], dst: &mut [f32]) {
+    /// `dst = act(src + b [+ res])`, every element of `dst` written.
+    fn epilogue_row(
+        b: f32,
+        act: Option<Activation>,
+        src: &[f32],
+        res: Option<&[f32]>,
+        dst: &mut [MaybeUninit<f32>],
+    ) {
+        assert!(
+            src.len() == dst.len() && res.is_none_or(|r| r.len() == dst.len()),
+            "epilogue: row lengths"
+        );
         match act {
-            None => dst.iter_mut().zip(src).for_each(|(d, &s)| *d = s + b),
-            Some(Activation::Relu) => dst
-                .iter_mut()
-                .zip(src)
-                .for_each(|(d, &s)| *d = (s + b).max(0.0)),
-            Some(Activation::LeakyRelu(slope)) => {
-                let slope = slope as f32;
-                dst.iter_mut().zip(src).for_each(|(d, &s)| {
-                    let v = s + b;
-                    *d = if v > 0.0 { v } else { v * slope };
-                })
+            None => epilogue_with(None, b, src, res, dst),
+            Some(Activation::Relu) => epilogue_with(Some(Activation::Relu), b, src, res, dst),
+            Some(Activation::LeakyRelu(s)) => {
+                epilogue_with(Some(Activation::LeakyRelu(s)), b, src, res, dst)
             }
-            Some(Activation::Sigmoid) => dst.iter_mut().zip(src).for_each(|(d, &s)| {
-                *d = 1.0 / (1.0 + (-(s + b)).exp());
-            }),
+            Some(Activation::Sigmoid) => {
+                epilogue_with(Some(Activation::Sigmoid), b, src, res, dst)
+            }
         }
     }
 }
@@ -303,6 +379,7 @@ impl ShiftGemm<'_> {
                 }
             }
             let mut line = vec![0f32; self.cols];
+            let mut res_line = vec![0f32; if epi.residual.is_some() { self.cols } else { 0 }];
             for co in 0..cout {
                 for r in 0..rn {
                     let src = &buf[co * n + r * wq..][..self.cols];
@@ -310,12 +387,15 @@ impl ShiftGemm<'_> {
                     let base = co * place.plane + row * place.width + place.col_off;
                     if place.col_step == 1 {
                         // SAFETY: the caller's placement gives each (co, row) to one block.
-                        let dst = unsafe {
-                            std::slice::from_raw_parts_mut(out.get().add(base), self.cols)
-                        };
-                        epi.row(co, src, dst);
+                        unsafe { epi.write(co, src, out, base) };
                     } else {
-                        epi.row(co, src, &mut line);
+                        let res = epi.residual.map(|res| {
+                            for (j, d) in res_line.iter_mut().enumerate() {
+                                *d = res[base + j * place.col_step];
+                            }
+                            &res_line[..]
+                        });
+                        epi.row_init(co, src, res, &mut line);
                         for (j, &v) in line.iter().enumerate() {
                             // SAFETY: as above, columns j * col_step + col_off < width.
                             unsafe { *out.get().add(base + j * place.col_step) = v };
@@ -340,7 +420,7 @@ pub(super) fn conv(
     s: usize,
     p: usize,
     epi: Epilogue,
-    out: &mut [f32],
+    out: &mut [MaybeUninit<f32>],
 ) {
     let (cin, h, w) = (x.c, x.h, x.w);
     let (ho, wo) = (conv_out(h, k, s, p), conv_out(w, k, s, p));
@@ -367,7 +447,7 @@ fn conv_on_planes(
     (ho, wo): (usize, usize),
     weight: &[f32],
     epi: Epilogue,
-    out: &mut [f32],
+    out: &mut [MaybeUninit<f32>],
 ) {
     let plane = hq * wq;
     let taps = (0..k * k)
@@ -400,7 +480,7 @@ fn conv_on_planes(
         col_step: 1,
         col_off: 0,
     };
-    sg.run(epi, place, OutPtr(out.as_mut_ptr()));
+    sg.run(epi, place, OutPtr(out.as_mut_ptr().cast()));
 }
 
 /// Largest `Cin * Cout` (exclusive) that [`conv`] runs with [`conv3x3_narrow`] (3x3 / stride 1 /
@@ -411,9 +491,15 @@ const NARROW_MAX_CHANNELS: usize = 256;
 /// Conv2d 3x3 / stride 1 / padding 1 for narrow convs, without gemm: each output row sums
 /// the 9 shifted input rows of every input channel, vectorised along the row; the rows are
 /// spread over rayon's threads. x: (cin, h, w); weight: (cout, 3, 3, cin); out: (cout, h, w).
-fn conv3x3_narrow(x: &Planes, weight: &[f32], cout: usize, epi: Epilogue, out: &mut [f32]) {
+fn conv3x3_narrow(
+    x: &Planes,
+    weight: &[f32],
+    cout: usize,
+    epi: Epilogue,
+    out: &mut [MaybeUninit<f32>],
+) {
     let (cin, h, w) = (x.c, x.h, x.w);
-    let out_ptr = OutPtr(out.as_mut_ptr());
+    let out_ptr = OutPtr(out.as_mut_ptr().cast());
     (0..h).into_par_iter().for_each(|oy| {
         // The three input rows of each channel, zero-padded by one column on each side.
         let mut rows = vec![0f32; 3 * (w + 2)];
@@ -433,9 +519,7 @@ fn conv3x3_narrow(x: &Planes, weight: &[f32], cout: usize, epi: Epilogue, out: &
         }
         for (co, a) in acc.chunks_exact(w).enumerate() {
             // SAFETY: output row (co, oy) is written by this task only.
-            let dst =
-                unsafe { std::slice::from_raw_parts_mut(out_ptr.get().add((co * h + oy) * w), w) };
-            epi.row(co, a, dst);
+            unsafe { epi.write(co, a, out_ptr, (co * h + oy) * w) };
         }
     });
 }
@@ -465,7 +549,7 @@ pub(super) fn conv_transpose_s2k3(
     cout: usize,
     op: usize,
     epi: Epilogue,
-    out: &mut [f32],
+    out: &mut [MaybeUninit<f32>],
 ) {
     let (cin, h, w) = (x.c, x.h, x.w);
     let (ho, wo) = (2 * h - 1 + op, 2 * w - 1 + op);
@@ -483,7 +567,7 @@ pub(super) fn conv_transpose_s2k3(
     const TAPS: [&[(usize, usize)]; 2] = [&[(1, 0)], &[(2, 0), (0, 1)]];
     // The input padded by one row and column at the bottom/right (wide width w + 1).
     let (hq, wq) = (h + 1, w + 1);
-    let out_ptr = OutPtr(out.as_mut_ptr());
+    let out_ptr = OutPtr(out.as_mut_ptr().cast());
     with_buffer(cin * hq * wq + 2, |src| {
         polyphase(x, (3, 1, 0), (hq, wq), src);
         let src: &[f32] = src;

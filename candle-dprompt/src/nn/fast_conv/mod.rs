@@ -31,6 +31,7 @@ mod winograd;
 pub use winograd::Variant as WinogradVariant;
 
 use std::borrow::Cow;
+use std::mem::MaybeUninit;
 use std::sync::Arc;
 
 use candle_core::backend::BackendStorage;
@@ -509,28 +510,38 @@ impl PreparedConv {
         let cout = self.bias.dim(0)?;
         let (ho, wo) = op.output_hw(self.k, h, w);
         let out_n = cout * ho * wo;
-        let mut out = vec![0f32; bsz * out_n];
         let epi = Epilogue {
             bias: Some(bias),
             act: fused,
+            residual: None,
         };
-        for (bi, ys) in out.chunks_mut(out_n).enumerate() {
-            let sample = parts
-                .iter()
-                .zip(&slices)
-                .map(|(t, data)| {
-                    let (_, channels, ph, pw) = t.dims4()?;
-                    let n = channels * ph * pw;
-                    Ok(Part {
-                        data: &data[bi * n..(bi + 1) * n],
-                        channels,
-                        ph,
-                        pw,
+        // The samples' parts, gathered first so that the output is written in one go.
+        let samples = (0..bsz)
+            .map(|bi| {
+                parts
+                    .iter()
+                    .zip(&slices)
+                    .map(|(t, data)| {
+                        let (_, channels, ph, pw) = t.dims4()?;
+                        let n = channels * ph * pw;
+                        Ok(Part {
+                            data: &data[bi * n..(bi + 1) * n],
+                            channels,
+                            ph,
+                            pw,
+                        })
                     })
-                })
-                .collect::<Result<Vec<_>>>()?;
-            op.sample(&Planes::new(sample, h, w), wts, cout, self.k, epi, ys);
-        }
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect::<Result<Vec<_>>>()?;
+        // SAFETY: `sample` writes every element of each sample's output.
+        let out = unsafe {
+            new_output(bsz * out_n, |out| {
+                for (sample, ys) in samples.into_iter().zip(out.chunks_mut(out_n)) {
+                    op.sample(&Planes::new(sample, h, w), wts, cout, self.k, epi, ys);
+                }
+            })
+        };
         drop((guards, wg, bg));
         let y = Tensor::from_vec(out, (bsz, cout, ho, wo), self.weight.device())?;
         if fused.is_none() {
@@ -538,6 +549,88 @@ impl PreparedConv {
         } else {
             Ok(Some(y))
         }
+    }
+}
+
+/// A conv output of `n` floats, written by `fill` without zeroing it first: for the large
+/// maps of the prompt branch the zeroing was a serial pass over the whole output (~4% of
+/// its CPU time).
+///
+/// # Safety
+/// `fill` must write every element of the slice it is given.
+unsafe fn new_output(n: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+    let mut out = Box::<[f32]>::new_uninit_slice(n);
+    // Tests poison the output, so that an element a kernel does not write shows up.
+    #[cfg(test)]
+    out.fill(MaybeUninit::new(f32::from_bits(UNWRITTEN)));
+    fill(&mut out);
+    // SAFETY: `fill` wrote every element (the caller's contract).
+    let out = unsafe { out.assume_init() }.into_vec();
+    #[cfg(test)]
+    assert!(
+        out.iter().all(|v| v.to_bits() != UNWRITTEN),
+        "fast conv: an output element was not written"
+    );
+    out
+}
+
+/// The NaN that poisons outputs in tests (a payload no arithmetic produces from finite data).
+#[cfg(test)]
+const UNWRITTEN: u32 = 0x7fc0_dead;
+
+impl PreparedConv {
+    /// `relu(conv(x) + b + residual)` for inference, as a ResNet BasicBlock ends: the
+    /// residual is added and the ReLU applied as the conv's output is written, instead of in
+    /// a second pass over the map ([`add_relu`]). There is no backward: `None` (the caller
+    /// then adds) where `x`, `residual` or the weight tracks gradients, `x` or `residual` is
+    /// not a contiguous f32 CPU tensor, `residual` does not have the output's shape, or the
+    /// input does not fit.
+    pub fn forward_add_relu(&self, x: &Tensor, residual: &Tensor) -> Result<Option<Tensor>> {
+        let in_place = self.accepts(x)
+            && !x.track_op()
+            && !residual.track_op()
+            && !self.weight.track_op()
+            && !self.bias.track_op()
+            && x.is_contiguous()
+            && is_cpu_f32(residual)
+            && residual.is_contiguous()
+            && is_cpu_f32(&self.weight)
+            && is_cpu_f32(&self.bias);
+        if !in_place {
+            return Ok(None);
+        }
+        let (bsz, cin, h, w) = x.dims4()?;
+        let op = self.op(Some(Activation::Relu));
+        let cout = self.bias.dim(0)?;
+        let (ho, wo) = op.output_hw(self.k, h, w);
+        if residual.dims() != [bsz, cout, ho, wo] {
+            return Ok(None);
+        }
+        let (xg, xl) = x.storage_and_layout();
+        let (rg, rl) = residual.storage_and_layout();
+        let (wg, wl) = self.weight.storage_and_layout();
+        let (bg, bl) = self.bias.storage_and_layout();
+        let xs = cpu_f32_contiguous(&xg, xl)?;
+        let res = cpu_f32_contiguous(&rg, rl)?;
+        let (wts, bias) = (cpu_f32_contiguous(&wg, wl)?, cpu_f32_contiguous(&bg, bl)?);
+        let (in_n, out_n) = (cin * h * w, cout * ho * wo);
+        // SAFETY: `sample` writes every element of each sample's output.
+        let out = unsafe {
+            new_output(bsz * out_n, |out| {
+                let samples = xs.chunks(in_n).zip(res.chunks(out_n));
+                for ((xs, rs), ys) in samples.zip(out.chunks_mut(out_n)) {
+                    let epi = Epilogue {
+                        bias: Some(bias),
+                        act: Some(Activation::Relu),
+                        residual: Some(rs),
+                    };
+                    let x = Planes::contiguous(xs, (cin, h, w));
+                    op.sample(&x, wts, cout, self.k, epi, ys);
+                }
+            })
+        };
+        drop((xg, rg, wg, bg));
+        Tensor::from_vec(out, (bsz, cout, ho, wo), self.weight.device()).map(Some)
     }
 }
 
@@ -726,7 +819,16 @@ impl ConvOp {
     }
 
     /// One sample: `ys` (cout, ho, wo) from `x`, with the (cout, k, k, cin) weight `w`.
-    fn sample(&self, x: &Planes, w: &[f32], cout: usize, k: usize, epi: Epilogue, ys: &mut [f32]) {
+    /// Writes every element of `ys`.
+    fn sample(
+        &self,
+        x: &Planes,
+        w: &[f32],
+        cout: usize,
+        k: usize,
+        epi: Epilogue,
+        ys: &mut [MaybeUninit<f32>],
+    ) {
         let (h, wd, cin) = (x.h, x.w, w.len() / (cout * k * k).max(1));
         let (ho, wo) = self.output_hw(k, h, wd);
         // The transformed weight this input runs with, if any (built on first use).
@@ -784,13 +886,18 @@ impl CustomOp3 for ConvOp {
         let epi = Epilogue {
             bias: Some(&b),
             act: self.act,
+            residual: None,
         };
         let (ho, wo) = self.output_hw(k, h, wd);
         let (in_n, out_n) = (cin * h * wd, cout * ho * wo);
-        let mut out = vec![0f32; bsz * out_n];
-        for (xs, ys) in x.chunks(in_n).zip(out.chunks_mut(out_n)) {
-            self.sample(&Planes::contiguous(xs, (cin, h, wd)), &w, cout, k, epi, ys);
-        }
+        // SAFETY: `sample` writes every element of each sample's output.
+        let out = unsafe {
+            new_output(bsz * out_n, |out| {
+                for (xs, ys) in x.chunks(in_n).zip(out.chunks_mut(out_n)) {
+                    self.sample(&Planes::contiguous(xs, (cin, h, wd)), &w, cout, k, epi, ys);
+                }
+            })
+        };
         Ok((CpuStorage::F32(out), Shape::from((bsz, cout, ho, wo))))
     }
 

@@ -468,3 +468,102 @@ fn forward_cat_equals_the_conv_of_the_concatenation() -> Result<()> {
     assert!(err.is_some_and(|m| m.contains("[2, 5, 10, 15]") && m.contains("[2, 4, 11, 13]")));
     Ok(())
 }
+
+/// The residual add + ReLU fused into the conv's output pass gives exactly the conv followed
+/// by [`add_relu`], and the candle reference within the usual tolerance, for every kernel
+/// family (Winograd F4 / F2, direct, narrow, stride 2, 1x1, transposed F(2,2) and phases), on
+/// odd sizes with two samples.
+#[test]
+fn forward_add_relu_equals_the_conv_then_add_relu() -> Result<()> {
+    let dev = Device::Cpu;
+    let some =
+        |p: Option<PreparedConv>| p.ok_or_else(|| candle_core::Error::Msg("no fast path".into()));
+    let (cin, cout, h, w) = (24, 20, 13, 11);
+    let x = randn(0f32, 1.0, (2, cin, h, w), &dev)?;
+    let wt = randn(0f32, 0.1, (cout, cin, 3, 3), &dev)?;
+    let w1 = randn(0f32, 0.2, (cout, cin, 1, 1), &dev)?;
+    let wtt = randn(0f32, 0.1, (cin, cout, 3, 3), &dev)?;
+    let b = randn(0f32, 0.5, cout, &dev)?;
+    let narrow_w = randn(0f32, 0.3, (5, 3, 3, 3), &dev)?;
+    let narrow_b = randn(0f32, 0.5, 5, &dev)?;
+    let narrow_x = randn(0f32, 1.0, (2, 3, h, w), &dev)?;
+    let conv3 = some(PreparedConv::conv2d(&wt, Some(&b), 1, 1)?)?;
+    let transposed = some(PreparedConv::conv_transpose2d(&wtt, Some(&b), 2, 1, 1)?)?;
+    let cases = [
+        (
+            "winograd F4",
+            conv3.clone().with_winograd(Some(WinogradVariant::F4))?,
+            x.clone(),
+            conv2d_reference(&x, &wt, Some(&b), 1, 1)?,
+        ),
+        (
+            "winograd F2",
+            conv3.clone().with_winograd(Some(WinogradVariant::F2))?,
+            x.clone(),
+            conv2d_reference(&x, &wt, Some(&b), 1, 1)?,
+        ),
+        (
+            "direct",
+            conv3.with_winograd(None)?,
+            x.clone(),
+            conv2d_reference(&x, &wt, Some(&b), 1, 1)?,
+        ),
+        (
+            "narrow",
+            some(PreparedConv::conv2d(&narrow_w, Some(&narrow_b), 1, 1)?)?,
+            narrow_x.clone(),
+            conv2d_reference(&narrow_x, &narrow_w, Some(&narrow_b), 1, 1)?,
+        ),
+        (
+            "stride 2",
+            some(PreparedConv::conv2d(&wt, Some(&b), 2, 1)?)?,
+            x.clone(),
+            conv2d_reference(&x, &wt, Some(&b), 2, 1)?,
+        ),
+        (
+            "1x1 stride 2",
+            some(PreparedConv::conv2d(&w1, Some(&b), 2, 0)?)?,
+            x.clone(),
+            conv2d_reference(&x, &w1, Some(&b), 2, 0)?,
+        ),
+        (
+            "transposed F(2,2)",
+            transposed.clone().always_transposed_winograd(),
+            x.clone(),
+            conv_transpose2d_reference(&x, &wtt, Some(&b), 2, 1, 1)?,
+        ),
+        (
+            "transposed phases",
+            transposed.without_transposed_winograd(),
+            x.clone(),
+            conv_transpose2d_reference(&x, &wtt, Some(&b), 2, 1, 1)?,
+        ),
+    ];
+    for (name, p, x, reference) in &cases {
+        let r = randn(0f32, 1.0, reference.dims(), &dev)?;
+        let got = p
+            .forward_add_relu(x, &r)?
+            .ok_or_else(|| candle_core::Error::Msg(format!("{name}: not fused")))?;
+        let unfused = add_relu(p.forward(x, None)?, &r)?;
+        assert_eq!(got.dims(), reference.dims(), "{name}");
+        let d = got.sub(&unfused)?.abs()?.flatten_all()?.max(D::Minus1)?;
+        assert_eq!(d.to_scalar::<f32>()?, 0.0, "{name}: fused vs unfused");
+        let want = reference.add(&r)?.relu()?;
+        let err = max_rel_err(&got, &want);
+        assert!(err < 2e-5, "{name}: {err:e}");
+        // About half the outputs are clipped: the ReLU is applied after the residual.
+        let zeros = got
+            .eq(0f32)?
+            .to_dtype(DType::F32)?
+            .mean_all()?
+            .to_scalar::<f32>()?;
+        assert!(zeros > 0.2 && zeros < 0.8, "{name}: {zeros}");
+    }
+    // A tracked residual or one of another shape is not fused.
+    let (_, p, x, reference) = &cases[0];
+    let tracked = var_randn(0f32, 1.0, reference.dims(), &dev)?;
+    assert!(p.forward_add_relu(x, tracked.as_tensor())?.is_none());
+    let wrong = randn(0f32, 1.0, (2, cout, h, w - 1), &dev)?;
+    assert!(p.forward_add_relu(x, &wrong)?.is_none());
+    Ok(())
+}

@@ -14,6 +14,8 @@
 
 use rayon::prelude::*;
 
+use std::mem::MaybeUninit;
+
 use super::kernels::{Epilogue, OutPtr};
 use super::planes::Planes;
 use super::simd::{multiversion, multiversion_unsafe};
@@ -277,8 +279,7 @@ multiversion_unsafe! {
                     std::array::from_fn(|q| &planes[(r * 4 + q) * tw..(r * 4 + q + 1) * tw]);
                 interleave4(q, &mut line, tw);
                 // SAFETY (caller): row (co, oy) belongs to this block and channel.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add((co * ho + oy) * wo), wo) };
-                epi.row(co, &line[..wo], dst);
+                unsafe { epi.write(co, &line[..wo], out, (co * ho + oy) * wo) };
             }
         }
     }
@@ -293,7 +294,7 @@ pub(super) fn conv_transpose(
     cout: usize,
     op: usize,
     epi: Epilogue,
-    out: &mut [f32],
+    out: &mut [MaybeUninit<f32>],
 ) {
     let (cin, h, w) = (x.c, x.h, x.w);
     let (ho, wo) = (2 * h - 1 + op, 2 * w - 1 + op);
@@ -312,7 +313,7 @@ pub(super) fn conv_transpose(
         wo,
         tw,
     };
-    let out_ptr = OutPtr(out.as_mut_ptr());
+    let out_ptr = OutPtr(out.as_mut_ptr().cast());
     let tiles = TileGemms {
         comps: COMPS,
         cin,

@@ -21,6 +21,8 @@
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use std::mem::MaybeUninit;
+
 use super::kernels::{sgemm, Epilogue, OutPtr};
 use super::planes::Planes;
 
@@ -426,8 +428,7 @@ multiversion_unsafe! {
                     pair[1] = r;
                 }
                 // SAFETY (caller): row (co, oy) belongs to this block and channel.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add((co * h + oy) * w), w) };
-                epi.row(co, &line[..w], dst);
+                unsafe { epi.write(co, &line[..w], out, (co * h + oy) * w) };
             }
         }
     }
@@ -501,8 +502,7 @@ multiversion_unsafe! {
                     continue;
                 }
                 // SAFETY (caller): row (co, oy) belongs to this block and channel.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add((co * h + oy) * w), w) };
-                epi.row(co, &line[..w], dst);
+                unsafe { epi.write(co, &line[..w], out, (co * h + oy) * w) };
             }
         }
     }
@@ -516,7 +516,7 @@ pub(super) fn conv3x3(
     u: &[f32],
     cout: usize,
     epi: Epilogue,
-    out: &mut [f32],
+    out: &mut [MaybeUninit<f32>],
 ) {
     let (mt, a) = (variant.m(), variant.alpha());
     let (cin, h, w) = (x.c, x.h, x.w);
@@ -530,7 +530,7 @@ pub(super) fn conv3x3(
         tw,
         seg: tw + 1,
     };
-    let out_ptr = OutPtr(out.as_mut_ptr());
+    let out_ptr = OutPtr(out.as_mut_ptr().cast());
     let tiles = TileGemms {
         comps: a * a,
         cin,
