@@ -25,6 +25,7 @@ mod kernels;
 mod planes;
 mod scratch;
 mod simd;
+mod strided;
 mod transposed;
 mod winograd;
 
@@ -178,6 +179,8 @@ pub struct PreparedConv {
     winograd: Option<Arc<(WinogradVariant, LazyTransform)>>,
     /// For the stride-2 transposed convs: the F(2, 2) phase weights (25, Cout, Cin).
     transposed: Option<Arc<LazyTransform>>,
+    /// For the 3x3 / stride 2 / padding 1 convs: the F(2, 2) phase weights (25, Cout, Cin).
+    strided: Option<Arc<LazyTransform>>,
 }
 
 /// A transformed weight (Winograd's `G g G^T`, the transposed conv's phase weights), built
@@ -227,6 +230,8 @@ const WINOGRAD_MIN_TILES: usize = 16;
 /// Fewest 2x2 input tiles for which a stride-2 transposed conv runs as F(2, 2): below, the 25
 /// transformed weights cost more to stream than the gemms save.
 const TRANSPOSED_MIN_TILES: usize = 128;
+/// Fewest 2x2 output tiles for which a 3x3 stride-2 conv runs as F(2, 2) (as above).
+const STRIDED_MIN_TILES: usize = 128;
 
 /// Which 3x3 / stride 1 / padding 1 convs run as Winograd, and as which variant. Narrow
 /// convs (Cin * Cout < 256) always run direct.
@@ -364,13 +369,22 @@ impl PreparedConv {
             k,
             winograd: None,
             transposed: None,
+            strided: None,
         };
         out.set_winograd(winograd.variant(cin, cout), WINOGRAD_MIN_TILES);
-        if let Geom::TransposedS2K3 { .. } = geom {
-            // Exact-coefficient transforms: used under every policy but Off.
-            if winograd != Winograd::Off && cin * cout >= WINOGRAD_MIN_CHANNELS {
+        // Exact-coefficient transforms: used under every policy but Off.
+        let phases = winograd != Winograd::Off && cin * cout >= WINOGRAD_MIN_CHANNELS;
+        match geom {
+            Geom::TransposedS2K3 { .. } if phases => {
                 out.transposed = Some(Arc::new(LazyTransform::new(TRANSPOSED_MIN_TILES)));
             }
+            Geom::Conv {
+                stride: 2,
+                padding: 1,
+            } if phases && k == 3 => {
+                out.strided = Some(Arc::new(LazyTransform::new(STRIDED_MIN_TILES)));
+            }
+            _ => {}
         }
         Ok(out)
     }
@@ -384,6 +398,26 @@ impl PreparedConv {
     /// The same transposed conv as direct phase gemms (no F(2, 2)).
     pub fn without_transposed_winograd(mut self) -> Self {
         self.transposed = None;
+        self
+    }
+
+    /// Whether this 3x3 stride-2 conv runs as F(2, 2) on its input phases (for inputs of
+    /// enough tiles).
+    pub fn uses_strided_winograd(&self) -> bool {
+        self.strided.is_some()
+    }
+
+    /// The same stride-2 conv as direct shift-gemms (no F(2, 2)).
+    pub fn without_strided_winograd(mut self) -> Self {
+        self.strided = None;
+        self
+    }
+
+    /// The same stride-2 conv with F(2, 2) whatever the input size (where it has it).
+    pub fn always_strided_winograd(mut self) -> Self {
+        if self.strided.is_some() {
+            self.strided = Some(Arc::new(LazyTransform::new(0)));
+        }
         self
     }
 
@@ -423,9 +457,14 @@ impl PreparedConv {
     /// Floats held by the transformed weights built so far (0 until an input needs them).
     pub fn transformed_floats(&self) -> usize {
         let w = self.winograd.as_ref().filter(|w| w.1.is_built());
-        let t = self.transposed.as_ref().filter(|t| t.is_built());
+        let phases = |p: &Option<Arc<LazyTransform>>| {
+            p.as_ref()
+                .and_then(|t| t.weight.get().map(Vec::len))
+                .unwrap_or(0)
+        };
         w.and_then(|w| w.1.weight.get().map(Vec::len)).unwrap_or(0)
-            + t.and_then(|t| t.weight.get().map(Vec::len)).unwrap_or(0)
+            + phases(&self.transposed)
+            + phases(&self.strided)
     }
 
     /// Whether `x` is an input these kernels take: (B, Cin, H, W) f32 on the CPU, at least
@@ -467,6 +506,7 @@ impl PreparedConv {
             act,
             winograd: self.winograd.clone(),
             transposed: self.transposed.clone(),
+            strided: self.strided.clone(),
         }
     }
 
@@ -802,6 +842,8 @@ struct ConvOp {
     winograd: Option<Arc<(WinogradVariant, LazyTransform)>>,
     /// [`transposed::transform_weight`] of the weight input, when that path runs.
     transposed: Option<Arc<LazyTransform>>,
+    /// [`strided::transform_weight`] of the weight input, when that path runs.
+    strided: Option<Arc<LazyTransform>>,
 }
 
 impl ConvOp {
@@ -848,12 +890,20 @@ impl ConvOp {
             }),
             None => None,
         };
-        match (self.geom, wino) {
-            (Geom::Conv { .. }, Some((v, u))) => winograd::conv3x3(v, x, u, cout, epi, ys),
-            (Geom::Conv { stride, padding }, None) => {
+        let strided = match (self.geom, self.strided.as_deref()) {
+            (Geom::Conv { .. }, Some(lazy)) if k == 3 => lazy
+                .for_tiles(ho.div_ceil(2) * wo.div_ceil(2), || {
+                    strided::transform_weight(w, cout, cin)
+                }),
+            _ => None,
+        };
+        match (self.geom, wino, strided) {
+            (Geom::Conv { .. }, Some((v, u)), _) => winograd::conv3x3(v, x, u, cout, epi, ys),
+            (Geom::Conv { .. }, None, Some(u)) => strided::conv3x3_s2(x, u, cout, epi, ys),
+            (Geom::Conv { stride, padding }, None, None) => {
                 kernels::conv(x, w, cout, k, stride, padding, epi, ys)
             }
-            (Geom::TransposedS2K3 { output_padding }, _) => match phases {
+            (Geom::TransposedS2K3 { output_padding }, _, _) => match phases {
                 Some(u) => transposed::conv_transpose(x, u, cout, output_padding, epi, ys),
                 None => kernels::conv_transpose_s2k3(x, w, cout, output_padding, epi, ys),
             },

@@ -432,7 +432,14 @@ fn forward_cat_equals_the_conv_of_the_concatenation() -> Result<()> {
             conv3.clone().with_winograd(Some(WinogradVariant::F2))?,
         ),
         ("direct", conv3.with_winograd(None)?),
-        ("stride 2", some(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?),
+        (
+            "stride 2",
+            some(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?.without_strided_winograd(),
+        ),
+        (
+            "stride 2 F(2,2)",
+            some(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?.always_strided_winograd(),
+        ),
         (
             "transposed F(2,2)",
             transposed.clone().always_transposed_winograd(),
@@ -516,7 +523,13 @@ fn forward_add_relu_equals_the_conv_then_add_relu() -> Result<()> {
         ),
         (
             "stride 2",
-            some(PreparedConv::conv2d(&wt, Some(&b), 2, 1)?)?,
+            some(PreparedConv::conv2d(&wt, Some(&b), 2, 1)?)?.without_strided_winograd(),
+            x.clone(),
+            conv2d_reference(&x, &wt, Some(&b), 2, 1)?,
+        ),
+        (
+            "stride 2 F(2,2)",
+            some(PreparedConv::conv2d(&wt, Some(&b), 2, 1)?)?.always_strided_winograd(),
             x.clone(),
             conv2d_reference(&x, &wt, Some(&b), 2, 1)?,
         ),
@@ -565,5 +578,56 @@ fn forward_add_relu_equals_the_conv_then_add_relu() -> Result<()> {
     assert!(p.forward_add_relu(x, tracked.as_tensor())?.is_none());
     let wrong = randn(0f32, 1.0, (2, cout, h, w - 1), &dev)?;
     assert!(p.forward_add_relu(x, &wrong)?.is_none());
+    Ok(())
+}
+
+/// The 3x3 stride-2 conv as F(2, 2) on its input phases against candle and the direct
+/// shift-gemm, on odd and even sizes (partial tiles, one pixel, one row, several blocks),
+/// two samples.
+#[test]
+fn strided_winograd_matches_candle_and_the_direct_path() -> Result<()> {
+    let dev = Device::Cpu;
+    for &(cin, cout, h, w) in &[
+        (16, 16, 1, 1),
+        (16, 24, 1, 7),
+        (24, 16, 5, 2),
+        (32, 32, 7, 9),
+        (33, 17, 6, 13),
+        (17, 33, 13, 300),
+        (64, 128, 41, 38),
+        (128, 64, 20, 23),
+        (256, 96, 15, 19),
+    ] {
+        let x = randn(0f32, 1.0, (2, cin, h, w), &dev)?;
+        let std = (2.0 / (9.0 * cin as f64)).sqrt();
+        let wt = randn(0f32, std as f32, (cout, cin, 3, 3), &dev)?;
+        let b = randn(0f32, 0.5, cout, &dev)?;
+        let p = PreparedConv::conv2d(&wt, Some(&b), 2, 1)?
+            .ok_or_else(|| candle_core::Error::Msg("no fast path".into()))?;
+        assert!(p.uses_strided_winograd(), "{cin}x{cout}");
+        let act = Some(Activation::LeakyRelu(0.2));
+        let want = activate(conv2d_reference(&x, &wt, Some(&b), 2, 1)?, act)?;
+        // The default runs F(2,2) only from 128 output tiles of 2x2 on: force it on the rest.
+        let forced = p.clone().always_strided_winograd();
+        let direct = p.clone().without_strided_winograd();
+        for (name, p) in [("default", &p), ("F(2,2)", &forced), ("direct", &direct)] {
+            let got = p.forward(&x, act)?;
+            assert_eq!(got.dims(), want.dims());
+            let err = max_rel_err(&got, &want);
+            println!("{name} {cin}->{cout} {h}x{w}: max err / (1 + max|ref|) = {err:.2e}");
+            assert!(err < 1e-5, "{name} {cin}->{cout} {h}x{w}: {err:e}");
+        }
+        assert_eq!(forced.transformed_floats(), 25 * cin * cout);
+        assert_eq!(direct.transformed_floats(), 0);
+    }
+    // Only 3x3 / padding 1 convs with enough channel pairs have it.
+    let some = |p: Option<PreparedConv>| p.is_some_and(|p| p.uses_strided_winograd());
+    let w1 = randn(0f32, 0.1, (16, 16, 1, 1), &dev)?;
+    assert!(!some(PreparedConv::conv2d(&w1, None, 2, 0)?));
+    let w3 = randn(0f32, 0.1, (16, 16, 3, 3), &dev)?;
+    assert!(!some(PreparedConv::conv2d(&w3, None, 2, 0)?));
+    assert!(!some(PreparedConv::conv2d(&w3, None, 1, 1)?));
+    let narrow = randn(0f32, 0.1, (4, 3, 3, 3), &dev)?;
+    assert!(!some(PreparedConv::conv2d(&narrow, None, 2, 1)?));
     Ok(())
 }

@@ -112,15 +112,16 @@ pub(super) fn transform_weight(variant: Variant, w: &[f32], cout: usize, cin: us
 
 /// Geometry of one call.
 #[derive(Clone, Copy)]
-struct Tiling {
-    cin: usize,
-    cout: usize,
-    h: usize,
-    w: usize,
-    /// Tile columns: ceil(w / m).
-    tw: usize,
+pub(super) struct Tiling {
+    pub cin: usize,
+    pub cout: usize,
+    /// The input's size.
+    pub h: usize,
+    pub w: usize,
+    /// Tile columns: ceil(w / m) (ceil(wo / 2) for the stride-2 conv, `strided`).
+    pub tw: usize,
     /// Length of one column-modulo-m component of a padded row: tw + 1.
-    seg: usize,
+    pub seg: usize,
 }
 
 /// Splits input row `src` (length w) into `comps` (m slices of `seg`): padded column `p =
@@ -169,7 +170,7 @@ fn split_row<const M: usize>(src: Option<&[f32]>, comps: &mut [f32], seg: usize)
 /// The padded input rows `m*ti .. m*ti + a` of channel plane `base` (h x w, rows `stride`
 /// apart), split, into `split` (a rows of `m * seg`).
 #[inline(always)]
-fn load_rows<const M: usize>(
+pub(super) fn load_rows<const M: usize>(
     (base, stride): (&[f32], usize),
     t: &Tiling,
     ti: usize,
