@@ -525,16 +525,22 @@ fn conv3x3_narrow(
 }
 
 multiversion! {
-    /// `acc[j] += sum_{ky, kx} taps[ky * 3 + kx] * rows[ky][j + kx]` (rows of `w + 2`).
+    /// `acc[j] += sum_{ky, kx} taps[ky * 3 + kx] * rows[ky][j + kx]` (rows of `w + 2`), the
+    /// nine products of a pixel summed in registers (one load and store of `acc` per pixel
+    /// instead of nine).
     fn accumulate_3x3(rows: &[f32], w: usize, taps: &[f32; 9], acc: &mut [f32]) {
         let acc = &mut acc[..w];
-        for (ky, row) in rows.chunks_exact(w + 2).take(3).enumerate() {
-            for kx in 0..3 {
-                let t = taps[ky * 3 + kx];
-                for (a, &v) in acc.iter_mut().zip(&row[kx..kx + w]) {
-                    *a += t * v;
-                }
-            }
+        let row = |ky: usize| &rows[ky * (w + 2)..(ky + 1) * (w + 2)];
+        let (r0, r1, r2) = (row(0), row(1), row(2));
+        let [t0, t1, t2, t3, t4, t5, t6, t7, t8] = *taps;
+        let (a0, a1, a2) = (&r0[..w], &r0[1..=w], &r0[2..w + 2]);
+        let (b0, b1, b2) = (&r1[..w], &r1[1..=w], &r1[2..w + 2]);
+        let (c0, c1, c2) = (&r2[..w], &r2[1..=w], &r2[2..w + 2]);
+        for j in 0..w {
+            let s = (t0 * a0[j] + t1 * a1[j] + t2 * a2[j])
+                + (t3 * b0[j] + t4 * b1[j] + t5 * b2[j])
+                + (t6 * c0[j] + t7 * c1[j] + t8 * c2[j]);
+            acc[j] += s;
         }
     }
 }
