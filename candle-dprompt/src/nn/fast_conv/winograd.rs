@@ -604,22 +604,38 @@ impl TileGemms<'_> {
             }
             let m_ptr = OutPtr(m.as_mut_ptr());
             let v: &[f32] = v;
-            let gemm_xi = |xi: usize| {
-                // SAFETY: M[xi] (cout x nt) is written by this task only; U[xi] (cout x cin)
-                // and V[xi] (cin x nt) are in bounds.
+            // With the components shared out between threads, a count that does not divide
+            // evenly (the 25 of the phase convs on two threads) leaves a thread idle for the
+            // last one: there each gemm is split into column parts, one per thread.
+            let parts = if parallel && comps % threads != 0 && nt >= 32 * threads {
+                threads
+            } else {
+                1
+            };
+            let part_n = nt.div_ceil(parts).next_multiple_of(16).min(nt);
+            let gemm_task = |task: usize| {
+                let (xi, part) = (task / parts, task % parts);
+                let n0 = part * part_n;
+                if n0 >= nt {
+                    return;
+                }
+                let n = part_n.min(nt - n0);
+                // SAFETY: columns n0..n0 + n of M[xi] (cout x nt) are written by this task
+                // only; U[xi] (cout x cin) and columns n0..n0 + n of V[xi] (cin x nt) are in
+                // bounds.
                 unsafe {
                     sgemm(
                         cout,
-                        nt,
+                        n,
                         cin,
-                        m_ptr.get().add(xi * cout * nt),
+                        m_ptr.get().add(xi * cout * nt + n0),
                         nt as isize,
                         1,
                         false,
                         u.as_ptr().add(xi * cout * cin),
                         cin as isize,
                         1,
-                        v.as_ptr().add(xi * cin * nt),
+                        v.as_ptr().add(xi * cin * nt + n0),
                         nt as isize,
                         1,
                         Parallelism::None,
@@ -627,9 +643,9 @@ impl TileGemms<'_> {
                 }
             };
             if parallel {
-                (0..comps).into_par_iter().for_each(gemm_xi);
+                (0..comps * parts).into_par_iter().for_each(gemm_task);
             } else {
-                (0..comps).for_each(gemm_xi);
+                (0..comps).for_each(gemm_task);
             }
             let m: &[f32] = m;
             let out_t = |co: usize| output(co, (i0, rn), m, nt);
