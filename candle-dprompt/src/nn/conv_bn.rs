@@ -710,6 +710,40 @@ mod tests {
         Ok(())
     }
 
+    /// The fused residual path (eval, fast kernels) equals the layer followed by
+    /// `relu(. + residual)`, for candle's convs and the fast ones, and in train mode.
+    #[test]
+    fn forward_add_relu_equals_the_layer_then_add_relu() -> Result<()> {
+        let dev = Device::Cpu;
+        let vb = ProceduralWeights::bare(11).into_var_builder(DType::F32, &dev);
+        let bn = BnConfig::default();
+        let x = Tensor::randn(0f32, 1.0, (2, 16, 9, 11), &dev)?;
+        for (i, (cfg, out_hw)) in [
+            (ConvBnConfig::conv(16, 24, 3, 1, 1).with_bn(bn), (9, 11)),
+            (ConvBnConfig::conv(16, 24, 3, 2, 1).with_bn(bn), (5, 6)),
+        ]
+        .into_iter()
+        .enumerate()
+        {
+            let r = Tensor::randn(0f32, 1.0, (2, 24, out_hw.0, out_hw.1), &dev)?;
+            for imp in [ConvImpl::Candle, ConvImpl::default()] {
+                let mut layer = ConvBn::sequential(cfg, vb.pp(format!("case{i}")))?;
+                layer.set_impl(imp);
+                for train in [false, true] {
+                    let want = layer.forward_t(&x, train)?.add(&r)?.relu()?;
+                    let got = layer.forward_add_relu_t(&x, &r, train)?;
+                    assert_eq!(got.dims(), want.dims());
+                    let err = max_abs_diff(&got, &want);
+                    assert!(
+                        err < 1e-5,
+                        "case {i} {imp:?} train {train}: max abs err {err}"
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+
     #[test]
     fn output_sizes_follow_pytorch() -> Result<()> {
         let c = ConvBnConfig::conv(1, 1, 3, 2, 1);

@@ -8,8 +8,11 @@
 //!   cache-sized blocks (`kernels`: "shift-gemm" on the padded / polyphase input, no im2col);
 //! - 3x3 / stride 1 / padding 1 convs run as Winograd F(4x4,3x3) or F(2x2,3x3) (`winograd`,
 //!   policy [`Winograd`]), the stride-2 transposed convs as F(2,2) on their four output phases
-//!   (`transposed`);
-//! - the bias (the folded BatchNorm) and the activation are applied as the output is written;
+//!   (`transposed`), the 3x3 / stride 2 / padding 1 convs as F(2,2) on their four input
+//!   phases (`strided`);
+//! - the bias (the folded BatchNorm), the activation and, for a ResNet block's end, the
+//!   residual ([`PreparedConv::forward_add_relu`]) are applied as the output is written, into
+//!   an output that is not zeroed first;
 //! - weights are relaid out (and Winograd-transformed) once per [`PreparedConv`], which
 //!   [`crate::nn::conv_bn::ConvBn`] caches in eval mode.
 //!
@@ -19,7 +22,7 @@
 //! gradients as candle's ops (tested against candle's autodiff and finite differences). They
 //! run for f32 tensors on the CPU; every other case (dtype, device, geometry) goes to the
 //! reference. Accuracy against candle's ops (max error / (1 + max |ref|)): under 1e-6 for the
-//! direct, F(2x2,3x3) and transposed F(2,2) paths; F(4x4,3x3) about 1e-5 (see [`F4_MAX_CIN`]).
+//! direct, F(2x2,3x3) and both F(2,2) phase paths; F(4x4,3x3) about 1e-5 (see [`F4_MAX_CIN`]).
 
 mod kernels;
 mod planes;
