@@ -8,8 +8,11 @@
 //!   cache-sized blocks (`kernels`: "shift-gemm" on the padded / polyphase input, no im2col);
 //! - 3x3 / stride 1 / padding 1 convs run as Winograd F(4x4,3x3) or F(2x2,3x3) (`winograd`,
 //!   policy [`Winograd`]), the stride-2 transposed convs as F(2,2) on their four output phases
-//!   (`transposed`);
-//! - the bias (the folded BatchNorm) and the activation are applied as the output is written;
+//!   (`transposed`), the 3x3 / stride 2 / padding 1 convs as F(2,2) on their four input
+//!   phases (`strided`);
+//! - the bias (the folded BatchNorm), the activation and, for a ResNet block's end, the
+//!   residual ([`PreparedConv::forward_add_relu`]) are applied as the output is written, into
+//!   an output that is not zeroed first;
 //! - weights are relaid out (and Winograd-transformed) once per [`PreparedConv`], which
 //!   [`crate::nn::conv_bn::ConvBn`] caches in eval mode.
 //!
@@ -19,18 +22,20 @@
 //! gradients as candle's ops (tested against candle's autodiff and finite differences). They
 //! run for f32 tensors on the CPU; every other case (dtype, device, geometry) goes to the
 //! reference. Accuracy against candle's ops (max error / (1 + max |ref|)): under 1e-6 for the
-//! direct, F(2x2,3x3) and transposed F(2,2) paths; F(4x4,3x3) about 1e-5 (see [`F4_MAX_CIN`]).
+//! direct, F(2x2,3x3) and both F(2,2) phase paths; F(4x4,3x3) about 1e-5 (see [`F4_MAX_CIN`]).
 
 mod kernels;
 mod planes;
 mod scratch;
 mod simd;
+mod strided;
 mod transposed;
 mod winograd;
 
 pub use winograd::Variant as WinogradVariant;
 
 use std::borrow::Cow;
+use std::mem::MaybeUninit;
 use std::sync::Arc;
 
 use candle_core::backend::BackendStorage;
@@ -177,6 +182,8 @@ pub struct PreparedConv {
     winograd: Option<Arc<(WinogradVariant, LazyTransform)>>,
     /// For the stride-2 transposed convs: the F(2, 2) phase weights (25, Cout, Cin).
     transposed: Option<Arc<LazyTransform>>,
+    /// For the 3x3 / stride 2 / padding 1 convs: the F(2, 2) phase weights (25, Cout, Cin).
+    strided: Option<Arc<LazyTransform>>,
 }
 
 /// A transformed weight (Winograd's `G g G^T`, the transposed conv's phase weights), built
@@ -226,6 +233,8 @@ const WINOGRAD_MIN_TILES: usize = 16;
 /// Fewest 2x2 input tiles for which a stride-2 transposed conv runs as F(2, 2): below, the 25
 /// transformed weights cost more to stream than the gemms save.
 const TRANSPOSED_MIN_TILES: usize = 128;
+/// Fewest 2x2 output tiles for which a 3x3 stride-2 conv runs as F(2, 2) (as above).
+const STRIDED_MIN_TILES: usize = 128;
 
 /// Which 3x3 / stride 1 / padding 1 convs run as Winograd, and as which variant. Narrow
 /// convs (Cin * Cout < 256) always run direct.
@@ -363,13 +372,22 @@ impl PreparedConv {
             k,
             winograd: None,
             transposed: None,
+            strided: None,
         };
         out.set_winograd(winograd.variant(cin, cout), WINOGRAD_MIN_TILES);
-        if let Geom::TransposedS2K3 { .. } = geom {
-            // Exact-coefficient transforms: used under every policy but Off.
-            if winograd != Winograd::Off && cin * cout >= WINOGRAD_MIN_CHANNELS {
+        // Exact-coefficient transforms: used under every policy but Off.
+        let phases = winograd != Winograd::Off && cin * cout >= WINOGRAD_MIN_CHANNELS;
+        match geom {
+            Geom::TransposedS2K3 { .. } if phases => {
                 out.transposed = Some(Arc::new(LazyTransform::new(TRANSPOSED_MIN_TILES)));
             }
+            Geom::Conv {
+                stride: 2,
+                padding: 1,
+            } if phases && k == 3 => {
+                out.strided = Some(Arc::new(LazyTransform::new(STRIDED_MIN_TILES)));
+            }
+            _ => {}
         }
         Ok(out)
     }
@@ -383,6 +401,26 @@ impl PreparedConv {
     /// The same transposed conv as direct phase gemms (no F(2, 2)).
     pub fn without_transposed_winograd(mut self) -> Self {
         self.transposed = None;
+        self
+    }
+
+    /// Whether this 3x3 stride-2 conv runs as F(2, 2) on its input phases (for inputs of
+    /// enough tiles).
+    pub fn uses_strided_winograd(&self) -> bool {
+        self.strided.is_some()
+    }
+
+    /// The same stride-2 conv as direct shift-gemms (no F(2, 2)).
+    pub fn without_strided_winograd(mut self) -> Self {
+        self.strided = None;
+        self
+    }
+
+    /// The same stride-2 conv with F(2, 2) whatever the input size (where it has it).
+    pub fn always_strided_winograd(mut self) -> Self {
+        if self.strided.is_some() {
+            self.strided = Some(Arc::new(LazyTransform::new(0)));
+        }
         self
     }
 
@@ -422,9 +460,14 @@ impl PreparedConv {
     /// Floats held by the transformed weights built so far (0 until an input needs them).
     pub fn transformed_floats(&self) -> usize {
         let w = self.winograd.as_ref().filter(|w| w.1.is_built());
-        let t = self.transposed.as_ref().filter(|t| t.is_built());
+        let phases = |p: &Option<Arc<LazyTransform>>| {
+            p.as_ref()
+                .and_then(|t| t.weight.get().map(Vec::len))
+                .unwrap_or(0)
+        };
         w.and_then(|w| w.1.weight.get().map(Vec::len)).unwrap_or(0)
-            + t.and_then(|t| t.weight.get().map(Vec::len)).unwrap_or(0)
+            + phases(&self.transposed)
+            + phases(&self.strided)
     }
 
     /// Whether `x` is an input these kernels take: (B, Cin, H, W) f32 on the CPU, at least
@@ -466,6 +509,7 @@ impl PreparedConv {
             act,
             winograd: self.winograd.clone(),
             transposed: self.transposed.clone(),
+            strided: self.strided.clone(),
         }
     }
 
@@ -509,28 +553,38 @@ impl PreparedConv {
         let cout = self.bias.dim(0)?;
         let (ho, wo) = op.output_hw(self.k, h, w);
         let out_n = cout * ho * wo;
-        let mut out = vec![0f32; bsz * out_n];
         let epi = Epilogue {
             bias: Some(bias),
             act: fused,
+            residual: None,
         };
-        for (bi, ys) in out.chunks_mut(out_n).enumerate() {
-            let sample = parts
-                .iter()
-                .zip(&slices)
-                .map(|(t, data)| {
-                    let (_, channels, ph, pw) = t.dims4()?;
-                    let n = channels * ph * pw;
-                    Ok(Part {
-                        data: &data[bi * n..(bi + 1) * n],
-                        channels,
-                        ph,
-                        pw,
+        // The samples' parts, gathered first so that the output is written in one go.
+        let samples = (0..bsz)
+            .map(|bi| {
+                parts
+                    .iter()
+                    .zip(&slices)
+                    .map(|(t, data)| {
+                        let (_, channels, ph, pw) = t.dims4()?;
+                        let n = channels * ph * pw;
+                        Ok(Part {
+                            data: &data[bi * n..(bi + 1) * n],
+                            channels,
+                            ph,
+                            pw,
+                        })
                     })
-                })
-                .collect::<Result<Vec<_>>>()?;
-            op.sample(&Planes::new(sample, h, w), wts, cout, self.k, epi, ys);
-        }
+                    .collect::<Result<Vec<_>>>()
+            })
+            .collect::<Result<Vec<_>>>()?;
+        // SAFETY: `sample` writes every element of each sample's output.
+        let out = unsafe {
+            new_output(bsz * out_n, |out| {
+                for (sample, ys) in samples.into_iter().zip(out.chunks_mut(out_n)) {
+                    op.sample(&Planes::new(sample, h, w), wts, cout, self.k, epi, ys);
+                }
+            })
+        };
         drop((guards, wg, bg));
         let y = Tensor::from_vec(out, (bsz, cout, ho, wo), self.weight.device())?;
         if fused.is_none() {
@@ -538,6 +592,88 @@ impl PreparedConv {
         } else {
             Ok(Some(y))
         }
+    }
+}
+
+/// A conv output of `n` floats, written by `fill` without zeroing it first: for the large
+/// maps of the prompt branch the zeroing was a serial pass over the whole output (~4% of
+/// its CPU time).
+///
+/// # Safety
+/// `fill` must write every element of the slice it is given.
+unsafe fn new_output(n: usize, fill: impl FnOnce(&mut [MaybeUninit<f32>])) -> Vec<f32> {
+    let mut out = Box::<[f32]>::new_uninit_slice(n);
+    // Tests poison the output, so that an element a kernel does not write shows up.
+    #[cfg(test)]
+    out.fill(MaybeUninit::new(f32::from_bits(UNWRITTEN)));
+    fill(&mut out);
+    // SAFETY: `fill` wrote every element (the caller's contract).
+    let out = unsafe { out.assume_init() }.into_vec();
+    #[cfg(test)]
+    assert!(
+        out.iter().all(|v| v.to_bits() != UNWRITTEN),
+        "fast conv: an output element was not written"
+    );
+    out
+}
+
+/// The NaN that poisons outputs in tests (a payload no arithmetic produces from finite data).
+#[cfg(test)]
+const UNWRITTEN: u32 = 0x7fc0_dead;
+
+impl PreparedConv {
+    /// `relu(conv(x) + b + residual)` for inference, as a ResNet BasicBlock ends: the
+    /// residual is added and the ReLU applied as the conv's output is written, instead of in
+    /// a second pass over the map ([`add_relu`]). There is no backward: `None` (the caller
+    /// then adds) where `x`, `residual` or the weight tracks gradients, `x` or `residual` is
+    /// not a contiguous f32 CPU tensor, `residual` does not have the output's shape, or the
+    /// input does not fit.
+    pub fn forward_add_relu(&self, x: &Tensor, residual: &Tensor) -> Result<Option<Tensor>> {
+        let in_place = self.accepts(x)
+            && !x.track_op()
+            && !residual.track_op()
+            && !self.weight.track_op()
+            && !self.bias.track_op()
+            && x.is_contiguous()
+            && is_cpu_f32(residual)
+            && residual.is_contiguous()
+            && is_cpu_f32(&self.weight)
+            && is_cpu_f32(&self.bias);
+        if !in_place {
+            return Ok(None);
+        }
+        let (bsz, cin, h, w) = x.dims4()?;
+        let op = self.op(Some(Activation::Relu));
+        let cout = self.bias.dim(0)?;
+        let (ho, wo) = op.output_hw(self.k, h, w);
+        if residual.dims() != [bsz, cout, ho, wo] {
+            return Ok(None);
+        }
+        let (xg, xl) = x.storage_and_layout();
+        let (rg, rl) = residual.storage_and_layout();
+        let (wg, wl) = self.weight.storage_and_layout();
+        let (bg, bl) = self.bias.storage_and_layout();
+        let xs = cpu_f32_contiguous(&xg, xl)?;
+        let res = cpu_f32_contiguous(&rg, rl)?;
+        let (wts, bias) = (cpu_f32_contiguous(&wg, wl)?, cpu_f32_contiguous(&bg, bl)?);
+        let (in_n, out_n) = (cin * h * w, cout * ho * wo);
+        // SAFETY: `sample` writes every element of each sample's output.
+        let out = unsafe {
+            new_output(bsz * out_n, |out| {
+                let samples = xs.chunks(in_n).zip(res.chunks(out_n));
+                for ((xs, rs), ys) in samples.zip(out.chunks_mut(out_n)) {
+                    let epi = Epilogue {
+                        bias: Some(bias),
+                        act: Some(Activation::Relu),
+                        residual: Some(rs),
+                    };
+                    let x = Planes::contiguous(xs, (cin, h, w));
+                    op.sample(&x, wts, cout, self.k, epi, ys);
+                }
+            })
+        };
+        drop((xg, rg, wg, bg));
+        Tensor::from_vec(out, (bsz, cout, ho, wo), self.weight.device()).map(Some)
     }
 }
 
@@ -709,6 +845,8 @@ struct ConvOp {
     winograd: Option<Arc<(WinogradVariant, LazyTransform)>>,
     /// [`transposed::transform_weight`] of the weight input, when that path runs.
     transposed: Option<Arc<LazyTransform>>,
+    /// [`strided::transform_weight`] of the weight input, when that path runs.
+    strided: Option<Arc<LazyTransform>>,
 }
 
 impl ConvOp {
@@ -726,7 +864,16 @@ impl ConvOp {
     }
 
     /// One sample: `ys` (cout, ho, wo) from `x`, with the (cout, k, k, cin) weight `w`.
-    fn sample(&self, x: &Planes, w: &[f32], cout: usize, k: usize, epi: Epilogue, ys: &mut [f32]) {
+    /// Writes every element of `ys`.
+    fn sample(
+        &self,
+        x: &Planes,
+        w: &[f32],
+        cout: usize,
+        k: usize,
+        epi: Epilogue,
+        ys: &mut [MaybeUninit<f32>],
+    ) {
         let (h, wd, cin) = (x.h, x.w, w.len() / (cout * k * k).max(1));
         let (ho, wo) = self.output_hw(k, h, wd);
         // The transformed weight this input runs with, if any (built on first use).
@@ -746,12 +893,20 @@ impl ConvOp {
             }),
             None => None,
         };
-        match (self.geom, wino) {
-            (Geom::Conv { .. }, Some((v, u))) => winograd::conv3x3(v, x, u, cout, epi, ys),
-            (Geom::Conv { stride, padding }, None) => {
+        let strided = match (self.geom, self.strided.as_deref()) {
+            (Geom::Conv { .. }, Some(lazy)) if k == 3 => lazy
+                .for_tiles(ho.div_ceil(2) * wo.div_ceil(2), || {
+                    strided::transform_weight(w, cout, cin)
+                }),
+            _ => None,
+        };
+        match (self.geom, wino, strided) {
+            (Geom::Conv { .. }, Some((v, u)), _) => winograd::conv3x3(v, x, u, cout, epi, ys),
+            (Geom::Conv { .. }, None, Some(u)) => strided::conv3x3_s2(x, u, cout, epi, ys),
+            (Geom::Conv { stride, padding }, None, None) => {
                 kernels::conv(x, w, cout, k, stride, padding, epi, ys)
             }
-            (Geom::TransposedS2K3 { output_padding }, _) => match phases {
+            (Geom::TransposedS2K3 { output_padding }, _, _) => match phases {
                 Some(u) => transposed::conv_transpose(x, u, cout, output_padding, epi, ys),
                 None => kernels::conv_transpose_s2k3(x, w, cout, output_padding, epi, ys),
             },
@@ -784,13 +939,18 @@ impl CustomOp3 for ConvOp {
         let epi = Epilogue {
             bias: Some(&b),
             act: self.act,
+            residual: None,
         };
         let (ho, wo) = self.output_hw(k, h, wd);
         let (in_n, out_n) = (cin * h * wd, cout * ho * wo);
-        let mut out = vec![0f32; bsz * out_n];
-        for (xs, ys) in x.chunks(in_n).zip(out.chunks_mut(out_n)) {
-            self.sample(&Planes::contiguous(xs, (cin, h, wd)), &w, cout, k, epi, ys);
-        }
+        // SAFETY: `sample` writes every element of each sample's output.
+        let out = unsafe {
+            new_output(bsz * out_n, |out| {
+                for (xs, ys) in x.chunks(in_n).zip(out.chunks_mut(out_n)) {
+                    self.sample(&Planes::contiguous(xs, (cin, h, wd)), &w, cout, k, epi, ys);
+                }
+            })
+        };
         Ok((CpuStorage::F32(out), Shape::from((bsz, cout, ho, wo))))
     }
 

@@ -432,7 +432,14 @@ fn forward_cat_equals_the_conv_of_the_concatenation() -> Result<()> {
             conv3.clone().with_winograd(Some(WinogradVariant::F2))?,
         ),
         ("direct", conv3.with_winograd(None)?),
-        ("stride 2", some(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?),
+        (
+            "stride 2",
+            some(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?.without_strided_winograd(),
+        ),
+        (
+            "stride 2 F(2,2)",
+            some(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?.always_strided_winograd(),
+        ),
         (
             "transposed F(2,2)",
             transposed.clone().always_transposed_winograd(),
@@ -466,5 +473,161 @@ fn forward_cat_equals_the_conv_of_the_concatenation() -> Result<()> {
         .err()
         .map(|e| e.to_string());
     assert!(err.is_some_and(|m| m.contains("[2, 5, 10, 15]") && m.contains("[2, 4, 11, 13]")));
+    Ok(())
+}
+
+/// The residual add + ReLU fused into the conv's output pass gives exactly the conv followed
+/// by [`add_relu`], and the candle reference within the usual tolerance, for every kernel
+/// family (Winograd F4 / F2, direct, narrow, stride 2, 1x1, transposed F(2,2) and phases), on
+/// odd sizes with two samples.
+#[test]
+fn forward_add_relu_equals_the_conv_then_add_relu() -> Result<()> {
+    let dev = Device::Cpu;
+    let some =
+        |p: Option<PreparedConv>| p.ok_or_else(|| candle_core::Error::Msg("no fast path".into()));
+    let (cin, cout, h, w) = (24, 20, 13, 11);
+    let x = randn(0f32, 1.0, (2, cin, h, w), &dev)?;
+    let wt = randn(0f32, 0.1, (cout, cin, 3, 3), &dev)?;
+    let w1 = randn(0f32, 0.2, (cout, cin, 1, 1), &dev)?;
+    let wtt = randn(0f32, 0.1, (cin, cout, 3, 3), &dev)?;
+    let b = randn(0f32, 0.5, cout, &dev)?;
+    let narrow_w = randn(0f32, 0.3, (5, 3, 3, 3), &dev)?;
+    let narrow_b = randn(0f32, 0.5, 5, &dev)?;
+    let narrow_x = randn(0f32, 1.0, (2, 3, h, w), &dev)?;
+    let conv3 = some(PreparedConv::conv2d(&wt, Some(&b), 1, 1)?)?;
+    let transposed = some(PreparedConv::conv_transpose2d(&wtt, Some(&b), 2, 1, 1)?)?;
+    let cases = [
+        (
+            "winograd F4",
+            conv3.clone().with_winograd(Some(WinogradVariant::F4))?,
+            x.clone(),
+            conv2d_reference(&x, &wt, Some(&b), 1, 1)?,
+        ),
+        (
+            "winograd F2",
+            conv3.clone().with_winograd(Some(WinogradVariant::F2))?,
+            x.clone(),
+            conv2d_reference(&x, &wt, Some(&b), 1, 1)?,
+        ),
+        (
+            "direct",
+            conv3.with_winograd(None)?,
+            x.clone(),
+            conv2d_reference(&x, &wt, Some(&b), 1, 1)?,
+        ),
+        (
+            "narrow",
+            some(PreparedConv::conv2d(&narrow_w, Some(&narrow_b), 1, 1)?)?,
+            narrow_x.clone(),
+            conv2d_reference(&narrow_x, &narrow_w, Some(&narrow_b), 1, 1)?,
+        ),
+        (
+            "stride 2",
+            some(PreparedConv::conv2d(&wt, Some(&b), 2, 1)?)?.without_strided_winograd(),
+            x.clone(),
+            conv2d_reference(&x, &wt, Some(&b), 2, 1)?,
+        ),
+        (
+            "stride 2 F(2,2)",
+            some(PreparedConv::conv2d(&wt, Some(&b), 2, 1)?)?.always_strided_winograd(),
+            x.clone(),
+            conv2d_reference(&x, &wt, Some(&b), 2, 1)?,
+        ),
+        (
+            "1x1 stride 2",
+            some(PreparedConv::conv2d(&w1, Some(&b), 2, 0)?)?,
+            x.clone(),
+            conv2d_reference(&x, &w1, Some(&b), 2, 0)?,
+        ),
+        (
+            "transposed F(2,2)",
+            transposed.clone().always_transposed_winograd(),
+            x.clone(),
+            conv_transpose2d_reference(&x, &wtt, Some(&b), 2, 1, 1)?,
+        ),
+        (
+            "transposed phases",
+            transposed.without_transposed_winograd(),
+            x.clone(),
+            conv_transpose2d_reference(&x, &wtt, Some(&b), 2, 1, 1)?,
+        ),
+    ];
+    for (name, p, x, reference) in &cases {
+        let r = randn(0f32, 1.0, reference.dims(), &dev)?;
+        let got = p
+            .forward_add_relu(x, &r)?
+            .ok_or_else(|| candle_core::Error::Msg(format!("{name}: not fused")))?;
+        let unfused = add_relu(p.forward(x, None)?, &r)?;
+        assert_eq!(got.dims(), reference.dims(), "{name}");
+        let d = got.sub(&unfused)?.abs()?.flatten_all()?.max(D::Minus1)?;
+        assert_eq!(d.to_scalar::<f32>()?, 0.0, "{name}: fused vs unfused");
+        let want = reference.add(&r)?.relu()?;
+        let err = max_rel_err(&got, &want);
+        assert!(err < 2e-5, "{name}: {err:e}");
+        // About half the outputs are clipped: the ReLU is applied after the residual.
+        let zeros = got
+            .eq(0f32)?
+            .to_dtype(DType::F32)?
+            .mean_all()?
+            .to_scalar::<f32>()?;
+        assert!(zeros > 0.2 && zeros < 0.8, "{name}: {zeros}");
+    }
+    // A tracked residual or one of another shape is not fused.
+    let (_, p, x, reference) = &cases[0];
+    let tracked = var_randn(0f32, 1.0, reference.dims(), &dev)?;
+    assert!(p.forward_add_relu(x, tracked.as_tensor())?.is_none());
+    let wrong = randn(0f32, 1.0, (2, cout, h, w - 1), &dev)?;
+    assert!(p.forward_add_relu(x, &wrong)?.is_none());
+    Ok(())
+}
+
+/// The 3x3 stride-2 conv as F(2, 2) on its input phases against candle and the direct
+/// shift-gemm, on odd and even sizes (partial tiles, one pixel, one row, several blocks),
+/// two samples.
+#[test]
+fn strided_winograd_matches_candle_and_the_direct_path() -> Result<()> {
+    let dev = Device::Cpu;
+    for &(cin, cout, h, w) in &[
+        (16, 16, 1, 1),
+        (16, 24, 1, 7),
+        (24, 16, 5, 2),
+        (32, 32, 7, 9),
+        (33, 17, 6, 13),
+        (17, 33, 13, 300),
+        (64, 128, 41, 38),
+        (128, 64, 20, 23),
+        (256, 96, 15, 19),
+    ] {
+        let x = randn(0f32, 1.0, (2, cin, h, w), &dev)?;
+        let std = (2.0 / (9.0 * cin as f64)).sqrt();
+        let wt = randn(0f32, std as f32, (cout, cin, 3, 3), &dev)?;
+        let b = randn(0f32, 0.5, cout, &dev)?;
+        let p = PreparedConv::conv2d(&wt, Some(&b), 2, 1)?
+            .ok_or_else(|| candle_core::Error::Msg("no fast path".into()))?;
+        assert!(p.uses_strided_winograd(), "{cin}x{cout}");
+        let act = Some(Activation::LeakyRelu(0.2));
+        let want = activate(conv2d_reference(&x, &wt, Some(&b), 2, 1)?, act)?;
+        // The default runs F(2,2) only from 128 output tiles of 2x2 on: force it on the rest.
+        let forced = p.clone().always_strided_winograd();
+        let direct = p.clone().without_strided_winograd();
+        for (name, p) in [("default", &p), ("F(2,2)", &forced), ("direct", &direct)] {
+            let got = p.forward(&x, act)?;
+            assert_eq!(got.dims(), want.dims());
+            let err = max_rel_err(&got, &want);
+            println!("{name} {cin}->{cout} {h}x{w}: max err / (1 + max|ref|) = {err:.2e}");
+            assert!(err < 1e-5, "{name} {cin}->{cout} {h}x{w}: {err:e}");
+        }
+        assert_eq!(forced.transformed_floats(), 25 * cin * cout);
+        assert_eq!(direct.transformed_floats(), 0);
+    }
+    // Only 3x3 / padding 1 convs with enough channel pairs have it.
+    let some = |p: Option<PreparedConv>| p.is_some_and(|p| p.uses_strided_winograd());
+    let w1 = randn(0f32, 0.1, (16, 16, 1, 1), &dev)?;
+    assert!(!some(PreparedConv::conv2d(&w1, None, 2, 0)?));
+    let w3 = randn(0f32, 0.1, (16, 16, 3, 3), &dev)?;
+    assert!(!some(PreparedConv::conv2d(&w3, None, 2, 0)?));
+    assert!(!some(PreparedConv::conv2d(&w3, None, 1, 1)?));
+    let narrow = randn(0f32, 0.1, (4, 3, 3, 3), &dev)?;
+    assert!(!some(PreparedConv::conv2d(&narrow, None, 2, 1)?));
     Ok(())
 }

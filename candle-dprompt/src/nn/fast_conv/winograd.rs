@@ -21,6 +21,8 @@
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use std::mem::MaybeUninit;
+
 use super::kernels::{sgemm, Epilogue, OutPtr};
 use super::planes::Planes;
 
@@ -110,15 +112,16 @@ pub(super) fn transform_weight(variant: Variant, w: &[f32], cout: usize, cin: us
 
 /// Geometry of one call.
 #[derive(Clone, Copy)]
-struct Tiling {
-    cin: usize,
-    cout: usize,
-    h: usize,
-    w: usize,
-    /// Tile columns: ceil(w / m).
-    tw: usize,
+pub(super) struct Tiling {
+    pub cin: usize,
+    pub cout: usize,
+    /// The input's size.
+    pub h: usize,
+    pub w: usize,
+    /// Tile columns: ceil(w / m) (ceil(wo / 2) for the stride-2 conv, `strided`).
+    pub tw: usize,
     /// Length of one column-modulo-m component of a padded row: tw + 1.
-    seg: usize,
+    pub seg: usize,
 }
 
 /// Splits input row `src` (length w) into `comps` (m slices of `seg`): padded column `p =
@@ -167,7 +170,7 @@ fn split_row<const M: usize>(src: Option<&[f32]>, comps: &mut [f32], seg: usize)
 /// The padded input rows `m*ti .. m*ti + a` of channel plane `base` (h x w, rows `stride`
 /// apart), split, into `split` (a rows of `m * seg`).
 #[inline(always)]
-fn load_rows<const M: usize>(
+pub(super) fn load_rows<const M: usize>(
     (base, stride): (&[f32], usize),
     t: &Tiling,
     ti: usize,
@@ -426,8 +429,7 @@ multiversion_unsafe! {
                     pair[1] = r;
                 }
                 // SAFETY (caller): row (co, oy) belongs to this block and channel.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add((co * h + oy) * w), w) };
-                epi.row(co, &line[..w], dst);
+                unsafe { epi.write(co, &line[..w], out, (co * h + oy) * w) };
             }
         }
     }
@@ -501,8 +503,7 @@ multiversion_unsafe! {
                     continue;
                 }
                 // SAFETY (caller): row (co, oy) belongs to this block and channel.
-                let dst = unsafe { std::slice::from_raw_parts_mut(out.0.add((co * h + oy) * w), w) };
-                epi.row(co, &line[..w], dst);
+                unsafe { epi.write(co, &line[..w], out, (co * h + oy) * w) };
             }
         }
     }
@@ -516,7 +517,7 @@ pub(super) fn conv3x3(
     u: &[f32],
     cout: usize,
     epi: Epilogue,
-    out: &mut [f32],
+    out: &mut [MaybeUninit<f32>],
 ) {
     let (mt, a) = (variant.m(), variant.alpha());
     let (cin, h, w) = (x.c, x.h, x.w);
@@ -530,7 +531,7 @@ pub(super) fn conv3x3(
         tw,
         seg: tw + 1,
     };
-    let out_ptr = OutPtr(out.as_mut_ptr());
+    let out_ptr = OutPtr(out.as_mut_ptr().cast());
     let tiles = TileGemms {
         comps: a * a,
         cin,
@@ -603,22 +604,38 @@ impl TileGemms<'_> {
             }
             let m_ptr = OutPtr(m.as_mut_ptr());
             let v: &[f32] = v;
-            let gemm_xi = |xi: usize| {
-                // SAFETY: M[xi] (cout x nt) is written by this task only; U[xi] (cout x cin)
-                // and V[xi] (cin x nt) are in bounds.
+            // With the components shared out between threads, a count that does not divide
+            // evenly (the 25 of the phase convs on two threads) leaves a thread idle for the
+            // last one: there each gemm is split into column parts, one per thread.
+            let parts = if parallel && comps % threads != 0 && nt >= 32 * threads {
+                threads
+            } else {
+                1
+            };
+            let part_n = nt.div_ceil(parts).next_multiple_of(16).min(nt);
+            let gemm_task = |task: usize| {
+                let (xi, part) = (task / parts, task % parts);
+                let n0 = part * part_n;
+                if n0 >= nt {
+                    return;
+                }
+                let n = part_n.min(nt - n0);
+                // SAFETY: columns n0..n0 + n of M[xi] (cout x nt) are written by this task
+                // only; U[xi] (cout x cin) and columns n0..n0 + n of V[xi] (cin x nt) are in
+                // bounds.
                 unsafe {
                     sgemm(
                         cout,
-                        nt,
+                        n,
                         cin,
-                        m_ptr.get().add(xi * cout * nt),
+                        m_ptr.get().add(xi * cout * nt + n0),
                         nt as isize,
                         1,
                         false,
                         u.as_ptr().add(xi * cout * cin),
                         cin as isize,
                         1,
-                        v.as_ptr().add(xi * cin * nt),
+                        v.as_ptr().add(xi * cin * nt + n0),
                         nt as isize,
                         1,
                         Parallelism::None,
@@ -626,9 +643,9 @@ impl TileGemms<'_> {
                 }
             };
             if parallel {
-                (0..comps).into_par_iter().for_each(gemm_xi);
+                (0..comps * parts).into_par_iter().for_each(gemm_task);
             } else {
-                (0..comps).for_each(gemm_xi);
+                (0..comps).for_each(gemm_task);
             }
             let m: &[f32] = m;
             let out_t = |co: usize| output(co, (i0, rn), m, nt);
