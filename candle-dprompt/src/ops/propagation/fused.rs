@@ -117,10 +117,17 @@ fn split_pack<T: Real>(d: Dims, pack: &[T]) -> (Vec<T>, Vec<T>) {
     (imposed, keep)
 }
 
+/// `row` set to zeros, as initialised values.
+fn zeroed<T: Real>(row: &mut [MaybeUninit<T>]) -> &mut [T] {
+    row.fill(MaybeUninit::new(T::zero()));
+    // SAFETY: every element was just initialised, and `MaybeUninit<T>` has `T`'s layout.
+    unsafe { &mut *(row as *mut [MaybeUninit<T>] as *mut [T]) }
+}
+
 /// `v` as initialised values.
 ///
 /// # Safety
-/// Every element of `v` must have been initialised.
+/// Every element of `v` must have been initialised (here: through [`zeroed`]).
 unsafe fn assume_init<T: Real>(v: Vec<MaybeUninit<T>>) -> Vec<T> {
     let mut v = std::mem::ManuallyDrop::new(v);
     let (ptr, len, cap) = (v.as_mut_ptr(), v.len(), v.capacity());
@@ -568,15 +575,14 @@ impl FusedPropagation {
 
         // The guide gradient, one output row (b, y) per task: its k*k tap rows (about 100 KB at
         // W = 304) stay in L2 while all T steps are accumulated into them.
-        // Left uninitialised: the kernel writes every element once, so zeroing it first would
-        // only add a pass over its 22 MB (measured: 3.7 of the 11.6 ms this pass took at
-        // 228x304, one thread, as its first touch of the memory).
+        // Left uninitialised here and zeroed row by row inside the tasks, just before the
+        // kernel writes each row (in L1), instead of in a separate pass over its 22 MB. (Not
+        // zeroing at all, the kernel writing uninitialised rows, measured slower: this pass
+        // 11.3-15 -> 12.3-21 ms at 228x304, one thread; the zeroing's line fills stream,
+        // the kernel's scattered stores do not.)
         let mut grad_guide: Vec<MaybeUninit<T>> = Vec::with_capacity(d.b * taps * d.plane());
         // SAFETY: `MaybeUninit` values need no initialisation, and the capacity is the length.
         unsafe { grad_guide.set_len(d.b * taps * d.plane()) };
-        // Tests poison it, so that an element left unwritten shows up as NaN in the gradient.
-        #[cfg(test)]
-        grad_guide.fill(MaybeUninit::new(T::from_f64(f64::NAN)));
         let mut by_row: Vec<Vec<&mut [MaybeUninit<T>]>> =
             (0..d.b * d.h).map(|_| Vec::with_capacity(taps)).collect();
         for (bt, plane) in grad_guide.chunks_exact_mut(d.plane()).enumerate() {
@@ -591,22 +597,23 @@ impl FusedPropagation {
             .for_each(|(row, uninit_rows)| {
                 let (b, y) = (row / d.h, row % d.h);
                 let at = row * w;
+                let mut tap_rows: Vec<&mut [T]> =
+                    uninit_rows.iter_mut().map(|r| zeroed(r)).collect();
                 let q_b = &qs[b * d.plane()..];
                 let in_b = match ptr {
                     true => &res[b * d.plane()..],
                     false => &inputs[b * d.plane()..],
                 };
-                stencil::guide_grad_row(d, uninit_rows, q_b, in_b, n, steps, y);
-                let products = q_sum[at..at + w]
-                    .iter()
-                    .zip(&depth0[at..at + w])
-                    .map(|(&q, &d0)| q * d0);
-                stencil::put(uninit_rows[d.centre()], products);
+                stencil::guide_grad_row(d, &mut tap_rows, q_b, in_b, n, steps, y);
+                rows::mul(
+                    tap_rows[d.centre()],
+                    &q_sum[at..at + w],
+                    &depth0[at..at + w],
+                );
             });
         drop(by_row);
         // SAFETY: every element was initialised: each row of every tap plane went to exactly
-        // one task (`by_row`), whose `guide_grad_row` writes every element of every tap row
-        // but the centre's (its contract), and the centre row is written just after it.
+        // one task, which zeroed it (`zeroed`) before the kernels wrote it.
         let grad_guide = unsafe { assume_init(grad_guide) };
         let mut grad_depth0 = lam;
         for b in 0..d.b {
@@ -760,7 +767,15 @@ mod tests {
         Tensor::from_vec(v, shape, &Device::Cpu).expect("test tensor")
     }
 
-    use crate::ops::propagation::max_diff;
+    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
+        let [a, b] = [a, b].map(|t| t.to_dtype(DType::F64).expect("f64"));
+        a.sub(&b)
+            .and_then(|d| d.abs())
+            .and_then(|d| d.flatten_all())
+            .and_then(|d| d.max(0))
+            .and_then(|d| d.to_scalar::<f64>())
+            .expect("max diff")
+    }
 
     /// The outputs and the gradients of guide, depth0 and imposed of a loss on every
     /// intermediate, through the fused op (`fused`) or the tensor-op reference steps.

@@ -9,7 +9,6 @@
 //! changes which columns share a register, not the arithmetic.
 
 use super::{Dims, Real};
-use std::mem::MaybeUninit;
 
 /// Register tile width: 8 vector registers of accumulators (AVX2: 64 f32 or 32 f64; AVX-512:
 /// 128 or 64). AVX-512 halves the loads and multiply-adds issued where the guide streams fast
@@ -88,21 +87,6 @@ fn clipped(d: Dims, dx: usize, a: usize, b: usize) -> Option<(usize, usize, usiz
     let (lo, hi, src_lo) = d.columns(dx)?;
     let (lo2, hi2) = (lo.max(a), hi.min(b));
     (lo2 < hi2).then_some((lo2, hi2, src_lo + (lo2 - lo)))
-}
-
-/// Writes `values` into `dst` (as many as both hold), initialising those elements.
-#[inline(always)]
-pub(super) fn put<T: Copy>(dst: &mut [MaybeUninit<T>], values: impl IntoIterator<Item = T>) {
-    for (d, v) in dst.iter_mut().zip(values) {
-        *d = MaybeUninit::new(v);
-    }
-}
-
-/// `row` set to zeros, as initialised values.
-pub(super) fn zeroed<T: Real>(row: &mut [MaybeUninit<T>]) -> &mut [T] {
-    row.fill(MaybeUninit::new(T::zero()));
-    // SAFETY: every element was just initialised, and `MaybeUninit<T>` has `T`'s layout.
-    unsafe { &mut *(row as *mut [MaybeUninit<T>] as *mut [T]) }
 }
 
 /// `out += a * b`; with `FUSED` as one fused multiply-add per element (only inside the
@@ -475,12 +459,11 @@ fn scatter_tiles<T: Real, const TILE: usize, const FUSED: bool>(
 kernel! {
     /// Guide-gradient row over all steps: for every tap `t != c`,
     /// `tap_rows[t][x] = sum_s q_s[y, x] * input_s[y + dy - r, x + dx - r]` (zero outside), with
-    /// `qs`, `inputs`: (T, H, W) planes of one sample (`stride` apart). Writes every element of
-    /// every tap row but the centre's, which is left untouched (uninitialised on entry is
-    /// fine: nothing is read from `tap_rows`).
+    /// `qs`, `inputs`: (T, H, W) planes of one sample (`stride` apart). The centre row is left
+    /// untouched.
     fn guide_grad_row => guide_grad_row_impl(
         d: Dims,
-        tap_rows: &mut [&mut [MaybeUninit<T>]],
+        tap_rows: &mut [&mut [T]],
         qs: &[T],
         inputs: &[T],
         stride: usize,
@@ -492,7 +475,7 @@ kernel! {
 #[inline(always)]
 fn guide_grad_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
     d: Dims,
-    tap_rows: &mut [&mut [MaybeUninit<T>]],
+    tap_rows: &mut [&mut [T]],
     qs: &[T],
     inputs: &[T],
     stride: usize,
@@ -503,15 +486,9 @@ fn guide_grad_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
     let (lo, end) = interior(d);
     let lo = aligned::<T>(lo, end);
     for dy in 0..d.k {
-        let Some(yy) = d.source_row(y, dy) else {
-            // The whole tap row reads padding.
-            for t in (dy * d.k..(dy + 1) * d.k).filter(|&t| t != c) {
-                put(tap_rows[t], std::iter::repeat(T::zero()));
-            }
-            continue;
-        };
-        // All k taps of this tap row at once, where k has a grouped kernel.
-        let grouped = {
+        let yy = d.source_row(y, dy);
+        // The interior of all k taps of this tap row at once, where k has a grouped kernel.
+        let grouped = yy.map(|yy| {
             let a = (
                 d,
                 &mut *tap_rows,
@@ -526,12 +503,16 @@ fn guide_grad_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
                 end,
             );
             guide_grad_grouped::<T, TILE, FUSED>(a)
-        };
-        if grouped {
+        });
+        if grouped == Some(true) {
             continue;
         }
         for dx in (0..d.k).filter(|&dx| dy * d.k + dx != c) {
-            let out = zeroed(&mut *tap_rows[dy * d.k + dx]);
+            let out = &mut *tap_rows[dy * d.k + dx];
+            let Some(yy) = yy else {
+                out.fill(T::zero()); // the whole tap row reads padding
+                continue;
+            };
             let qs_row = |s: usize, x0: usize, len: usize| &qs[s * stride + y * w + x0..][..len];
             let src = |s: usize, x0: usize, len: usize| {
                 &inputs[s * stride + yy * w + x0 + dx - r..][..len]
@@ -578,7 +559,7 @@ fn guide_grad_row_impl<T: Real, const TILE: usize, const FUSED: bool>(
 /// lo, end)`.
 type GroupArgs<'a, 'b, T> = (
     Dims,
-    &'a mut [&'b mut [MaybeUninit<T>]],
+    &'a mut [&'b mut [T]],
     &'a [T],
     &'a [T],
     usize,
@@ -642,7 +623,7 @@ fn guide_grad_group<T: Real, const G: usize, const V: usize, const FUSED: bool>(
         for (dx, a) in acc.iter().enumerate() {
             let t = dy * d.k + dx;
             if t != c {
-                put(&mut tap_rows[t][x0..x0 + V], a.iter().copied());
+                tap_rows[t][x0..x0 + V].copy_from_slice(a);
             }
         }
         x0 += V;
@@ -650,7 +631,7 @@ fn guide_grad_group<T: Real, const G: usize, const V: usize, const FUSED: bool>(
     let hi = x0;
     // The edges: the n <= V columns from x0 read source columns x0 - r .. x0 + n + r, which
     // fit the 3V-long local copy (G <= 2V + 1 for every (G, V) dispatched above).
-    let edge = |x0: usize, n: usize, tap_rows: &mut [&mut [MaybeUninit<T>]]| {
+    let edge = |x0: usize, n: usize, tap_rows: &mut [&mut [T]]| {
         let mut acc = [[T::zero(); V]; G];
         for s in 0..steps {
             let mut q = [T::zero(); V];
@@ -670,7 +651,7 @@ fn guide_grad_group<T: Real, const G: usize, const V: usize, const FUSED: bool>(
         for (dx, a) in acc.iter().enumerate() {
             let t = dy * d.k + dx;
             if t != c {
-                put(&mut tap_rows[t][x0..x0 + n], a[..n].iter().copied());
+                tap_rows[t][x0..x0 + n].copy_from_slice(&a[..n]);
             }
         }
     };
