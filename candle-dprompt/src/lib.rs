@@ -29,6 +29,7 @@ pub mod ops;
 pub mod prompt;
 pub mod propagation;
 pub mod sampling;
+mod simd;
 pub mod synthetic;
 pub mod tuning;
 pub mod weights;

@@ -3,33 +3,6 @@
 //! AVX-512 (16) enabled on the function, the same plain Rust loops vectorise wider. No
 //! floating-point contraction is enabled, so every level gives bit-identical results.
 
-/// 0: baseline, 3: AVX2 + FMA, 4: AVX-512F (+VL, AVX2, FMA).
-pub(super) fn level() -> u8 {
-    #[cfg(target_arch = "x86_64")]
-    {
-        use std::sync::OnceLock;
-        static LEVEL: OnceLock<u8> = OnceLock::new();
-        *LEVEL.get_or_init(|| {
-            if std::is_x86_feature_detected!("avx512f")
-                && std::is_x86_feature_detected!("avx512vl")
-                && std::is_x86_feature_detected!("avx2")
-                && std::is_x86_feature_detected!("fma")
-            {
-                4
-            } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-            {
-                3
-            } else {
-                0
-            }
-        })
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        0
-    }
-}
-
 /// `multiversion! { /// doc
 ///     pub(super) fn name(a: A, b: B) -> R { body } }` defines `name`, which runs `body`
 /// compiled for AVX-512, AVX2 or the baseline, whichever this CPU has.
@@ -51,11 +24,11 @@ macro_rules! multiversion {
             unsafe fn v3($($arg: $ty),*) $(-> $ret)? { imp($($arg),*) }
             #[cfg(target_arch = "x86_64")]
             {
-                match $crate::nn::fast_conv::simd::level() {
+                match $crate::simd::detected() {
                     // SAFETY: the CPU has the features the function was compiled for.
-                    4 => return unsafe { v4($($arg),*) },
-                    3 => return unsafe { v3($($arg),*) },
-                    _ => {}
+                    $crate::simd::SimdLevel::Avx512 => return unsafe { v4($($arg),*) },
+                    $crate::simd::SimdLevel::Avx2 => return unsafe { v3($($arg),*) },
+                    $crate::simd::SimdLevel::Baseline => {}
                 }
             }
             imp($($arg),*)
@@ -83,11 +56,11 @@ macro_rules! multiversion_unsafe {
             unsafe fn v3($($arg: $ty),*) $(-> $ret)? { unsafe { imp($($arg),*) } }
             #[cfg(target_arch = "x86_64")]
             {
-                match $crate::nn::fast_conv::simd::level() {
+                match $crate::simd::detected() {
                     // SAFETY: the CPU has the features; the caller upholds the contract.
-                    4 => return unsafe { v4($($arg),*) },
-                    3 => return unsafe { v3($($arg),*) },
-                    _ => {}
+                    $crate::simd::SimdLevel::Avx512 => return unsafe { v4($($arg),*) },
+                    $crate::simd::SimdLevel::Avx2 => return unsafe { v3($($arg),*) },
+                    $crate::simd::SimdLevel::Baseline => {}
                 }
             }
             // SAFETY: the caller upholds the contract.

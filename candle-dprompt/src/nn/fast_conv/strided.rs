@@ -19,57 +19,37 @@
 
 use std::mem::MaybeUninit;
 
-use rayon::prelude::*;
-
 use super::kernels::{Epilogue, OutPtr};
 use super::planes::Planes;
 use super::simd::{multiversion, multiversion_unsafe};
-use super::winograd::{load_rows, TileGemms, Tiling};
-
-/// Components per tile.
-const COMPS: usize = 25;
-
-/// `G k` of F(2, 2): `[k0, k0 + k1, k1]`.
-fn g2(k0: f64, k1: f64) -> [f64; 3] {
-    [k0, k0 + k1, k1]
-}
+use super::transposed::{g2, phase_weight, COMPS};
+use super::winograd::{load_rows, v_slice, TileGemms, Tiling};
 
 /// The transformed weight (25, cout, cin) from the conv's OHWI weight (cout, 3, 3, cin), in
 /// f64.
 pub(super) fn transform_weight(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
-    assert_eq!(w.len(), cout * 9 * cin, "strided winograd: weight size");
-    let mut u = vec![0f32; COMPS * cout * cin];
-    let plane = cout * cin;
-    let ptr = OutPtr(u.as_mut_ptr());
-    (0..cout).into_par_iter().for_each(|co| {
-        for ci in 0..cin {
-            let g = |ky: usize, kx: usize| f64::from(w[((co * 3 + ky) * 3 + kx) * cin + ci]);
-            let mut vals = [0f64; COMPS];
-            // Rows transformed: taps ky = 0, 2 of column kx.
-            let col = |kx: usize| g2(g(0, kx), g(2, kx));
-            let (c0, c2) = (col(0), col(2));
+    phase_weight(w, cout, cin, "strided winograd", |g| {
+        let mut vals = [0f64; COMPS];
+        // Rows transformed: taps ky = 0, 2 of column kx.
+        let col = |kx: usize| g2(g(0, kx), g(2, kx));
+        let (c0, c2) = (col(0), col(2));
+        for s in 0..3 {
+            let t = g2(c0[s], c2[s]);
+            vals[s * 3..s * 3 + 3].copy_from_slice(&t);
+        }
+        let c1 = col(1);
+        let r1 = g2(g(1, 0), g(1, 2));
+        for i in 0..2 {
             for s in 0..3 {
-                let t = g2(c0[s], c2[s]);
-                vals[s * 3..s * 3 + 3].copy_from_slice(&t);
+                vals[9 + s * 2 + i] = c1[s];
+                vals[15 + i * 3 + s] = r1[s];
             }
-            let c1 = col(1);
-            let r1 = g2(g(1, 0), g(1, 2));
-            for i in 0..2 {
-                for s in 0..3 {
-                    vals[9 + s * 2 + i] = c1[s];
-                    vals[15 + i * 3 + s] = r1[s];
-                }
-                for c in 0..2 {
-                    vals[21 + i * 2 + c] = g(1, 1);
-                }
-            }
-            for (xi, v) in vals.into_iter().enumerate() {
-                // SAFETY: element (xi, co, ci) of u; each co is written by one task.
-                unsafe { *ptr.get().add(xi * plane + co * cin + ci) = v as f32 };
+            for c in 0..2 {
+                vals[21 + i * 2 + c] = g(1, 1);
             }
         }
-    });
-    u
+        vals
+    })
 }
 
 // As in `transposed`, each element loop writes one slice, so that it vectorises.
@@ -130,9 +110,7 @@ multiversion_unsafe! {
             }
             let tile0 = ti * tw;
             // SAFETY (caller): the 25 components of channel ci, this block's tiles.
-            let slice = |xi: usize| unsafe {
-                std::slice::from_raw_parts_mut(v.get().add((xi * t.cin + ci) * nt + tile0), tw)
-            };
+            let slice = |xi: usize| unsafe { v_slice(v, t, xi, ci, nt, tile0) };
             // Phase a = 0 rows s = 0, 1, 2 (transformed); a = 1 rows 1, 3 (raw).
             let src: [&[f32]; 5] = [&d[..rl], r[2], &d[rl..], r[1], r[3]];
             for (k, row) in src.into_iter().enumerate() {

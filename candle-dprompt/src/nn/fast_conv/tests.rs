@@ -34,6 +34,11 @@ fn var_randn<S: Into<Shape>>(mean: f32, std: f32, shape: S, dev: &Device) -> Res
     Var::from_tensor(&randn(mean, std, shape, dev)?)
 }
 
+/// The fast path a constructor returned, or an error saying there is none.
+fn fast_path(p: Option<PreparedConv>) -> Result<PreparedConv> {
+    p.ok_or_else(|| candle_core::Error::Msg("no fast path".into()))
+}
+
 fn max_rel_err(a: &Tensor, b: &Tensor) -> f32 {
     // max |a - b| / (1 + max |b|)
     let d = a
@@ -293,8 +298,7 @@ fn winograd_matches_candle_and_the_direct_path() -> Result<()> {
         let std = (2.0 / (9.0 * cin as f64)).sqrt();
         let wt = randn(0f32, std as f32, (cout, cin, 3, 3), &dev)?;
         let b = randn(0f32, 0.5, cout, &dev)?;
-        let p = PreparedConv::conv2d(&wt, Some(&b), 1, 1)?
-            .ok_or_else(|| candle_core::Error::Msg("no fast path".into()))?;
+        let p = fast_path(PreparedConv::conv2d(&wt, Some(&b), 1, 1)?)?;
         assert_eq!(
             p.winograd(),
             Winograd::Auto.variant(cin, cout),
@@ -341,8 +345,7 @@ fn transposed_winograd_matches_candle_and_the_direct_phases() -> Result<()> {
         let std = (2.0 / (9.0 * cin as f64)).sqrt();
         let wt = randn(0f32, std as f32, (cin, cout, 3, 3), &dev)?;
         let b = randn(0f32, 0.5, cout, &dev)?;
-        let p = PreparedConv::conv_transpose2d(&wt, Some(&b), 2, 1, op)?
-            .ok_or_else(|| candle_core::Error::Msg("no fast path".into()))?;
+        let p = fast_path(PreparedConv::conv_transpose2d(&wt, Some(&b), 2, 1, op)?)?;
         assert!(p.uses_transposed_winograd(), "{cin}x{cout}");
         let act = Some(Activation::LeakyRelu(0.2));
         let want = activate(
@@ -372,8 +375,7 @@ fn transformed_weights_are_built_only_for_inputs_that_use_them() -> Result<()> {
     let (cin, cout) = (64, 48);
     let wt = randn(0f32, 0.05, (cout, cin, 3, 3), &dev)?;
     let b = randn(0f32, 0.5, cout, &dev)?;
-    let p = PreparedConv::conv2d(&wt, Some(&b), 1, 1)?
-        .ok_or_else(|| candle_core::Error::Msg("no fast path".into()))?;
+    let p = fast_path(PreparedConv::conv2d(&wt, Some(&b), 1, 1)?)?;
     let variant = p.winograd();
     assert_eq!(variant, Some(WinogradVariant::F4));
     // 8x8 is 4 tiles of 4x4: the direct kernels run and nothing is transformed.
@@ -391,8 +393,7 @@ fn transformed_weights_are_built_only_for_inputs_that_use_them() -> Result<()> {
     assert!(max_rel_err(&got, &direct.forward(&large, act)?) > 0.0);
 
     let wt = randn(0f32, 0.05, (cin, cout, 3, 3), &dev)?;
-    let p = PreparedConv::conv_transpose2d(&wt, Some(&b), 2, 1, 1)?
-        .ok_or_else(|| candle_core::Error::Msg("no fast path".into()))?;
+    let p = fast_path(PreparedConv::conv_transpose2d(&wt, Some(&b), 2, 1, 1)?)?;
     assert!(p.uses_transposed_winograd());
     p.forward(&small, act)?;
     assert_eq!(p.transformed_floats(), 0);
@@ -421,10 +422,8 @@ fn forward_cat_equals_the_conv_of_the_concatenation() -> Result<()> {
     let w = randn(0f32, 0.2, (cout, cin, 3, 3), &dev)?;
     let wt = randn(0f32, 0.2, (cin, cout, 3, 3), &dev)?;
     let b = randn(0f32, 0.5, cout, &dev)?;
-    let some =
-        |p: Option<PreparedConv>| p.ok_or_else(|| candle_core::Error::Msg("no fast path".into()));
-    let conv3 = some(PreparedConv::conv2d(&w, Some(&b), 1, 1)?)?;
-    let transposed = some(PreparedConv::conv_transpose2d(&wt, Some(&b), 2, 1, 1)?)?;
+    let conv3 = fast_path(PreparedConv::conv2d(&w, Some(&b), 1, 1)?)?;
+    let transposed = fast_path(PreparedConv::conv_transpose2d(&wt, Some(&b), 2, 1, 1)?)?;
     let convs = [
         ("winograd F4", conv3.clone()),
         (
@@ -434,11 +433,11 @@ fn forward_cat_equals_the_conv_of_the_concatenation() -> Result<()> {
         ("direct", conv3.with_winograd(None)?),
         (
             "stride 2",
-            some(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?.without_strided_winograd(),
+            fast_path(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?.without_strided_winograd(),
         ),
         (
             "stride 2 F(2,2)",
-            some(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?.always_strided_winograd(),
+            fast_path(PreparedConv::conv2d(&w, Some(&b), 2, 1)?)?.always_strided_winograd(),
         ),
         (
             "transposed F(2,2)",
@@ -483,8 +482,6 @@ fn forward_cat_equals_the_conv_of_the_concatenation() -> Result<()> {
 #[test]
 fn forward_add_relu_equals_the_conv_then_add_relu() -> Result<()> {
     let dev = Device::Cpu;
-    let some =
-        |p: Option<PreparedConv>| p.ok_or_else(|| candle_core::Error::Msg("no fast path".into()));
     let (cin, cout, h, w) = (24, 20, 13, 11);
     let x = randn(0f32, 1.0, (2, cin, h, w), &dev)?;
     let wt = randn(0f32, 0.1, (cout, cin, 3, 3), &dev)?;
@@ -494,8 +491,8 @@ fn forward_add_relu_equals_the_conv_then_add_relu() -> Result<()> {
     let narrow_w = randn(0f32, 0.3, (5, 3, 3, 3), &dev)?;
     let narrow_b = randn(0f32, 0.5, 5, &dev)?;
     let narrow_x = randn(0f32, 1.0, (2, 3, h, w), &dev)?;
-    let conv3 = some(PreparedConv::conv2d(&wt, Some(&b), 1, 1)?)?;
-    let transposed = some(PreparedConv::conv_transpose2d(&wtt, Some(&b), 2, 1, 1)?)?;
+    let conv3 = fast_path(PreparedConv::conv2d(&wt, Some(&b), 1, 1)?)?;
+    let transposed = fast_path(PreparedConv::conv_transpose2d(&wtt, Some(&b), 2, 1, 1)?)?;
     let cases = [
         (
             "winograd F4",
@@ -517,25 +514,25 @@ fn forward_add_relu_equals_the_conv_then_add_relu() -> Result<()> {
         ),
         (
             "narrow",
-            some(PreparedConv::conv2d(&narrow_w, Some(&narrow_b), 1, 1)?)?,
+            fast_path(PreparedConv::conv2d(&narrow_w, Some(&narrow_b), 1, 1)?)?,
             narrow_x.clone(),
             conv2d_reference(&narrow_x, &narrow_w, Some(&narrow_b), 1, 1)?,
         ),
         (
             "stride 2",
-            some(PreparedConv::conv2d(&wt, Some(&b), 2, 1)?)?.without_strided_winograd(),
+            fast_path(PreparedConv::conv2d(&wt, Some(&b), 2, 1)?)?.without_strided_winograd(),
             x.clone(),
             conv2d_reference(&x, &wt, Some(&b), 2, 1)?,
         ),
         (
             "stride 2 F(2,2)",
-            some(PreparedConv::conv2d(&wt, Some(&b), 2, 1)?)?.always_strided_winograd(),
+            fast_path(PreparedConv::conv2d(&wt, Some(&b), 2, 1)?)?.always_strided_winograd(),
             x.clone(),
             conv2d_reference(&x, &wt, Some(&b), 2, 1)?,
         ),
         (
             "1x1 stride 2",
-            some(PreparedConv::conv2d(&w1, Some(&b), 2, 0)?)?,
+            fast_path(PreparedConv::conv2d(&w1, Some(&b), 2, 0)?)?,
             x.clone(),
             conv2d_reference(&x, &w1, Some(&b), 2, 0)?,
         ),
@@ -602,8 +599,7 @@ fn strided_winograd_matches_candle_and_the_direct_path() -> Result<()> {
         let std = (2.0 / (9.0 * cin as f64)).sqrt();
         let wt = randn(0f32, std as f32, (cout, cin, 3, 3), &dev)?;
         let b = randn(0f32, 0.5, cout, &dev)?;
-        let p = PreparedConv::conv2d(&wt, Some(&b), 2, 1)?
-            .ok_or_else(|| candle_core::Error::Msg("no fast path".into()))?;
+        let p = fast_path(PreparedConv::conv2d(&wt, Some(&b), 2, 1)?)?;
         assert!(p.uses_strided_winograd(), "{cin}x{cout}");
         let act = Some(Activation::LeakyRelu(0.2));
         let want = activate(conv2d_reference(&x, &wt, Some(&b), 2, 1)?, act)?;

@@ -21,50 +21,65 @@ use super::planes::Planes;
 use super::simd::{multiversion, multiversion_unsafe};
 use super::winograd::TileGemms;
 
-/// Components per tile.
-const COMPS: usize = 25;
+/// Components per tile (here and in `strided`).
+pub(super) const COMPS: usize = 25;
 
 /// `G k` of F(2, 2): `[k0, k0 + k1, k1]`.
-fn g2(k0: f64, k1: f64) -> [f64; 3] {
+pub(super) fn g2(k0: f64, k1: f64) -> [f64; 3] {
     [k0, k0 + k1, k1]
 }
 
-/// The transformed weight (25, cout, cin) from the transposed conv's weight laid out
-/// (cout, 3, 3, cin), in f64.
-pub(super) fn transform_weight(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
-    assert_eq!(w.len(), cout * 9 * cin, "transposed winograd: weight size");
+/// The transformed weight (25, cout, cin) of an F(2, 2)-on-four-phases conv (this one or
+/// `strided`'s) from its weight laid out (cout, 3, 3, cin), in f64: `components(g)` gives the
+/// 25 values of one (cout, cin) pair from its taps `g(ky, kx)`.
+pub(super) fn phase_weight(
+    w: &[f32],
+    cout: usize,
+    cin: usize,
+    what: &str,
+    components: impl Fn(&dyn Fn(usize, usize) -> f64) -> [f64; COMPS] + Sync,
+) -> Vec<f32> {
+    assert_eq!(w.len(), cout * 9 * cin, "{what}: weight size");
     let mut u = vec![0f32; COMPS * cout * cin];
     let plane = cout * cin;
     let ptr = OutPtr(u.as_mut_ptr());
     (0..cout).into_par_iter().for_each(|co| {
         for ci in 0..cin {
             let g = |ky: usize, kx: usize| f64::from(w[((co * 3 + ky) * 3 + kx) * cin + ci]);
-            let mut vals = [0f64; COMPS];
-            vals[..4].fill(g(1, 1));
-            let col = g2(g(1, 2), g(1, 0));
-            let row = g2(g(2, 1), g(0, 1));
-            for i in 0..2 {
-                for s in 0..3 {
-                    vals[4 + i * 3 + s] = col[s];
-                    vals[10 + s * 2 + i] = row[s];
-                }
-            }
-            // Rows dy = 0, 1 use ky = 2, 0; columns dx = 0, 1 use kx = 2, 0.
-            let gk0 = g2(g(2, 2), g(0, 2)); // column dx = 0, transformed over dy
-            let gk1 = g2(g(2, 0), g(0, 0)); // column dx = 1
-            for s in 0..3 {
-                let t = g2(gk0[s], gk1[s]);
-                for (tt, &v) in t.iter().enumerate() {
-                    vals[16 + s * 3 + tt] = v;
-                }
-            }
-            for (xi, v) in vals.into_iter().enumerate() {
+            for (xi, v) in components(&g).into_iter().enumerate() {
                 // SAFETY: element (xi, co, ci) of u; each co is written by one task.
                 unsafe { *ptr.get().add(xi * plane + co * cin + ci) = v as f32 };
             }
         }
     });
     u
+}
+
+/// The transformed weight (25, cout, cin) from the transposed conv's weight laid out
+/// (cout, 3, 3, cin), in f64.
+pub(super) fn transform_weight(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+    phase_weight(w, cout, cin, "transposed winograd", |g| {
+        let mut vals = [0f64; COMPS];
+        vals[..4].fill(g(1, 1));
+        let col = g2(g(1, 2), g(1, 0));
+        let row = g2(g(2, 1), g(0, 1));
+        for i in 0..2 {
+            for s in 0..3 {
+                vals[4 + i * 3 + s] = col[s];
+                vals[10 + s * 2 + i] = row[s];
+            }
+        }
+        // Rows dy = 0, 1 use ky = 2, 0; columns dx = 0, 1 use kx = 2, 0.
+        let gk0 = g2(g(2, 2), g(0, 2)); // column dx = 0, transformed over dy
+        let gk1 = g2(g(2, 0), g(0, 0)); // column dx = 1
+        for s in 0..3 {
+            let t = g2(gk0[s], gk1[s]);
+            for (tt, &v) in t.iter().enumerate() {
+                vals[16 + s * 3 + tt] = v;
+            }
+        }
+        vals
+    })
 }
 
 /// Geometry of one call.

@@ -188,7 +188,7 @@ pub(super) fn load_rows<const M: usize>(
 /// # Safety
 /// `v` valid for `a^2 * cin * nt` floats; the caller owns channel `ci` of this block.
 #[inline(always)]
-unsafe fn v_slice<'a>(
+pub(super) unsafe fn v_slice<'a>(
     v: OutPtr,
     t: &Tiling,
     xi: usize,

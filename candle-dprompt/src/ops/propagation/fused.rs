@@ -767,15 +767,12 @@ mod tests {
         Tensor::from_vec(v, shape, &Device::Cpu).expect("test tensor")
     }
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-        let [a, b] = [a, b].map(|t| t.to_dtype(DType::F64).expect("f64"));
-        a.sub(&b)
-            .and_then(|d| d.abs())
-            .and_then(|d| d.flatten_all())
-            .and_then(|d| d.max(0))
-            .and_then(|d| d.to_scalar::<f64>())
-            .expect("max diff")
-    }
+    use crate::ops::propagation::max_diff;
+
+    const ORDERS: [PropagationOrder; 2] = [
+        PropagationOrder::PropagateThenReimpose,
+        PropagationOrder::ReimposeThenPropagate,
+    ];
 
     /// The outputs and the gradients of guide, depth0 and imposed of a loss on every
     /// intermediate, through the fused op (`fused`) or the tensor-op reference steps.
@@ -862,10 +859,7 @@ mod tests {
             (1, 7, 9, 5, 3),
             (1, 11, 8, 29, 3),
         ] {
-            for order in [
-                PropagationOrder::PropagateThenReimpose,
-                PropagationOrder::ReimposeThenPropagate,
-            ] {
+            for order in ORDERS {
                 let expected = run(size, order, false);
                 let one = in_pool(1, || run(size, order, true));
                 for (i, (a, e)) in one.iter().zip(&expected).enumerate() {
@@ -898,10 +892,7 @@ mod tests {
             .collect();
         for dtype in [DType::F32, DType::F64] {
             for size in [(1, 9, 11, 300, 3), (2, 3, 6, 37, 2), (1, 9, 9, 7, 2)] {
-                for order in [
-                    PropagationOrder::PropagateThenReimpose,
-                    PropagationOrder::ReimposeThenPropagate,
-                ] {
+                for order in ORDERS {
                     let at = |level: SimdLevel| {
                         in_pool(1, || {
                             forced_level::with(level, || {

@@ -55,35 +55,12 @@ pub(super) fn zeros_par<T: Real>(len: usize) -> Vec<T> {
     v
 }
 
-/// The widest x86 vector extension the kernels may use on this CPU (ordered: a level may run
-/// wherever a higher one was detected).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
-pub(super) enum SimdLevel {
-    /// Neither of the below: the portable builds.
-    Baseline,
-    /// AVX2 with FMA.
-    Avx2,
-    /// AVX-512F with AVX2 and FMA.
-    Avx512,
-}
+pub(super) use crate::simd::SimdLevel;
 
-/// This CPU's [`SimdLevel`], detected once (in tests: at most the level a test forced).
+/// The [`SimdLevel`] the kernels run at: this CPU's (in tests: at most the level a test
+/// forced on the calling thread).
 pub(super) fn simd_level() -> SimdLevel {
-    use std::sync::OnceLock;
-    static LEVEL: OnceLock<SimdLevel> = OnceLock::new();
-    let detected = *LEVEL.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let fma = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
-            if fma && std::is_x86_feature_detected!("avx512f") {
-                return SimdLevel::Avx512;
-            }
-            if fma {
-                return SimdLevel::Avx2;
-            }
-        }
-        SimdLevel::Baseline
-    });
+    let detected = crate::simd::detected();
     #[cfg(test)]
     {
         detected.min(forced_level::get())
