@@ -157,13 +157,13 @@ struct StepContext<'a, T> {
 
 impl<T: Real> StepContext<'_, T> {
     /// Row `y` of sample `b` of one step into `dst`, reading `src`: rows `first..` of the
-    /// step's input, zero-padded to `w + 2r` values each (see [`stencil::gather_row_padded`]).
+    /// step's input, zero-padded (see [`stencil::gather_row_padded`]).
     fn row(&self, b: usize, y: usize, src: &[T], first: usize, dst: &mut [T]) {
         let (d, w) = (self.d, self.d.w);
         let at = b * d.plane() + y * w;
         dst.copy_from_slice(&self.anchor[at..at + w]);
-        let g = &self.guide[b * d.taps() * d.plane() + y * w..];
-        stencil::gather_row_padded(d, dst, g, d.plane(), src, first, y);
+        let g0 = b * d.taps() * d.plane() + y * w;
+        stencil::gather_row_padded(d, dst, self.guide, g0, d.plane(), src, first, y);
         if self.after {
             rows::reimpose_in_place(dst, &self.imposed[at..at + w], &self.keep[at..at + w]);
         }
@@ -179,7 +179,7 @@ impl<T: Real> StepContext<'_, T> {
     /// S or the bands.
     fn multi_steps(&self, prev: &[T], outs: &mut [&mut [T]], bands: usize) {
         let (d, w, r) = (self.d, self.d.w, self.d.k / 2);
-        let pitch = w + 2 * r;
+        let (pitch, lead) = (stencil::padded_pitch::<T>(d), stencil::padded_lead::<T>(r));
         let steps = outs.len();
         if d.plane() == 0 || steps == 0 {
             return;
@@ -217,7 +217,7 @@ impl<T: Real> StepContext<'_, T> {
             let mut base = vec![T::zero(); (last - first) * pitch];
             for (yy, row) in (first..last).zip(base.chunks_exact_mut(pitch)) {
                 let at = b * d.plane() + yy * w;
-                let row = &mut row[r..r + w];
+                let row = &mut row[lead..lead + w];
                 if self.after {
                     row.copy_from_slice(&prev[at..at + w]);
                 } else {
@@ -256,7 +256,7 @@ impl<T: Real> StepContext<'_, T> {
                         continue;
                     }
                     let (flo, feed) = &mut rest[0];
-                    let row = &mut feed[(p - *flo) * pitch + r..][..w];
+                    let row = &mut feed[(p - *flo) * pitch + lead..][..w];
                     self.row(b, p, src, src_first, row);
                     if (y0..y1).contains(&p) {
                         own[j][(p - y0) * w..][..w].copy_from_slice(row);

@@ -192,16 +192,30 @@ fn gather_tiles<T: Real, const TILE: usize, const FUSED: bool>(
     x0
 }
 
+/// Zeros before each row of a padded source (see [`gather_row_padded`]): `r` for the taps
+/// plus one cache line of `T`, room for the first tile to start up to a line early.
+pub(super) fn padded_lead<T: Real>(r: usize) -> usize {
+    r + 64 / std::mem::size_of::<T>()
+}
+
+/// The length of one padded source row: `padded_lead` zeros, the row, `r` zeros.
+pub(super) fn padded_pitch<T: Real>(d: Dims) -> usize {
+    let r = d.k / 2;
+    padded_lead::<T>(r) + d.w + r
+}
+
 kernel! {
     /// [`gather_row`] from a zero-padded source: `src` holds rows `first..` of the input plane,
-    /// each `w + 2r` values long with the row in the middle and `r` zeros either side. Every
-    /// column then takes the tiled path: a tap that reads outside the row reads a zero and adds
-    /// exactly zero, so the values are those of [`gather_row`] (in the same order), without its
-    /// clipped per-tap edge path.
+    /// each [`padded_pitch`] values long, the row starting at [`padded_lead`] with zeros either
+    /// side. Every column then takes the tiled path: a tap that reads outside the row reads a
+    /// zero and adds exactly zero, so the values are those of [`gather_row`] (in the same
+    /// order), without its clipped per-tap edge path. The guide row of tap 0 at row y starts at
+    /// `g[g0]`, tap t's `t * tap_stride` later.
     fn gather_row_padded => gather_row_padded_impl(
         d: Dims,
         out: &mut [T],
         g: &[T],
+        g0: usize,
         tap_stride: usize,
         src: &[T],
         first: usize,
@@ -210,72 +224,86 @@ kernel! {
 }
 
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn gather_row_padded_impl<T: Real, const TILE: usize, const FUSED: bool>(
     d: Dims,
     out: &mut [T],
     g: &[T],
+    g0: usize,
     tap_stride: usize,
     src: &[T],
     first: usize,
     y: usize,
 ) {
-    let a = (d, g, tap_stride, src, first, y);
-    // Then tiles of every narrower power of two, so that a row of any width takes at most one
-    // of each (W = 304 in f32: 4 x 64 + 32 + 16).
-    let x = padded_tiles::<T, TILE, FUSED>(a, out, 0);
-    let x = if TILE > 64 {
-        padded_tiles::<T, 64, FUSED>(a, out, x)
+    // The tiles start `lead` columns before the row (computing values for them that are
+    // dropped) so that their guide loads fall on cache lines: a guide that does not start on
+    // one (the allocator's large blocks start 16 bytes past a page) otherwise splits every
+    // load in two (228x304, one thread: 13.4 vs 10.5 ms in a C model of the loop). The guide
+    // before the row is the previous row's; where there is none, or no whole tile fits, the
+    // tiles start at the row.
+    let lanes = 64 / std::mem::size_of::<T>();
+    let past_line = (g[g0..].as_ptr() as usize / std::mem::size_of::<T>()) % lanes;
+    let lead = if past_line <= g0 && TILE >= lanes && TILE <= d.w + past_line {
+        past_line
     } else {
-        x
+        0
     };
-    let x = if TILE > 32 {
-        padded_tiles::<T, 32, FUSED>(a, out, x)
-    } else {
-        x
-    };
-    let x = padded_tiles::<T, 16, FUSED>(a, out, x);
-    let x = padded_tiles::<T, 8, FUSED>(a, out, x);
-    let x = padded_tiles::<T, 4, FUSED>(a, out, x);
-    let x = padded_tiles::<T, 2, FUSED>(a, out, x);
-    padded_tiles::<T, 1, FUSED>(a, out, x);
+    let a = (d, g, g0 - lead, tap_stride, src, first, y, lead);
+    let end = d.w + lead;
+    let mut x = 0;
+    // The widest tiles, then tiles of every narrower power of two, so that a row of any width
+    // takes at most one of each (W = 304 in f32 with a lead of 4: 2 x 128 + 32 + 16 + 4).
+    // (One tile of the rest ending at the row's end, overlapping the last, measured slower.)
+    macro_rules! tiles {
+        ($($n:expr),*) => {
+            $(
+                if $n <= TILE {
+                    while x + $n <= end {
+                        padded_tile::<T, { $n }, FUSED>(a, out, x, x.max(lead));
+                        x += $n;
+                    }
+                }
+            )*
+        };
+    }
+    tiles!(TILE, 64, 32, 16, 8, 4, 2, 1);
 }
 
-/// The read-only arguments of [`padded_tiles`]: `(d, g, tap_stride, src, first, y)` as in
-/// [`gather_row_padded`].
-type PaddedArgs<'a, T> = (Dims, &'a [T], usize, &'a [T], usize, usize);
+/// The read-only arguments of [`padded_tile`]: `(d, g, g0, tap_stride, src, first, y, lead)`
+/// as in [`gather_row_padded`], with `g0` moved `lead` columns back to where the tiles start.
+type PaddedArgs<'a, T> = (Dims, &'a [T], usize, usize, &'a [T], usize, usize, usize);
 
-/// Tiles of [`gather_row_padded`] from column `x0` while a whole tile fits in the row; returns
-/// where it stopped.
+/// One tile of [`gather_row_padded`]: tile columns `x0..x0 + N` (= row columns `x0 - lead..`),
+/// of which those from `from` on (`from >= lead`) are stored.
 #[inline(always)]
-fn padded_tiles<T: Real, const TILE: usize, const FUSED: bool>(
-    (d, g, tap_stride, src, first, y): PaddedArgs<'_, T>,
+fn padded_tile<T: Real, const N: usize, const FUSED: bool>(
+    (d, g, g0, tap_stride, src, first, y, lead): PaddedArgs<'_, T>,
     out: &mut [T],
-    mut x0: usize,
-) -> usize {
-    let (w, r, c) = (d.w, d.k / 2, d.centre());
-    let pitch = w + 2 * r;
-    while x0 + TILE <= w {
-        let mut acc = [T::zero(); TILE];
-        acc.copy_from_slice(&out[x0..x0 + TILE]);
-        for dy in 0..d.k {
-            let Some(yy) = d.source_row(y, dy) else {
+    x0: usize,
+    from: usize,
+) {
+    let (r, c) = (d.k / 2, d.centre());
+    let pitch = padded_pitch::<T>(d);
+    // Padded column of tile column 0, tap dx = 0.
+    let src0 = padded_lead::<T>(r) - r - lead;
+    let skip = from - x0;
+    let mut acc = [T::zero(); N];
+    acc[skip..].copy_from_slice(&out[from - lead..x0 + N - lead]);
+    for dy in 0..d.k {
+        let Some(yy) = d.source_row(y, dy) else {
+            continue;
+        };
+        let src_row = &src[(yy - first) * pitch + src0 + x0..][..N + 2 * r];
+        let g_dy = &g[g0 + dy * d.k * tap_stride + x0..];
+        for dx in 0..d.k {
+            if dy * d.k + dx == c {
                 continue;
-            };
-            // Padded column x0 + dx is input column x0 + dx - r.
-            let src_row = &src[(yy - first) * pitch + x0..][..TILE + 2 * r];
-            let g_dy = &g[dy * d.k * tap_stride + x0..];
-            for dx in 0..d.k {
-                if dy * d.k + dx == c {
-                    continue;
-                }
-                let g = &g_dy[dx * tap_stride..][..TILE];
-                fma_slice::<T, FUSED>(&mut acc, g, &src_row[dx..dx + TILE]);
             }
+            let g = &g_dy[dx * tap_stride..][..N];
+            fma_slice::<T, FUSED>(&mut acc, g, &src_row[dx..dx + N]);
         }
-        out[x0..x0 + TILE].copy_from_slice(&acc);
-        x0 += TILE;
     }
-    x0
+    out[from - lead..x0 + N - lead].copy_from_slice(&acc[skip..]);
 }
 
 kernel! {
