@@ -6,7 +6,9 @@ use candle_core::{DType, Device, Tensor, Var};
 use candle_dprompt::config::DepthPromptConfig;
 use candle_dprompt::nn::conv_bn::ConvImpl;
 use candle_dprompt::nn::fast_conv::Winograd;
-use candle_dprompt::ops::propagation::{propagate, step, step_reference, PropagationOrder};
+use candle_dprompt::ops::propagation::{
+    propagate, propagate_backward, step, step_reference, PropagationOrder,
+};
 use candle_dprompt::prompt::DepthPrompt;
 use candle_dprompt::propagation::StepFn;
 use candle_dprompt::weights::procedural::ProceduralWeights;
@@ -334,6 +336,23 @@ fn propagation(args: &BenchArgs) -> Result<()> {
         } else {
             None
         };
+        // The op's own backward, as the autodiff pass above calls it (the loss's gradient:
+        // ones on the last step), without candle's gradient store around it.
+        let own_backward = if fused_times.is_some() {
+            let order = PropagationOrder::PropagateThenReimpose;
+            let res = propagate(&guide, &depth0, &imposed, &keep, k, steps, order)?;
+            let last = Tensor::ones((1, 1, 1, h, w), DType::F32, &dev)?;
+            let grad = Tensor::cat(&[&res.narrow(0, 0, steps)?.zeros_like()?, &last], 0)?;
+            Some(median_time(args.reps, || {
+                propagate_backward(
+                    &guide, &depth0, &imposed, &keep, k, steps, order, &res, &grad,
+                )
+                .map(drop)
+                .map_err(Into::into)
+            })?)
+        } else {
+            None
+        };
         // What candle's backward pass itself spends on the guide's gradient (the store's
         // zeros_like plus add, at every op node), inside the backward times above.
         let accumulate = if fused_times.is_some() {
@@ -378,6 +397,14 @@ fn propagation(args: &BenchArgs) -> Result<()> {
         }
         if let Some(t) = fused_times {
             report("fused loop (with re-imposition)", t);
+        }
+        if let (Some(own), Some((fwd, _))) = (own_backward, fused_times) {
+            println!(
+                "  {:<38} the op's own backward (propagate_backward, no gradient store) {:.1} ms: {:.2}x the forward",
+                "",
+                ms(own),
+                ms(own) / ms(fwd)
+            );
         }
         if let Some(acc) = accumulate {
             println!(

@@ -71,6 +71,50 @@ pub fn propagate(
     )
 }
 
+/// The gradients of [`propagate`]'s inputs `(guide, depth0, imposed)` given `res`, its output,
+/// and `grad_res`, the gradient reaching that output: what the op's backward computes inside
+/// candle's autodiff, without the gradient store around it (which allocates a zeroed tensor
+/// per input and adds each gradient into it). For callers that keep gradients themselves, and
+/// to time the op's own backward.
+#[allow(clippy::too_many_arguments)]
+pub fn propagate_backward(
+    guide: &Tensor,
+    depth0: &Tensor,
+    imposed: &Tensor,
+    keep: &Tensor,
+    kernel: usize,
+    steps: usize,
+    order: PropagationOrder,
+    res: &Tensor,
+    grad_res: &Tensor,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    check_inputs(guide, depth0, depth0, kernel)?;
+    let op = FusedPropagation {
+        kernel,
+        steps,
+        order,
+    };
+    let (b, _, h, w) = guide.dims4()?;
+    let want = [steps + 1, b, 1, h, w];
+    for (name, t) in [("res", res), ("grad_res", grad_res)] {
+        if t.dims() != want || t.dtype() != guide.dtype() {
+            bail!(
+                "propagation backward: {name} must be {want:?} {:?}, got {:?} {:?}",
+                guide.dtype(),
+                t.dims(),
+                t.dtype()
+            );
+        }
+    }
+    let pack = Tensor::cat(&[imposed, &keep.detach()], 1)?;
+    let (gg, gd0, gp) = match guide.dtype() {
+        candle_core::DType::F32 => op.backward_typed::<f32>(guide, depth0, &pack, res, grad_res)?,
+        candle_core::DType::F64 => op.backward_typed::<f64>(guide, depth0, &pack, res, grad_res)?,
+        dt => bail!("propagation: unsupported dtype {dt:?}"),
+    };
+    Ok((gg, gd0, gp.narrow(1, 0, 1)?))
+}
+
 struct FusedPropagation {
     kernel: usize,
     steps: usize,
@@ -875,6 +919,87 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_guide_may_start_anywhere_in_a_cache_line() {
+        // The forward's tiles start where the guide's rows meet a cache line: a guide viewed
+        // from every offset within one line (f32: 16; each a fresh buffer whose start the allocator
+        // aligns somehow, so the offsets cover every start modulo the line) gives the same values bit for bit, equal
+        // to the reference steps. W = 300 rows start at varying offsets, W = 304 all at one;
+        // W = 20 is narrower than the widest tile.
+        for (b, k, h, w, steps) in [(1, 9, 21, 300, 4), (2, 9, 11, 304, 3), (1, 3, 9, 20, 3)] {
+            let n = b * k * k * h * w;
+            let values = random(&[n], 11, -0.2, 0.2)
+                .to_dtype(DType::F32)
+                .expect("f32");
+            let d0 = random(&[b, 1, h, w], 12, 0.5, 8.0)
+                .to_dtype(DType::F32)
+                .expect("f32");
+            let imposed = random(&[b, 1, h, w], 13, 0.0, 4.0)
+                .to_dtype(DType::F32)
+                .expect("f32");
+            let keep = d0
+                .ge(2.0)
+                .and_then(|m| m.to_dtype(DType::F32))
+                .expect("keep");
+            let mut first: Option<Tensor> = None;
+            for off in 0..16 {
+                // The same values, `off` elements into a fresh buffer.
+                let pad = |m: usize| Tensor::zeros(m, DType::F32, &Device::Cpu);
+                let g = Tensor::cat(&[pad(off).expect("pad"), values.clone()], 0)
+                    .and_then(|f| Tensor::cat(&[f, pad(16 - off)?], 0))
+                    .and_then(|f| f.narrow(0, off, n))
+                    .and_then(|g| g.reshape((b, k * k, h, w)))
+                    .expect("view");
+                let order = PropagationOrder::PropagateThenReimpose;
+                let out = propagate(&g, &d0, &imposed, &keep, k, steps, order).expect("fused");
+                let mut d = d0.clone();
+                for _ in 0..steps {
+                    let p = step_reference(&g, &d, &d0, k).expect("step");
+                    d = imposed.add(&keep.mul(&p).expect("mul")).expect("add");
+                }
+                let last = out.get(steps).expect("last");
+                let diff = max_diff(&last, &d);
+                assert!(diff < 1e-5, "{w} offset {off}: {diff} from the reference");
+                match &first {
+                    None => first = Some(out),
+                    Some(f) => assert_eq!(max_diff(&out, f), 0.0, "{w} offset {off}"),
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn propagate_backward_gives_the_autodiff_gradients() {
+        for (size, order) in [((2, 3, 7, 9, 4), ORDERS[0]), ((1, 9, 12, 40, 3), ORDERS[1])] {
+            let (b, k, h, w, steps) = size;
+            let expected = run(size, order, true);
+            // run()'s inputs again (same seeds), and its loss's gradient at the output.
+            let g = random(&[b, k * k, h, w], 1, -0.3, 0.3);
+            let d0 = random(&[b, 1, h, w], 2, 0.5, 8.0);
+            let imposed = random(&[b, 1, h, w], 3, 0.0, 4.0);
+            let keep = random(&[b, 1, h, w], 4, 0.0, 1.0)
+                .ge(0.3)
+                .and_then(|m| m.to_dtype(DType::F64))
+                .expect("keep");
+            let res = propagate(&g, &d0, &imposed, &keep, k, steps, order).expect("fused");
+            let grad = random(res.dims(), 5, -1.0, 1.0);
+            let got = propagate_backward(&g, &d0, &imposed, &keep, k, steps, order, &res, &grad)
+                .expect("backward");
+            for (i, (a, e)) in [got.0, got.1, got.2].iter().zip(&expected[1..]).enumerate() {
+                assert_eq!(a.dims(), e.dims(), "{size:?} gradient {i}");
+                assert!(max_diff(a, e) < 1e-12, "{size:?} gradient {i}");
+            }
+        }
+        // A result of the wrong shape is refused, naming it.
+        let g = random(&[1, 9, 4, 5], 1, -0.3, 0.3);
+        let d0 = random(&[1, 1, 4, 5], 2, 0.5, 8.0);
+        let bad = random(&[2, 1, 1, 4, 5], 3, 0.0, 1.0);
+        let order = ORDERS[0];
+        let err = propagate_backward(&g, &d0, &d0, &d0, 3, 3, order, &bad, &bad)
+            .expect_err("wrong res shape");
+        assert!(err.to_string().contains("res"), "{err}");
     }
 
     #[test]

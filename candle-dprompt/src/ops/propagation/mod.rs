@@ -17,7 +17,7 @@ mod rows;
 mod stencil;
 mod step;
 
-pub use fused::{propagate, PropagationOrder};
+pub use fused::{propagate, propagate_backward, PropagationOrder};
 pub use step::{step, step_reference};
 
 use candle_core::backend::BackendStorage;
