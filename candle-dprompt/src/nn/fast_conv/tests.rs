@@ -352,7 +352,7 @@ fn transposed_winograd_matches_candle_and_the_direct_phases() -> Result<()> {
             conv_transpose2d_reference(&x, &wt, Some(&b), 2, 1, op)?,
             act,
         )?;
-        // The default runs F(2,2) only from 128 tiles of 2x2 on: force it on the small ones.
+        // The default runs F(2,2) only from 16 tiles of 2x2 on: force it on the small ones.
         for (name, p) in [
             ("default", p.clone()),
             ("F(2,2)", p.clone().always_transposed_winograd()),
@@ -395,7 +395,8 @@ fn transformed_weights_are_built_only_for_inputs_that_use_them() -> Result<()> {
     let wt = randn(0f32, 0.05, (cin, cout, 3, 3), &dev)?;
     let p = fast_path(PreparedConv::conv_transpose2d(&wt, Some(&b), 2, 1, 1)?)?;
     assert!(p.uses_transposed_winograd());
-    p.forward(&small, act)?;
+    // 6x6 is 9 input tiles of 2x2, below the transposed path's 16.
+    p.forward(&randn(0f32, 1.0, (1, cin, 6, 6), &dev)?, act)?;
     assert_eq!(p.transformed_floats(), 0);
     let got = p.forward(&randn(0f32, 1.0, (1, cin, 24, 24), &dev)?, act)?;
     assert_eq!(got.dims(), [1, cout, 48, 48]);
