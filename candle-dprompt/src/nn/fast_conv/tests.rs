@@ -107,6 +107,9 @@ fn cases() -> Vec<Case> {
         // The narrow direct 3x3 kernel at the prompt's shapes (1 -> 64, 96 -> 1).
         case(false, (1, 64, 13, 17), (3, 1, 1, 0)),
         case(false, (96, 1, 11, 9), (3, 1, 1, 0)),
+        // ... on rows of one and two columns (only edge pixels).
+        case(false, (2, 3, 4, 1), (3, 1, 1, 0)),
+        case(false, (2, 3, 3, 2), (3, 1, 1, 0)),
         case(false, (3, 4, 9, 11), (5, 2, 2, 0)),
         case(false, (3, 4, 10, 7), (3, 3, 0, 0)),
         case(false, (3, 4, 8, 10), (2, 2, 0, 0)),
