@@ -237,7 +237,7 @@ pub(crate) fn check_sparse_depth(sparse: &Tensor) -> Result<()> {
 /// `guide / sum_t |guide_t|` over the channel dim, as a free function for callers that need
 /// the normalised guide without running the loop. guide: (B, k*k, H, W).
 pub fn normalise_guide(guide_raw: &Tensor) -> candle_core::Result<Tensor> {
-    guide_raw.broadcast_div(&guide_raw.abs()?.sum_keepdim(1)?)
+    crate::ops::l1_normalise::l1_normalise(guide_raw)
 }
 
 #[cfg(test)]

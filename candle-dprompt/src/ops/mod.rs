@@ -2,4 +2,5 @@
 
 pub mod bilinear;
 pub mod deform_sampling;
+pub mod l1_normalise;
 pub mod propagation;
