@@ -222,32 +222,10 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device, Var};
 
-    fn random(shape: (usize, usize, usize, usize), seed: u64) -> Tensor {
-        let n = shape.0 * shape.1 * shape.2 * shape.3;
-        let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
-        let v: Vec<f64> = (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                ((s >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-            })
-            .collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).expect("tensor")
-    }
+    use crate::ops::max_diff as max_abs;
 
-    fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
-        let d = a
-            .to_dtype(DType::F64)
-            .and_then(|a| a.sub(&b.to_dtype(DType::F64)?))
-            .and_then(|d| d.abs())
-            .and_then(|d| d.flatten_all())
-            .and_then(|d| d.to_vec1::<f64>())
-            .expect("diff");
-        d.iter().fold(
-            0.0,
-            |m: f64, &x| if x.is_nan() { f64::INFINITY } else { m.max(x) },
-        )
+    fn random((b, c, h, w): (usize, usize, usize, usize), seed: u64) -> Tensor {
+        crate::ops::test_tensor(&[b, c, h, w], seed, -1.0, 1.0)
     }
 
     /// Forward and gradient equal the tensor-op composition's (f64 and f32), at sizes of

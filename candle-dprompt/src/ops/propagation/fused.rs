@@ -796,20 +796,7 @@ mod tests {
     use crate::ops::propagation::step_reference;
     use candle_core::{DType, Device, Var};
 
-    fn random(shape: &[usize], seed: u64, lo: f64, hi: f64) -> Tensor {
-        // A tiny LCG keeps these unit tests free of RNG crates and reproducible.
-        let n: usize = shape.iter().product();
-        let mut s = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
-        let v: Vec<f64> = (0..n)
-            .map(|_| {
-                s = s
-                    .wrapping_mul(6364136223846793005)
-                    .wrapping_add(1442695040888963407);
-                lo + (hi - lo) * ((s >> 11) as f64 / (1u64 << 53) as f64)
-            })
-            .collect();
-        Tensor::from_vec(v, shape, &Device::Cpu).expect("test tensor")
-    }
+    use crate::ops::test_tensor as random;
 
     use crate::ops::propagation::max_diff;
 

@@ -101,24 +101,8 @@ pub(super) mod forced_level {
     }
 }
 
-/// Test support: the largest absolute difference of two tensors of any float dtype, infinite
-/// where either side has a NaN (which a tensor `max` would skip).
 #[cfg(test)]
-pub(super) fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
-    let [a, b] = [a, b].map(|t| t.to_dtype(DType::F64).expect("f64"));
-    let diffs = a
-        .sub(&b)
-        .and_then(|d| d.flatten_all())
-        .and_then(|d| d.to_vec1::<f64>())
-        .expect("max diff");
-    diffs.iter().fold(0.0, |m: f64, &x| {
-        if x.is_nan() {
-            f64::INFINITY
-        } else {
-            m.max(x.abs())
-        }
-    })
-}
+pub(super) use super::max_diff;
 
 /// Problem size shared by the kernels.
 #[derive(Debug, Clone, Copy)]
