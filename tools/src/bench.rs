@@ -377,13 +377,7 @@ fn propagation(args: &BenchArgs) -> Result<()> {
         let ms = |d: Duration| d.as_secs_f64() * 1e3;
         let pytorch = pytorch_cspn_ms(h, w).filter(|_| steps == 18 && k == 9);
         println!("\n{h}x{w}:");
-        let report = |name: &str, (fwd, bwd): (Duration, Duration)| {
-            println!(
-                "  {name:<38} forward {:>8.1} ms   backward {:>8.1} ms   bwd/fwd {:>5.2}x",
-                ms(fwd),
-                ms(bwd),
-                ms(bwd) / ms(fwd)
-            );
+        let speedup = |fwd: Duration| {
             if let Some(pt) = pytorch {
                 println!(
                     "  {:<38} PyTorch's unfold loop / this forward: {:.1}x",
@@ -392,26 +386,39 @@ fn propagation(args: &BenchArgs) -> Result<()> {
                 );
             }
         };
-        if let Some(t) = step_times {
-            report("step op x T", t);
-        }
-        if let Some(t) = fused_times {
-            report("fused loop (with re-imposition)", t);
-        }
-        if let (Some(own), Some((fwd, _))) = (own_backward, fused_times) {
+        if let Some((fwd, bwd)) = step_times {
             println!(
-                "  {:<38} the op's own backward (propagate_backward, no gradient store) {:.1} ms: {:.2}x the forward",
-                "",
+                "  {:<38} forward {:>8.1} ms   loss.backward() {:>8.1} ms   bwd/fwd {:>5.2}x",
+                "step op x T",
+                ms(fwd),
+                ms(bwd),
+                ms(bwd) / ms(fwd)
+            );
+            speedup(fwd);
+        }
+        if let (Some((fwd, autodiff)), Some(own)) = (fused_times, own_backward) {
+            println!(
+                "  {:<38} forward {:>8.1} ms   op backward {:>8.1} ms   bwd/fwd {:>5.2}x",
+                "fused loop (with re-imposition)",
+                ms(fwd),
                 ms(own),
                 ms(own) / ms(fwd)
             );
-        }
-        if let Some(acc) = accumulate {
+            speedup(fwd);
             println!(
-                "  {:<38} of the backward: candle's accumulation of the guide gradient (zeros_like + add) {:.1} ms",
+                "  {:<38} loss.backward() through candle {:.1} ms ({:.2}x the forward): the op's \
+                 backward (propagate_backward) plus candle's gradient store and graph nodes",
                 "",
-                ms(acc)
+                ms(autodiff),
+                ms(autodiff) / ms(fwd)
             );
+            if let Some(acc) = accumulate {
+                println!(
+                    "  {:<38} (the store's zeros_like + add of the guide gradient alone: {:.1} ms)",
+                    "",
+                    ms(acc)
+                );
+            }
         }
         if let Some(r) = reference {
             println!(
