@@ -224,7 +224,7 @@ kernel! {
 }
 
 #[inline(always)]
-#[allow(clippy::too_many_arguments)]
+#[allow(clippy::too_many_arguments, clippy::int_plus_one)]
 fn gather_row_padded_impl<T: Real, const TILE: usize, const FUSED: bool>(
     d: Dims,
     out: &mut [T],
