@@ -194,26 +194,19 @@ impl CustomOp1 for L1Normalise {
             cpu.push((s, *layout));
         }
         let d = dims(guards[0].1)?;
+        let (shape, dev) = (x.shape().clone(), x.device());
         let grad_x = match cpu[0].0 {
             CpuStorage::F32(_) => {
                 let [x, y, g] = [0, 1, 2].map(|i| slice_of::<f32>(cpu[i].0, cpu[i].1));
-                CpuStorage::F32(backward(d, x?, y?, g?))
+                Tensor::from_vec(backward(d, x?, y?, g?), shape, dev)?
             }
             CpuStorage::F64(_) => {
                 let [x, y, g] = [0, 1, 2].map(|i| slice_of::<f64>(cpu[i].0, cpu[i].1));
-                CpuStorage::F64(backward(d, x?, y?, g?))
+                Tensor::from_vec(backward(d, x?, y?, g?), shape, dev)?
             }
             s => bail!("l1_normalise: unsupported dtype {:?}", s.dtype()),
         };
-        drop(cpu);
-        drop(guards);
-        let (b, c, h, w) = x.dims4()?;
-        let t = match grad_x {
-            CpuStorage::F32(v) => Tensor::from_vec(v, (b, c, h, w), x.device())?,
-            CpuStorage::F64(v) => Tensor::from_vec(v, (b, c, h, w), x.device())?,
-            _ => bail!("l1_normalise: unsupported dtype"),
-        };
-        Ok(Some(t))
+        Ok(Some(grad_x))
     }
 }
 

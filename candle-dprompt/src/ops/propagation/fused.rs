@@ -47,28 +47,9 @@ pub fn propagate(
     steps: usize,
     order: PropagationOrder,
 ) -> Result<Tensor> {
-    check_inputs(guide, depth0, depth0, kernel)?;
-    for (name, t) in [("imposed", imposed), ("keep", keep)] {
-        if t.dims() != depth0.dims() || t.dtype() != depth0.dtype() {
-            bail!(
-                "propagation: {name} must match depth0 ({:?}, {:?}), got {:?}, {:?}",
-                depth0.dims(),
-                depth0.dtype(),
-                t.dims(),
-                t.dtype()
-            );
-        }
-    }
-    let pack = Tensor::cat(&[imposed, &keep.detach()], 1)?;
-    guide.apply_op3(
-        depth0,
-        &pack,
-        FusedPropagation {
-            kernel,
-            steps,
-            order,
-        },
-    )
+    let (op, pack) =
+        FusedPropagation::prepare(guide, depth0, imposed, keep, (kernel, steps, order))?;
+    guide.apply_op3(depth0, &pack, op)
 }
 
 /// The gradients of [`propagate`]'s inputs `(guide, depth0, imposed)` given `res`, its output,
@@ -88,12 +69,8 @@ pub fn propagate_backward(
     res: &Tensor,
     grad_res: &Tensor,
 ) -> Result<(Tensor, Tensor, Tensor)> {
-    check_inputs(guide, depth0, depth0, kernel)?;
-    let op = FusedPropagation {
-        kernel,
-        steps,
-        order,
-    };
+    let (op, pack) =
+        FusedPropagation::prepare(guide, depth0, imposed, keep, (kernel, steps, order))?;
     let (b, _, h, w) = guide.dims4()?;
     let want = [steps + 1, b, 1, h, w];
     for (name, t) in [("res", res), ("grad_res", grad_res)] {
@@ -106,12 +83,7 @@ pub fn propagate_backward(
             );
         }
     }
-    let pack = Tensor::cat(&[imposed, &keep.detach()], 1)?;
-    let (gg, gd0, gp) = match guide.dtype() {
-        candle_core::DType::F32 => op.backward_typed::<f32>(guide, depth0, &pack, res, grad_res)?,
-        candle_core::DType::F64 => op.backward_typed::<f64>(guide, depth0, &pack, res, grad_res)?,
-        dt => bail!("propagation: unsupported dtype {dt:?}"),
-    };
+    let (gg, gd0, gp) = op.backward_any(guide, depth0, &pack, res, grad_res)?;
     Ok((gg, gd0, gp.narrow(1, 0, 1)?))
 }
 
@@ -119,6 +91,54 @@ struct FusedPropagation {
     kernel: usize,
     steps: usize,
     order: PropagationOrder,
+}
+
+impl FusedPropagation {
+    /// The op for `(kernel, steps, order)` and its third input, the sparse pack `[imposed,
+    /// keep]` (B, 2, H, W), after checking the inputs of [`propagate`].
+    fn prepare(
+        guide: &Tensor,
+        depth0: &Tensor,
+        imposed: &Tensor,
+        keep: &Tensor,
+        (kernel, steps, order): (usize, usize, PropagationOrder),
+    ) -> Result<(Self, Tensor)> {
+        check_inputs(guide, depth0, depth0, kernel)?;
+        for (name, t) in [("imposed", imposed), ("keep", keep)] {
+            if t.dims() != depth0.dims() || t.dtype() != depth0.dtype() {
+                bail!(
+                    "propagation: {name} must match depth0 ({:?}, {:?}), got {:?}, {:?}",
+                    depth0.dims(),
+                    depth0.dtype(),
+                    t.dims(),
+                    t.dtype()
+                );
+            }
+        }
+        let pack = Tensor::cat(&[imposed, &keep.detach()], 1)?;
+        let op = Self {
+            kernel,
+            steps,
+            order,
+        };
+        Ok((op, pack))
+    }
+
+    /// [`Self::backward_typed`] for the guide's dtype.
+    fn backward_any(
+        &self,
+        guide: &Tensor,
+        depth0: &Tensor,
+        pack: &Tensor,
+        res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        match guide.dtype() {
+            candle_core::DType::F32 => self.backward_typed::<f32>(guide, depth0, pack, res, grad),
+            candle_core::DType::F64 => self.backward_typed::<f64>(guide, depth0, pack, res, grad),
+            dt => bail!("propagation: unsupported dtype {dt:?}"),
+        }
+    }
 }
 
 /// Temporal blocking of the forward for `T`: (steps per pass over the guide, row bands per
@@ -777,15 +797,7 @@ impl CustomOp3 for FusedPropagation {
         res: &Tensor,
         grad_res: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (g, d0, p) = match guide.dtype() {
-            candle_core::DType::F32 => {
-                self.backward_typed::<f32>(guide, depth0, pack, res, grad_res)?
-            }
-            candle_core::DType::F64 => {
-                self.backward_typed::<f64>(guide, depth0, pack, res, grad_res)?
-            }
-            dt => bail!("propagation: unsupported dtype {dt:?}"),
-        };
+        let (g, d0, p) = self.backward_any(guide, depth0, pack, res, grad_res)?;
         Ok((Some(g), Some(d0), Some(p)))
     }
 }
