@@ -1,39 +1,46 @@
 //! Shared helpers for the cross-crate tests: fixture discovery and loading, and one
 //! comparison routine with named tolerances for every parity test.
 //!
-//! Fixtures come from `$DPROMPT_FIXTURES` (default `../shared/fixtures`, relative to the
-//! workspace root). A parity test asks for every file with its prefix; finding none is a
-//! failure, never a skip.
+//! Test data lives in `tests/data/` (each folder has a README): the parity fixtures and
+//! checkpoint files in `fixtures/`, the official state_dict listing in `reference/`, real
+//! RGB-D frames in `frames/`. `$DPROMPT_FIXTURES`, `$DPROMPT_DATA` and `$DPROMPT_REFERENCE`
+//! point the tests at another set made the same way (other seeds and shapes). A parity test
+//! asks for every file with its prefix; finding none is a failure, never a skip.
 
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-/// The fixture directory: `$DPROMPT_FIXTURES`, else `<workspace>/../shared/fixtures`.
+/// A folder from `var`, else `tests/data/<default>` in this repository.
+fn data_folder(var: &str, default: &str) -> PathBuf {
+    match std::env::var_os(var) {
+        Some(dir) if !dir.is_empty() => PathBuf::from(dir),
+        _ => Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("data")
+            .join(default),
+    }
+}
+
+/// The parity fixtures (with `checkpoints/` inside): `$DPROMPT_FIXTURES`, else
+/// `tests/data/fixtures`.
 pub fn fixtures_dir() -> PathBuf {
-    match std::env::var_os("DPROMPT_FIXTURES") {
-        Some(dir) => PathBuf::from(dir),
-        None => workspace_root().join("../shared/fixtures"),
-    }
+    data_folder("DPROMPT_FIXTURES", "fixtures")
 }
 
-/// The real RGB-D frames: `$DPROMPT_DATA`, else `<workspace>/../shared/data`.
+/// The checkpoint fixtures of `convert-weights`: `checkpoints/` in the fixture directory.
+pub fn checkpoints_dir() -> PathBuf {
+    fixtures_dir().join("checkpoints")
+}
+
+/// The real RGB-D frames: `$DPROMPT_DATA`, else `tests/data/frames`.
 pub fn data_dir() -> PathBuf {
-    match std::env::var_os("DPROMPT_DATA") {
-        Some(dir) => PathBuf::from(dir),
-        None => workspace_root().join("../shared/data"),
-    }
+    data_folder("DPROMPT_DATA", "frames")
 }
 
-/// The official state_dict listings: `reference/` beside the fixture directory
-/// (`shared/reference`), else `<workspace>/../shared/reference`.
+/// The official state_dict listing and model arguments: `$DPROMPT_REFERENCE`, else
+/// `tests/data/reference`.
 pub fn reference_dir() -> PathBuf {
-    let beside = fixtures_dir().join("../reference");
-    if beside.is_dir() {
-        beside
-    } else {
-        workspace_root().join("../shared/reference")
-    }
+    data_folder("DPROMPT_REFERENCE", "reference")
 }
 
 /// The workspace root (the parent of this crate's folder).
@@ -390,6 +397,8 @@ impl ProjectedLoss {
 
 /// Running the `dprompt` binary from end-to-end tests.
 pub mod dprompt_cli;
-/// Dataset layouts made of the real frames of `../shared/data`.
+/// What a `full_*` fixture says about its model and its case.
+pub mod full_model;
+/// Dataset layouts made of the real frames of `tests/data/frames`.
 pub mod layouts;
 pub mod official;

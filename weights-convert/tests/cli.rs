@@ -2,16 +2,16 @@
 //! `cargo test --workspace` also builds it for the end-to-end tests in `tests/`): `--version`,
 //! a refusal of an unsafe pickle global, and a round trip of a small checkpoint.
 //!
-//! The fixtures are `$DPROMPT_FIXTURES/checkpoints`, default `../shared/fixtures/checkpoints`
-//! beside the workspace.
+//! The fixtures are `$DPROMPT_FIXTURES/checkpoints`, default `tests/data/fixtures/checkpoints`
+//! in the workspace.
 
 use std::path::PathBuf;
 use std::process::Command;
 
 fn checkpoints() -> PathBuf {
     let fixtures = match std::env::var_os("DPROMPT_FIXTURES") {
-        Some(d) => PathBuf::from(d),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures"),
+        Some(d) if !d.is_empty() => PathBuf::from(d),
+        _ => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/data/fixtures"),
     };
     fixtures.join("checkpoints")
 }

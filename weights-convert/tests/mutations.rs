@@ -11,8 +11,8 @@ use weights_convert::{state_dict, tensor, torch_format};
 
 fn checkpoints() -> PathBuf {
     let fixtures = match std::env::var_os("DPROMPT_FIXTURES") {
-        Some(d) => PathBuf::from(d),
-        None => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/fixtures"),
+        Some(d) if !d.is_empty() => PathBuf::from(d),
+        _ => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../tests/data/fixtures"),
     };
     fixtures.join("checkpoints")
 }

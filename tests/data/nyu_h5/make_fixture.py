@@ -2,8 +2,8 @@
 
 Run with Debian's python3-h5py (libhdf5 1.10) and python3-pil from the workspace root:
     /usr/bin/python3 tests/data/nyu_h5/make_fixture.py
-Source frame: shared/data/nyuv2/lpiccinelli-eth_UniDepth/assets/demo/{rgb.png, depth.png}
-(see shared/data/PROVENANCE.md). Layout as in the sparse-to-dense NYU files read by
+Source frame: tests/data/frames/nyuv2/lpiccinelli-eth_UniDepth/assets/demo/{rgb.png, depth.png}
+(see tests/data/frames/README.md). Layout as in the sparse-to-dense NYU files read by
 data/nyu.py: `rgb` uint8 (3, 480, 640) and `depth` float32 (480, 640) in metres
 (= depth.png / 1000, 0 = no measurement). Stored chunked with shuffle + gzip to keep
 the file small; the original files are contiguous, as is the second, cropped file
@@ -16,7 +16,7 @@ import h5py
 import numpy as np
 from PIL import Image
 
-root = sys.argv[1] if len(sys.argv) > 1 else "../shared/data"
+root = sys.argv[1] if len(sys.argv) > 1 else "tests/data/frames"
 demo = os.path.join(root, "nyuv2/lpiccinelli-eth_UniDepth/assets/demo")
 rgb = np.array(Image.open(os.path.join(demo, "rgb.png")).convert("RGB"))  # (480, 640, 3)
 depth = np.array(Image.open(os.path.join(demo, "depth.png"))).astype(np.float32) / 1000.0

@@ -10,18 +10,14 @@ use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
-use dprompt_tests::{fixtures_dir, to_vec_f64};
+use dprompt_tests::to_vec_f64;
 use serde_json::Value;
 
 /// Relative tolerance on sums, relative to the absolute sum: both sides add the same values
 /// in f64 and may differ only by summation order.
 pub const SUM_REL_TOL: f64 = 1e-10;
 
-pub fn checkpoints_dir() -> PathBuf {
-    fixtures_dir().join("checkpoints")
-}
-
-pub use dprompt_tests::reference_dir;
+pub use dprompt_tests::{checkpoints_dir, reference_dir};
 
 /// One tensor as MANIFEST.json describes it.
 #[derive(Debug, Clone)]
