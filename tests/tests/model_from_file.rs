@@ -12,15 +12,13 @@
 
 use candle_core::{DType, Device, Shape, Tensor};
 use candle_dprompt::api::{DepthCompleter, Preset, DERIVED_BUFFER_SUFFIXES};
-use candle_dprompt::config::{DepthPromptConfig, FoundationConfig};
-use candle_dprompt::foundation::depthformer::DepthFormerConfig;
+use candle_dprompt::config::DepthPromptConfig;
 use candle_dprompt::model::{DepthPrompting, DepthPromptingOutput};
-use candle_dprompt::ops::propagation::PropagationOrder;
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 use dprompt_tests::official::state_dict_rows;
-use dprompt_tests::{assert_close, fixture_files, reference_dir, to_vec_f64, Fixture, Tolerance};
+use dprompt_tests::{assert_close, fixture_files, to_vec_f64, Fixture, Tolerance};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
@@ -57,41 +55,10 @@ impl SimpleBackend for Keeping {
     }
 }
 
-fn as_bool(fx: &Fixture, key: &str) -> bool {
-    fx.meta(key)
-        .as_bool()
-        .unwrap_or_else(|| fx.meta_str(key).parse().expect("bool"))
-}
-
-/// The fixture's official config (as parity_model.rs: the reference's `args`, the official
-/// DepthFormer with the file's depth range).
+/// The fixture's official config: the reference's `args`, the official DepthFormer with the
+/// file's depth range.
 fn fixture_config(fx: &Fixture) -> DepthPromptConfig {
-    let mut cfg = DepthPromptConfig::nyu();
-    cfg.propagation.kernel = fx.meta_usize("prop_kernel");
-    cfg.propagation.steps = fx.meta_usize("prop_time");
-    cfg.propagation.confidence = as_bool(fx, "conf_prop");
-    match fx.meta_str("data_name").as_str() {
-        "NYU" | "IPAD" => cfg.propagation.order = PropagationOrder::PropagateThenReimpose,
-        "KITTIDC" => cfg.propagation.order = PropagationOrder::ReimposeThenPropagate,
-        _ => cfg.propagation.steps = 0,
-    }
-    if !as_bool(fx, "init_scailing") {
-        cfg.align = None;
-    }
-    let mut df = DepthFormerConfig::official_nyu();
-    let min = if fx.metadata.contains_key("min_depth") {
-        fx.meta_f64("min_depth")
-    } else {
-        let path = reference_dir().join("state_dict_summary.json");
-        let v: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&path).expect("summary")).expect("json");
-        v[fx.meta_str("data_name")]["args"]["min_depth"]
-            .as_f64()
-            .expect("args.min_depth")
-    };
-    (df.min_depth, df.max_depth) = (min, fx.meta_f64("max_depth"));
-    cfg.foundation = FoundationConfig::from_depthformer(df);
-    cfg
+    dprompt_tests::full_model::config(fx)
 }
 
 fn weights_of(fx: &Fixture) -> ProceduralWeights {

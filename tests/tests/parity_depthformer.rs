@@ -8,7 +8,8 @@
 //!   `decode_head.*` rows of `reference/state_dict_nyu.tsv`, less `num_batches_tracked` and
 //!   the computed `relative_position_index` buffers;
 //! - bias tuning: the values [`Foundation::bias_tuned`] selects among its variables are
-//!   302,548 (backbone), 12,034 (neck) and 4,353 (head), SEMANTICS.md section 3;
+//!   302,548 (backbone), 12,034 (neck) and 4,353 (head), the reference's bias-tuning
+//!   selection (docs/semantics.md);
 //! - the tiny preset runs on 64x64 and every bias gets a gradient.
 
 use std::collections::BTreeMap;
@@ -26,11 +27,17 @@ use dprompt_tests::report_close;
 use dprompt_tests::BiasVars;
 use dprompt_tests::{assert_close, fixture_files, to_vec_f64, Fixture, Tolerance};
 
-/// The official foundation with the file's `max_depth`.
+/// The official foundation with the file's `max_depth` (and `min_depth` where it has one).
 fn fixture_config(f: &Fixture) -> DepthFormerConfig {
+    let official = DepthFormerConfig::official_nyu();
+    let min_depth = match f.metadata.contains_key("min_depth") {
+        true => f.meta_f64("min_depth"),
+        false => official.min_depth,
+    };
     DepthFormerConfig {
         max_depth: f.meta_f64("max_depth"),
-        ..DepthFormerConfig::official_nyu()
+        min_depth,
+        ..official
     }
 }
 

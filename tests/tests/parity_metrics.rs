@@ -1,6 +1,6 @@
 //! Parity of `candle_dprompt::metrics` with utils/metric_func.py on every `metrics*` fixture:
 //! `evaluate_all_metric` (8 values, order from the metadata), `rmse_eval`, `mae_eval` and
-//! `eval_metric2` (on sample 0, with the group's max depth from the metadata).
+//! `eval_metric2` (on the sample its metadata names, with the group's max depth from the metadata).
 //!
 //! Groups are discovered from the tensor names `<group>.evaluate_all_metric`.
 
@@ -60,8 +60,13 @@ fn metrics_match_reference() {
             })
             .collect();
         let m2_order = string_list(&fx, "eval_metric2_order");
+        // Which sample eval_metric2 was computed on ("sample 0 only (batch 1)").
         let on = fx.meta_str("eval_metric2_on");
-        assert!(on.contains("sample 0"), "{name}: eval_metric2_on = {on}");
+        let sample: usize = on
+            .split_once("sample ")
+            .and_then(|(_, rest)| rest.split(|c: char| !c.is_ascii_digit()).next())
+            .and_then(|n| n.parse().ok())
+            .unwrap_or_else(|| panic!("{name}: eval_metric2_on = {on} names no sample"));
         let max_depths = fx.meta("max_depth").clone();
 
         for group in groups {
@@ -105,15 +110,15 @@ fn metrics_match_reference() {
                 crop: Default::default(),
             };
             let e = eval_metric2(
-                &pred.narrow(0, 0, 1).unwrap(),
-                &gt.narrow(0, 0, 1).unwrap(),
+                &pred.narrow(0, sample, 1).unwrap(),
+                &gt.narrow(0, sample, 1).unwrap(),
                 &cfg,
             )
             .unwrap();
             assert_eq!(
-                eval_metric2_per_image(&pred, &gt, &cfg).unwrap()[0],
+                eval_metric2_per_image(&pred, &gt, &cfg).unwrap()[sample],
                 e,
-                "{tag}: per-image result 0 differs from eval_metric2 on sample 0"
+                "{tag}: per-image result {sample} differs from eval_metric2 on sample {sample}"
             );
             let got2: Vec<f64> = m2_order
                 .iter()

@@ -14,7 +14,10 @@ use candle_dprompt::model::DepthPrompting;
 use candle_dprompt::ops::propagation::{step_reference, PropagationOrder};
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::Error;
-use dprompt_tests::{assert_close, fixture_files, reference_dir, to_vec_f64, Fixture, Tolerance};
+use dprompt_tests::full_model::{
+    self, depth_range, official_args, reference_fitted, reference_shortcut, reference_valid_counts,
+};
+use dprompt_tests::{assert_close, fixture_files, to_vec_f64, Fixture, Tolerance};
 
 /// Whole-model chains in f32 (18 steps after two conv stacks): about 1e-3 relative.
 const CHAIN: Tolerance = Tolerance::CHAIN_F32;
@@ -56,52 +59,14 @@ impl Foundation for FixtureFoundation {
     }
 }
 
-/// The official `args` of `data_name` from `state_dict_summary.json`.
-fn official_args(data_name: &str) -> serde_json::Value {
-    let path = reference_dir().join("state_dict_summary.json");
-    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let v: serde_json::Value = serde_json::from_str(&text).expect("summary JSON");
-    v[data_name]["args"].clone()
-}
-
-fn as_bool(fx: &Fixture, key: &str) -> bool {
-    fx.meta(key).as_bool().unwrap_or_else(|| {
-        fx.meta_str(key)
-            .parse()
-            .unwrap_or_else(|e| panic!("{}: {key}: {e}", fx.name()))
-    })
-}
-
-/// The model config a fixture's metadata describes (the reference's `args`).
+/// The file's model, with the feature channels of its stored neck maps (the test foundation
+/// returns those).
 fn fixture_config(fx: &Fixture) -> DepthPromptConfig {
-    let mut cfg = DepthPromptConfig::nyu();
+    let mut cfg = full_model::config(fx);
     for i in 0..5 {
         cfg.foundation.feature_channels[i] = fx.get(&format!("neck.out{i}"), DType::F32).dims()[1];
     }
-    cfg.propagation.kernel = fx.meta_usize("prop_kernel");
-    cfg.propagation.steps = fx.meta_usize("prop_time");
-    cfg.propagation.confidence = as_bool(fx, "conf_prop");
-    match fx.meta_str("data_name").as_str() {
-        "NYU" | "IPAD" => cfg.propagation.order = PropagationOrder::PropagateThenReimpose,
-        "KITTIDC" => cfg.propagation.order = PropagationOrder::ReimposeThenPropagate,
-        _ => cfg.propagation.steps = 0,
-    }
-    if !as_bool(fx, "init_scailing") {
-        cfg.align = None;
-    }
     cfg
-}
-
-/// min_depth: the file's when it has one, else the official args of its dataset.
-fn depth_range(fx: &Fixture) -> (f64, f64) {
-    let min = if fx.metadata.contains_key("min_depth") {
-        fx.meta_f64("min_depth")
-    } else {
-        official_args(&fx.meta_str("data_name"))["min_depth"]
-            .as_f64()
-            .expect("args.min_depth")
-    };
-    (min, fx.meta_f64("max_depth"))
 }
 
 /// The fixture's foundation outputs repeated for each sample of a batch of `copies`.
@@ -159,7 +124,8 @@ fn whole_model_matches_every_full_fixture() {
         let rgb = fx.get("rgb", DType::F32);
         let dep = fx.get("dep", DType::F32);
         let out = model.forward(&rgb, &dep).expect("forward");
-        assert!(!out.shortcut, "{n}: shortcut taken with points");
+        let shortcut = reference_shortcut(&dep);
+        assert_eq!(out.shortcut, shortcut, "{n}: the whole-batch shortcut");
 
         check(
             &format!("{n} out"),
@@ -167,13 +133,25 @@ fn whole_model_matches_every_full_fixture() {
             &fx.get("out", DType::F32),
             SINGLE,
         );
+        if shortcut {
+            check(
+                &format!("{n} pred"),
+                &out.pred,
+                &fx.get("pred", DType::F32),
+                SINGLE,
+            );
+            continue;
+        }
 
         // lstsq_X: (B, 2) [scale, shift], NaN where the fit was skipped.
         let x = fx.get("lstsq_X", DType::F64);
         let fits = out.fits.as_ref().expect("init_scailing on: fits");
         let stored = to_vec_f64(&x);
         assert_eq!(fits.len() * 2, stored.len(), "{n}: one fit per sample");
+        let counts = reference_valid_counts(&fx, fits.len());
+        assert_eq!(counts.len(), fits.len(), "{n}: num_valid_lstsq per sample");
         for (i, fit) in fits.iter().enumerate() {
+            assert_eq!(fit.num_points, counts[i], "{n}: valid points of sample {i}");
             let want = (stored[2 * i], stored[2 * i + 1]);
             match fit.solution() {
                 Some((a, b)) => {
@@ -186,13 +164,19 @@ fn whole_model_matches_every_full_fixture() {
                             && (b - want.1).abs() <= SINGLE.abs + SINGLE.rel * want.1.abs(),
                         "{n}: lstsq_X[{i}] ({a}, {b}) vs {want:?}"
                     );
-                    assert_eq!(fit.num_points, fx.meta_usize("num_valid_lstsq"), "{n}");
                 }
-                None => assert!(
-                    want.0.is_nan() && want.1.is_nan(),
-                    "{n}: fit {i} skipped ({:?}), reference has {want:?}",
-                    fit.rule
-                ),
+                None => {
+                    assert!(
+                        want.0.is_nan() && want.1.is_nan(),
+                        "{n}: fit {i} skipped ({:?}), reference has {want:?}",
+                        fit.rule
+                    );
+                    assert_eq!(
+                        fit.rule,
+                        FitRule::TooFewPoints,
+                        "{n}: why fit {i} was skipped"
+                    );
+                }
             }
         }
 
@@ -202,9 +186,10 @@ fn whole_model_matches_every_full_fixture() {
             let want = inter.get(t).expect("step");
             assert_close(&format!("{n} pred_inter[{t}]"), ours, &want, CHAIN);
         }
+        let last = out.pred_inter.len() - 1;
         println!(
-            "{n} pred_inter[18]: max abs err {:.2e}",
-            max_abs_diff(&out.pred_inter[18], &inter.get(18).expect("18"))
+            "{n} pred_inter[{last}]: max abs err {:.2e}",
+            max_abs_diff(&out.pred_inter[last], &inter.get(last).expect("last"))
         );
         check(
             &format!("{n} pred"),
@@ -276,17 +261,34 @@ fn batch_samples_without_enough_points_skip_the_fit_but_propagate() {
         model.foundation = Box::new(fixture_foundation(&fx, 3));
         let rgb1 = fx.get("rgb", DType::F32);
         let dep1 = fx.get("dep", DType::F32);
+        // The batch: the file's sample, one without points, and the file's first points, at
+        // most one fewer than the fit needs (the file may itself have fewer).
         let few = first_points(&dep1, min_points - 1);
+        let few_values = to_vec_f64(&few);
+        let few_points = few_values.iter().filter(|&&d| d > 0.0).count();
+        let few_valid = few_values.iter().filter(|&&d| d > 1e-4).count();
         let rgb = Tensor::cat(&[&rgb1, &rgb1, &rgb1], 0).expect("cat");
         let dep = Tensor::cat(&[&dep1, &dep1.zeros_like().expect("z"), &few], 0).expect("cat");
         let out = model.forward(&rgb, &dep).expect("forward batch");
+        if reference_shortcut(&dep1) {
+            // The file has no point at all: neither has the batch, so it takes the shortcut.
+            assert!(
+                out.shortcut,
+                "{n}: a batch without points takes the shortcut"
+            );
+            continue;
+        }
         assert!(!out.shortcut, "{n}: one sample has points: no shortcut");
         let fits = out.fits.as_ref().expect("fits");
-        assert!(fits[0].is_fitted());
+        assert_eq!(
+            fits[0].is_fitted(),
+            reference_fitted(&fx)[0],
+            "{n}: sample 0 fits where the reference did"
+        );
         assert_eq!(fits[1].rule, FitRule::TooFewPoints);
         assert_eq!(
             (fits[2].rule, fits[2].num_points),
-            (FitRule::TooFewPoints, min_points - 1)
+            (FitRule::TooFewPoints, few_valid)
         );
 
         // Sample 0 is the fixture's case: the batch does not mix samples.
@@ -332,10 +334,9 @@ fn batch_samples_without_enough_points_skip_the_fit_but_propagate() {
         let conf = out.confidence.as_ref().expect("conf").i(2).expect("c");
         let pred2 = to_vec_f64(&out.pred.i(2).expect("p"));
         let last2 = to_vec_f64(&out.pred_inter[cfg.propagation.steps].i(2).expect("l"));
-        let few_v = to_vec_f64(&few);
         let conf_v = to_vec_f64(&conf);
         let mut checked = 0;
-        for (i, &d) in few_v.iter().enumerate() {
+        for (i, &d) in few_values.iter().enumerate() {
             if d > 0.0 {
                 if cfg.propagation.order == PropagationOrder::PropagateThenReimpose {
                     let want = (conf_v[i] * d).max(0.0);
@@ -350,7 +351,7 @@ fn batch_samples_without_enough_points_skip_the_fit_but_propagate() {
                 checked += 1;
             }
         }
-        assert_eq!(checked, min_points - 1);
+        assert_eq!(checked, few_points);
     }
 }
 
@@ -368,7 +369,7 @@ fn no_propagation_and_no_alignment(fx: &Fixture) {
     let inter = fx.get("pred_inter", DType::F32);
 
     // steps = 0 (the reference for VOID / SUN RGB-D / nuScenes): clamp(D0, 0).
-    let mut cfg = fixture_config(&fx);
+    let mut cfg = fixture_config(fx);
     cfg.propagation.steps = 0;
     let model = build(&fx, &cfg);
     let out = model.forward(&rgb, &dep).expect("forward");
@@ -378,7 +379,7 @@ fn no_propagation_and_no_alignment(fx: &Fixture) {
     assert!(out.guide.is_some(), "the prompt branch still runs");
 
     // No init_scailing: D0 = out, no fit; the propagation still runs from it.
-    let mut cfg = fixture_config(&fx);
+    let mut cfg = fixture_config(fx);
     cfg.align = None;
     let model = build(&fx, &cfg);
     let out = model.forward(&rgb, &dep).expect("forward");
@@ -389,10 +390,21 @@ fn no_propagation_and_no_alignment(fx: &Fixture) {
         &fx.get("out", DType::F32),
         SINGLE,
     );
-    assert!(
-        max_abs_diff(&out.pred, &fx.get("pred", DType::F32)) > 1e-3,
-        "without the fit the result must differ from the fitted reference"
-    );
+    // Where the reference fitted, leaving the fit out changes the result; where it skipped
+    // the fit (too few points), the result is the reference's.
+    if reference_fitted(fx).iter().any(|&f| f) {
+        assert!(
+            max_abs_diff(&out.pred, &fx.get("pred", DType::F32)) > 1e-3,
+            "{n}: without the fit the result must differ from the fitted reference"
+        );
+    } else {
+        check(
+            &format!("{n} no-align pred"),
+            &out.pred,
+            &fx.get("pred", DType::F32),
+            CHAIN,
+        );
+    }
 }
 
 #[test]
@@ -502,22 +514,21 @@ fn presets_hold_the_official_args() {
 /// `rgb` and `dep` alone gives its `out`, `pred`, confidence and zero-dep shortcut.
 #[test]
 fn official_model_from_rgb_matches_every_full_fixture() {
-    use candle_dprompt::config::FoundationConfig;
-    use candle_dprompt::foundation::depthformer::DepthFormerConfig;
     for path in fixture_files("full_") {
         let fx = Fixture::load(&path);
         let n = fx.name();
-        let mut cfg = fixture_config(&fx);
-        let mut df = DepthFormerConfig::official_nyu();
-        (df.min_depth, df.max_depth) = depth_range(&fx);
-        cfg.foundation = FoundationConfig::from_depthformer(df);
+        let cfg = full_model::config(&fx);
         let weights = fx.procedural_weights();
         let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
         let model = DepthPrompting::new(&cfg, vb).unwrap_or_else(|e| panic!("{n}: build: {e}"));
         let rgb = fx.get("rgb", DType::F32);
         let dep = fx.get("dep", DType::F32);
         let out = model.forward(&rgb, &dep).expect("forward");
-        assert!(!out.shortcut, "{n}: shortcut taken with points");
+        assert_eq!(
+            out.shortcut,
+            reference_shortcut(&dep),
+            "{n}: the whole-batch shortcut"
+        );
         check(
             &format!("{n} e2e decode_head.out"),
             &out.foundation_depth,

@@ -113,11 +113,11 @@ fn run_both(
 #[test]
 fn module_matches_fixtures() {
     for path in fixture_files("msda") {
-        let fx = Fixture::load(&path);
-        let shapes = spatial_shapes(&fx);
+        let fx = &Fixture::load(&path);
+        let shapes = spatial_shapes(fx);
         for dtype in [DType::F32, DType::F64] {
-            let m = module(&fx, dtype);
-            let (out_self, out_cross) = run_both(&fx, &m, &shapes, dtype);
+            let m = module(fx, dtype);
+            let (out_self, out_cross) = run_both(fx, &m, &shapes, dtype);
             let name = |k: &str| format!("{}: {k} ({dtype:?})", fx.name());
             let tol = Tolerance::SINGLE_OP_F32;
             check(
@@ -139,8 +139,8 @@ fn module_matches_fixtures() {
 #[test]
 fn core_matches_fixtures() {
     for path in fixture_files("msda") {
-        let fx = Fixture::load(&path);
-        let shapes = spatial_shapes(&fx);
+        let fx = &Fixture::load(&path);
+        let shapes = spatial_shapes(fx);
         let want = fx.get("core_out", DType::F32);
         for dtype in [DType::F32, DType::F64] {
             let get = |k: &str| fx.get(k, dtype);
@@ -196,9 +196,14 @@ fn loss(out_self: &Tensor, out_cross: &Tensor) -> Tensor {
 
 #[test]
 fn every_weight_and_input_gets_a_gradient() {
-    let fx = Fixture::load(&fixture_files("msda")[0]);
-    let shapes = spatial_shapes(&fx);
-    let (m, vars) = module_with_vars(&fx, DType::F32);
+    for path in fixture_files("msda") {
+        every_weight_and_input_gets_a_gradient_on(&Fixture::load(&path));
+    }
+}
+
+fn every_weight_and_input_gets_a_gradient_on(fx: &Fixture) {
+    let shapes = spatial_shapes(fx);
+    let (m, vars) = module_with_vars(fx, DType::F32);
     let query = Var::from_tensor(&fx.get("query", DType::F32)).expect("var");
     let value = Var::from_tensor(&fx.get("value", DType::F32)).expect("var");
     let pos = fx.get("query_pos", DType::F32);
@@ -235,10 +240,15 @@ fn every_weight_and_input_gets_a_gradient() {
 /// layers before the op against central differences, in f64, through the whole module.
 #[test]
 fn bias_gradients_match_finite_differences() {
-    let fx = Fixture::load(&fixture_files("msda")[0]);
-    let shapes = spatial_shapes(&fx);
-    let (m, vars) = module_with_vars(&fx, DType::F64);
-    let (out_self, out_cross) = run_both(&fx, &m, &shapes, DType::F64);
+    for path in fixture_files("msda") {
+        bias_gradients_match_finite_differences_on(&Fixture::load(&path));
+    }
+}
+
+fn bias_gradients_match_finite_differences_on(fx: &Fixture) {
+    let shapes = spatial_shapes(fx);
+    let (m, vars) = module_with_vars(fx, DType::F64);
+    let (out_self, out_cross) = run_both(fx, &m, &shapes, DType::F64);
     let grads = loss(&out_self, &out_cross).backward().expect("backward");
     let mut worst = 0f64;
     for key in [
@@ -258,7 +268,7 @@ fn bias_gradients_match_finite_differences() {
                 v[j] += delta;
                 let t = Tensor::from_vec(v, n, &Device::Cpu).expect("t");
                 var.set(&t).expect("set");
-                let (a, b) = run_both(&fx, &m, &shapes, DType::F64);
+                let (a, b) = run_both(fx, &m, &shapes, DType::F64);
                 loss(&a, &b).to_scalar::<f64>().expect("scalar")
             };
             let eps = 1e-6;
@@ -279,9 +289,14 @@ fn bias_gradients_match_finite_differences() {
 
 #[test]
 fn bad_shapes_are_errors() {
-    let fx = Fixture::load(&fixture_files("msda")[0]);
-    let shapes = spatial_shapes(&fx);
-    let m = module(&fx, DType::F32);
+    for path in fixture_files("msda") {
+        bad_shapes_are_errors_on(&Fixture::load(&path));
+    }
+}
+
+fn bad_shapes_are_errors_on(fx: &Fixture) {
+    let shapes = spatial_shapes(fx);
+    let m = module(fx, DType::F32);
     let get = |k: &str| fx.get(k, DType::F32);
     let (query, value, pos, refs) = (
         get("query"),

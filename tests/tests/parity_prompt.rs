@@ -20,19 +20,13 @@ use dprompt_tests::{assert_close, fixture_files, to_vec_f64, Fixture, Tolerance}
 /// Full-model tensors (fixtures README: about 1e-3 relative; activations reach a few hundred).
 const TOL: Tolerance = Tolerance::CHAIN_F32;
 
-/// The model config of a fixture: the official branch, image channels from the stored neck
-/// maps, k and the confidence head from the metadata.
+/// The model config of a fixture (the reference's `args`), with the image channels of its
+/// stored neck maps.
 fn fixture_config(fx: &Fixture) -> DepthPromptConfig {
-    let mut cfg = DepthPromptConfig::nyu();
+    let mut cfg = dprompt_tests::full_model::config(fx);
     for i in 0..5 {
         cfg.foundation.feature_channels[i] = fx.get(&format!("neck.out{i}"), DType::F32).dims()[1];
     }
-    cfg.propagation.kernel = fx.meta_usize("prop_kernel");
-    cfg.propagation.confidence = fx.meta("conf_prop").as_bool().unwrap_or_else(|| {
-        fx.meta_str("conf_prop")
-            .parse()
-            .unwrap_or_else(|e| panic!("conf_prop: {e}"))
-    });
     cfg
 }
 
@@ -141,7 +135,7 @@ fn sizes_that_are_not_multiples_of_32_give_the_reference_crops() {
     let cfg = DepthPromptConfig::tiny();
     let vb = ProceduralWeights::bare(5).into_var_builder(DType::F32, &dev);
     let branch = DepthPrompt::new(&cfg, vb).expect("build");
-    // The hand-written table of SEMANTICS.md section 4 for 228x304.
+    // The hand-written table of the encoder/decoder shapes at 228x304 (docs/semantics.md).
     let e = expected(228, 304);
     assert_eq!(
         e.fe,

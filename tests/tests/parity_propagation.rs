@@ -142,6 +142,14 @@ fn check_loop(fx: &Fixture, imp: LoopImpl) {
         (&confidence, "grad_confidence"),
         (&pred_init, "grad_pred_init"),
     ] {
+        if key == "grad_confidence" && !prop.confidence {
+            // Without conf_prop the reference never reads the confidence.
+            assert!(
+                grads.get(var.as_tensor()).is_none(),
+                "{name}: {key} without conf_prop"
+            );
+            continue;
+        }
         let g = grads.get(var.as_tensor()).expect("gradient present");
         assert_close(
             &format!("{name} {key}"),
