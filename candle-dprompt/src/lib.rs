@@ -2,16 +2,19 @@
 //!
 //! Sensor-agnostic depth completion: a frozen monocular depth model gives relative depth,
 //! a least-squares fit puts it on the sensor's scale, and a depth-prompt network decodes
-//! an affinity that CSPN-style propagation uses to refine it. See `DESIGN.md` of the project.
+//! an affinity that CSPN-style propagation uses to refine it. `docs/architecture.md` of the
+//! repository has the data flow and the full module map.
 //!
-//! Crate map (what exists today):
-//! - [`ops::propagation`]: one CSPN step as a Candle custom op (forward + backward) and its
-//!   tensor-op reference.
-//! - [`propagation`]: the 18-step propagation loop with sparse re-imposition.
-//! - [`align`]: least-squares scale(+shift) fit of a relative prediction to sparse points.
-//! - [`loss`]: the reference training loss and the paper's formulation.
-//! - [`metrics`]: RMSE, MAE, iRMSE, iMAE, REL, delta1..3 and a per-image accumulator.
-//! - [`sampling`]: seeded sparse patterns (random points, grid, LiDAR lines, range cut).
+//! Where to start:
+//! - [`api`]: [`api::DepthCompleter`] for applications (frames of any size, presets, checked
+//!   weight loading).
+//! - [`model`]: [`model::DepthPrompting`], the whole model with every intermediate;
+//!   [`config`] its settings and presets.
+//! - The stages: [`foundation`] (the `Foundation` trait and DepthFormer), [`align`] (the
+//!   least-squares fit), [`prompt`] (the depth prompt encoder/decoder), [`propagation`] (the
+//!   propagation loop); [`nn`] and [`ops`] the layers and custom ops they are made of.
+//! - Training and evaluation: [`tuning`], [`loss`], [`metrics`], [`sampling`] (sparse
+//!   patterns), [`synthetic`] (rendered scenes), [`baseline`] (nearest-neighbour fill).
 //! - [`weights`]: weight sources, including the procedural generator of the parity fixtures.
 #![deny(clippy::unwrap_used)]
 
@@ -29,7 +32,7 @@ pub mod ops;
 pub mod prompt;
 pub mod propagation;
 pub mod sampling;
-mod simd;
+pub mod simd;
 pub mod synthetic;
 pub mod tuning;
 pub mod weights;

@@ -48,7 +48,8 @@ pub enum LossKind {
     /// `L_SI = mean(g^2) - 0.85 * mean(g)^2` on the same pooled `g = log init - log gt` as the
     /// code. This is Eigen et al.'s scale-invariant error as published, **without a square
     /// root** (the sqrt and the 0.15 = 1 - 0.85 weighting are the code's BTS-style "SILog").
-    /// The paper text is not among this port's references; this follows DESIGN.md's summary.
+    /// Written from a summary of the paper's formula, not its text; the released checkpoints
+    /// were trained with `Reference`.
     Paper,
 }
 

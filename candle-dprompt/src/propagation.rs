@@ -2,7 +2,7 @@
 //! normalise the affinity, weight the sparse depth by the confidence, then run `steps`
 //! CSPN steps from the initial depth D0, re-imposing the sparse points around each step.
 //!
-//! Semantics kept from the reference (see `reference/SEMANTICS.md` 1.6):
+//! Semantics kept from the reference (see docs/semantics.md, propagation):
 //! - `guide <- guide / sum_t |guide_t|` over all k*k taps, centre included, no epsilon: the
 //!   affinities may be negative.
 //! - the re-imposed value is `confidence * sparse`, never the raw measurement;

@@ -1,10 +1,10 @@
-//! Dataset layouts built from the real frames of `../shared/data` (copied under the names each
+//! Dataset layouts built from the real frames of `tests/data/frames` (copied under the names each
 //! dataset uses), shared by the reader tests and the end-to-end eval tests.
 
 use crate::data_dir;
 use std::path::{Path, PathBuf};
 
-/// The KITTI DC drive and frame of `shared/data`.
+/// The KITTI DC drive and frame of `tests/data/frames`.
 pub const KITTI_DRIVE: &str = "2011_09_26_drive_0001_sync";
 /// The frame number of the KITTI DC frame.
 pub const KITTI_FRAME: &str = "0000000005";

@@ -1,5 +1,5 @@
 //! `dprompt eval --methods nearest` end to end through the binary on the real frames of
-//! `../shared/data`, each laid out as its dataset: JSON and CSV written with every field,
+//! `tests/data/frames`, each laid out as its dataset: JSON and CSV written with every field,
 //! finite metrics, the seed reproducible, the protocol settings (lines, grid, range) applied,
 //! and the errors (no weights, unknown layout, bad flags) naming the problem.
 //!

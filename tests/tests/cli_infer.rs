@@ -1,5 +1,5 @@
 //! `dprompt infer --method nearest` end to end through the binary on the real frames of
-//! `../shared/data`: the KITTI frame from its `velodyne_raw` PNG and from the raw Velodyne scan
+//! `tests/data/frames`: the KITTI frame from its `velodyne_raw` PNG and from the raw Velodyne scan
 //! with its calibration, NYUv2 from a mm PNG, `.npy` and CSV, a folder batch; every output
 //! written at the input's size with the input's scale; and the bad inputs (size mismatch,
 //! 8-bit PNG as depth, empty sparse map, no weights) refused with a message naming the problem.

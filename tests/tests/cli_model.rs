@@ -1,7 +1,7 @@
 //! `dprompt infer` and `dprompt eval` with the model end to end through the binary, on small
 //! random weights: the tiny preset (`--preset tiny`, `DepthPromptConfig::tiny()` at a 64x96
 //! letterbox) over procedural weights written to a safetensors file, on the real NYUv2 frames
-//! of `../shared/data`. Checks the files written, finite values at the input's size, the
+//! of `tests/data/frames`. Checks the files written, finite values at the input's size, the
 //! sparse points kept (NYU order: the last step re-imposes `confidence * depth`, so pixels
 //! are near, not equal), and eval tables with all three methods.
 //!

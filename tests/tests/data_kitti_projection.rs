@@ -52,7 +52,7 @@ fn compare(ours: &DepthMap, theirs: &DepthMap) -> Comparison {
 #[test]
 fn raw_scan_projection_reproduces_velodyne_raw() {
     let points = read_velodyne_bin(&kitti().join("raw/lidar_data.bin")).expect("scan");
-    assert_eq!(points.len(), 121_948, "PROVENANCE: 121,948 points");
+    assert_eq!(points.len(), 121_948, "frames README: 121,948 points");
     let calib = KittiCalib::read(
         &kitti().join("raw/calib_cam_to_cam.txt"),
         &kitti().join("raw/calib_velo_to_cam.txt"),

@@ -1,8 +1,8 @@
-//! Every dataset reader on the real frames of shared/data (PROVENANCE.md gives the shapes,
+//! Every dataset reader on the real frames of tests/data/frames (its README gives the shapes,
 //! units, valid counts and ranges asserted here). Only NYU's HDF5 file and the folder layouts
 //! are made here: the NYU file by h5py from a real frame (tests/data/nyu_h5/make_fixture.py),
 //! the layouts by copying the real files under the names each dataset uses. VOID has no real
-//! frame in shared/data: its reader is run on the KITTI frame laid out as VOID (the same
+//! frame in tests/data/frames: its reader is run on the KITTI frame laid out as VOID (the same
 //! uint16 / 256 encoding).
 
 use candle_core::Device;
@@ -40,8 +40,8 @@ fn stats(d: &DepthMap) -> (usize, f32, f32) {
     (valid.len(), min, max)
 }
 
-/// Asserts size, valid count and the range PROVENANCE states to two decimals (within 0.01 m:
-/// PROVENANCE gives KITTI's 84.8945 m maximum as 84.90).
+/// Asserts size, valid count and the range the frames' README states to two decimals (within 0.01 m:
+/// the README gives KITTI's 84.8945 m maximum as 84.90).
 fn assert_depth(
     name: &str,
     d: &DepthMap,
@@ -54,11 +54,11 @@ fn assert_depth(
     assert_eq!(n, valid, "{name}: valid pixels");
     assert!(
         (min - lo).abs() <= 0.0101,
-        "{name}: min {min} m, PROVENANCE {lo}"
+        "{name}: min {min} m, README {lo}"
     );
     assert!(
         (max - hi).abs() <= 0.0101,
-        "{name}: max {max} m, PROVENANCE {hi}"
+        "{name}: max {max} m, README {hi}"
     );
     println!("{name}: {w}x{h}, {n} valid, {min:.4}-{max:.4} m");
 }
@@ -77,7 +77,7 @@ fn assert_k(name: &str, k: Option<Intrinsics>, want: (f64, f64, f64, f64)) {
 }
 
 /// Asserts the sparse map and ground truth of `s` are the KITTI frame's `camera` (`"02"`,
-/// `"03"`) as PROVENANCE states them: 1242x375, valid counts and ranges.
+/// `"03"`) as the frames' README states them: 1242x375, valid counts and ranges.
 fn assert_kitti_frame(name: &str, s: &Sample, camera: &str) {
     let (sparse_valid, gt_valid) = match camera {
         "02" => (19_154, 90_839),

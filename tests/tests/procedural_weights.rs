@@ -1,10 +1,10 @@
 //! The procedural weights generator (`candle_dprompt::weights::procedural`, the fixture
-//! generator of `../shared/fixtures/README.md`, section "Procedural weights") against
+//! generator of `tests/data/fixtures/README.md`, section "Procedural weights") against
 //! `procedural_weights_check.json` (every full-model key: shape, dtype, first4, sums) and
 //! against the weights stored in every component fixture that records a `weight_seed`.
 //!
 //! Everything is taken from the files (seed, overrides, scales, keys, shapes), so another
-//! fixture set (`DPROMPT_FIXTURES`, e.g. the holdout with seed 2002) runs unchanged.
+//! fixture set (`DPROMPT_FIXTURES`, e.g. one with another weight seed) runs unchanged.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;

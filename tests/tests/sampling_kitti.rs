@@ -79,7 +79,7 @@ fn kept_labels(src: &DepthMap, out: &DepthMap, points: &[LinePoint]) -> BTreeSet
 fn scan_and_intrinsics_match_provenance() {
     let src = load_scan();
     assert_eq!((src.width(), src.height()), (1242, 375));
-    // PROVENANCE.md: "1242x375 uint16, /256 m; 19,154 valid (4.1%), 5.28-78.02 m".
+    // tests/data/frames/README.md: "1242x375 uint16, /256 m; 19,154 valid (4.1%), 5.28-78.02 m".
     assert_eq!(src.num_valid(), 19_154);
     let fraction = src.num_valid() as f64 / (1242.0 * 375.0);
     assert!((0.0405..0.0415).contains(&fraction), "{fraction}");
@@ -88,7 +88,7 @@ fn scan_and_intrinsics_match_provenance() {
     let max = valid.iter().copied().fold(0.0, f32::max);
     assert!((5.275..5.285).contains(&min), "min depth {min}");
     assert!((78.015..78.025).contains(&max), "max depth {max}");
-    // PROVENANCE.md: fx = fy = 721.5377, cx = 596.5593, cy = 149.854.
+    // tests/data/frames/README.md: fx = fy = 721.5377, cx = 596.5593, cy = 149.854.
     let k = load_intrinsics();
     assert_eq!(
         (k.fx, k.fy, k.cx, k.cy),

@@ -48,7 +48,7 @@ enum Command {
 /// each reuse faulted in pages the kernel had to zero again (~40% of a 228x304 forward's CPU
 /// samples were `clear_page`). With no mmaps and no trimming the heap reaches the forward's
 /// peak once and is reused. Measured against mimalloc (which purges freed memory the same way)
-/// and glibc's defaults in README's "Allocator" note.
+/// and glibc's defaults in docs/benchmarks.md ("Allocator").
 fn keep_freed_memory() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; it is called before any thread starts.

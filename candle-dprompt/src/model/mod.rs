@@ -16,7 +16,7 @@
 //!    configured order (`steps = 0`: none), `pred = clamp(d_T, min = 0)`.
 //!
 //! In a batch where only some samples have points, the others skip the fit (too few points)
-//! and are still propagated with an empty mask, as in the reference (SEMANTICS.md 1.2).
+//! and are still propagated with an empty mask, as in the reference (docs/semantics.md, the whole-batch shortcut).
 
 mod validate;
 

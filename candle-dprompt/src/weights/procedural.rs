@@ -1,6 +1,6 @@
 //! The procedural weights of the parity fixtures: a pure function of `(seed, state_dict key,
 //! flat index)` that any language recomputes bit-exactly, specified in section "Procedural
-//! weights" of `../shared/fixtures/README.md`, and a Candle `SimpleBackend` that serves it.
+//! weights" of `tests/data/fixtures/README.md`, and a Candle `SimpleBackend` that serves it.
 //!
 //! The full-model fixtures (`full_nyu`, `full_kitti`) were produced with these weights loaded
 //! into the official model; the component fixtures also store them. A model built through

@@ -1,6 +1,6 @@
 //! A `SimpleBackend` wrapper that records every `(name, shape)` a module asks for, so golden-key
 //! tests can compare the variables a model requests with the official state_dict rows
-//! (`../shared/reference/state_dict_*.tsv`), whatever backend actually serves them.
+//! (`tests/data/reference/state_dict_nyu.tsv`), whatever backend actually serves them.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::sync::{Arc, Mutex, MutexGuard};

@@ -1,5 +1,5 @@
 //! The test-time input transforms of the reference loaders, applied to a [`Sample`]:
-//! NYUv2's `Resize(240)` + `CenterCrop(228, 304)` (data/nyu.py:131-144; SEMANTICS.md section 4)
+//! NYUv2's `Resize(240)` + `CenterCrop(228, 304)` (data/nyu.py:131-144; docs/semantics.md)
 //! and KITTI's optional `--top_crop` (data/kittidc.py).
 
 use super::Sample;

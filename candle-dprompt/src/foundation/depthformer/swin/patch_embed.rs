@@ -1,4 +1,4 @@
-//! Port of `PatchEmbedSwin` (model/ours/mde_model_utils/embed.py:303-323) as configured by
+//! Port of `PatchEmbedSwin` (model/ours/mde_model_utils/embed.py:282-302) as configured by
 //! `DepthFormerSwin`: zero-pad bottom/right to a multiple of the patch size, `projection`
 //! (patch x patch conv, stride patch, bias), flatten to tokens, LayerNorm `norm`.
 
