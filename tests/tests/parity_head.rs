@@ -140,7 +140,10 @@ fn requested_variables_are_the_official_head_keys() -> candle_core::Result<()> {
         .filter(|(k, _)| k.contains("bias"))
         .map(|(_, s)| s.iter().product::<usize>())
         .sum();
-    assert_eq!(n, 4_353, "bias-tuned head values (the reference's selection)");
+    assert_eq!(
+        n, 4_353,
+        "bias-tuned head values (the reference's selection)"
+    );
     println!(
         "{} keys, {} biases, {n} trainable values",
         ours.len(),

@@ -2,8 +2,8 @@
 //! normalisation, depth_prompt_main.py:184-185) as one op with its backward.
 //!
 //! The tensor-op composition [`l1_normalise_reference`] reduces over a non-last dim, which
-//! candle does element by element: 23 ms of its 33 ms for the official guide (81 x 228 x 304,
-//! f32, 2 threads), against about 3 ms for this op's two passes.
+//! candle does element by element and which dominates its time on the official guide
+//! (81 channels); this op does two passes over contiguous rows.
 //!
 //! Backward, with `s = sum_d |x_d|`, `y = x / s` and `g` the gradient at `y`:
 //! `dL/dx_c = (g_c - sign(x_c) * sum_d g_d y_d) / s`, with `sign(0) = 0` as PyTorch's `abs`

@@ -232,12 +232,11 @@ pub const F4_MAX_CIN: usize = 256;
 const WINOGRAD_MIN_TILES: usize = 16;
 /// Fewest 2x2 input tiles for which a stride-2 transposed conv runs as F(2, 2): below, the 25
 /// transformed weights cost more to stream than the gemms save. The prompt decoder's dec5 and
-/// dec6 at 228x304 (80 and 20 tiles, 1792 and 2048 channels in) gain from it: 25-30 -> 19-20
-/// ms and 12.3 -> 11.0 ms at 2 threads (with 128 here they ran direct); their transformed
-/// weights take 0.2 GB more memory than the direct ones.
+/// dec6 at 228x304 (80 and 20 tiles, 1792 and 2048 channels in) gain from it, at the cost of
+/// 0.2 GB more memory for their transformed weights (docs/benchmarks.md, "Tuning decisions").
 const TRANSPOSED_MIN_TILES: usize = 16;
 /// Fewest 2x2 output tiles for which a 3x3 stride-2 conv runs as F(2, 2) (as above; conv7 at
-/// 228x304, 20 tiles, measured slower with it: 3.9-4.4 vs 2.6-3.3 ms).
+/// 228x304, 20 tiles, is slower with it).
 const STRIDED_MIN_TILES: usize = 128;
 
 /// Which 3x3 / stride 1 / padding 1 convs run as Winograd, and as which variant. Narrow

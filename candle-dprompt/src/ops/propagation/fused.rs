@@ -159,9 +159,8 @@ fn blocking<T: Real>(d: Dims) -> (usize, usize) {
 }
 
 /// Temporal blocking of the backward: the forward's where it takes three steps per pass; else
-/// one step per pass, in four bands per thread for balance. (At KITTI widths, 240x1216, the
-/// two-step transposed pass measured slower than one step: CPU min 454-457 vs 405-421 ms per
-/// backward, 2 threads, as its guide rows in flight no longer fit L2.)
+/// one step per pass, in four bands per thread for balance. (At KITTI widths a two-step
+/// transposed pass is slower than one step: its guide rows in flight no longer fit L2.)
 fn backward_blocking<T: Real>(d: Dims) -> (usize, usize) {
     match blocking::<T>(d) {
         (depth, bands) if depth >= 3 => (depth, bands),
@@ -641,9 +640,8 @@ impl FusedPropagation {
         // W = 304) stay in L2 while all T steps are accumulated into them.
         // Left uninitialised here and zeroed row by row inside the tasks, just before the
         // kernel writes each row (in L1), instead of in a separate pass over its 22 MB. (Not
-        // zeroing at all, the kernel writing uninitialised rows, measured slower: this pass
-        // 11.3-15 -> 12.3-21 ms at 228x304, one thread; the zeroing's line fills stream,
-        // the kernel's scattered stores do not.)
+        // zeroing at all, the kernel writing uninitialised rows, is slower: the zeroing's
+        // line fills stream, the kernel's scattered stores do not.)
         let mut grad_guide: Vec<MaybeUninit<T>> = Vec::with_capacity(d.b * taps * d.plane());
         // SAFETY: `MaybeUninit` values need no initialisation, and the capacity is the length.
         unsafe { grad_guide.set_len(d.b * taps * d.plane()) };

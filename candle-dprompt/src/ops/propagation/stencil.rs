@@ -11,10 +11,10 @@
 use super::{Dims, Real};
 
 /// Register tile width: 8 vector registers of accumulators (AVX2: 64 f32 or 32 f64; AVX-512:
-/// 128 or 64). AVX-512 halves the loads and multiply-adds issued where the guide streams fast
-/// enough (240x1216, one thread: forward 146-152 -> 108 ms, backward 298-313 -> 228 ms); at
-/// 228x304 both builds wait on the guide's loads alike (14 ms). The rest of the interior runs
-/// in narrower tiles, and only the edges take the clipped path.
+/// 128 or 64). AVX-512 halves the loads and multiply-adds issued, which pays where the guide
+/// streams fast enough (KITTI widths); at NYU sizes both builds wait on the guide's loads
+/// alike (docs/benchmarks.md, "Tuning decisions"). The rest of the interior runs in narrower
+/// tiles, and only the edges take the clipped path.
 const TILE_F32: usize = 64;
 const TILE_F64: usize = 32;
 const TILE_F32_512: usize = 128;
@@ -238,7 +238,7 @@ fn gather_row_padded_impl<T: Real, const TILE: usize, const FUSED: bool>(
     // The tiles start `lead` columns before the row (computing values for them that are
     // dropped) so that their guide loads fall on cache lines: a guide that does not start on
     // one (the allocator's large blocks start 16 bytes past a page) otherwise splits every
-    // load in two (228x304, one thread: 13.4 vs 10.5 ms in a C model of the loop). The guide
+    // load in two, which costs about a quarter of the loop's time. The guide
     // before the row is the previous row's; where there is none, or no whole tile fits, the
     // tiles start at the row.
     let lanes = 64 / std::mem::size_of::<T>();
