@@ -11,19 +11,9 @@ use candle_dprompt::foundation::depthformer::swin::{DepthFormerSwin, SwinConfig}
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use std::time::Instant;
 
+use super::baseline::{Key, Report, Unit};
 use super::{parse_size, BenchArgs};
 use dprompt_tools::progress::starting;
-
-/// PyTorch 2.15 CPU times of `model.backbone(rgb)` (2 threads), from
-/// `reference/pytorch_cpu_timing.md` ("backbone alone"; noisy, about +-30%).
-fn pytorch_backbone_s(h: usize, w: usize) -> Option<f64> {
-    match (h, w) {
-        (228, 304) => Some(0.85),
-        (240, 1216) => Some(5.50),
-        (352, 1216) => Some(4.79),
-        _ => None,
-    }
-}
 
 /// User + system CPU time of this process in seconds (10 ms resolution), if available.
 fn process_cpu_s() -> Option<f64> {
@@ -39,7 +29,7 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-pub fn run(args: &BenchArgs) -> Result<()> {
+pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
     let dev = Device::Cpu;
     let start = Instant::now();
     starting("backbone: building the procedural Swin-L weights");
@@ -75,10 +65,8 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         if !cpus.is_empty() {
             print!("   cpu {:>6.2} s", median(cpus));
         }
-        match pytorch_backbone_s(h, w) {
-            Some(pt) => println!("   PyTorch {pt:.2} s   PyTorch / this: {:.2}x", pt / s),
-            None => println!(),
-        }
+        let key = Key::new("backbone", size.as_str());
+        println!("{}", report.note(&key, "forward", s, Unit::Seconds));
     }
     Ok(())
 }

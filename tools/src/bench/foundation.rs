@@ -1,7 +1,6 @@
 //! `dprompt bench foundation`: the DepthFormer foundation (Swin-L backbone + HAHI neck +
 //! DenseDepth head, `DepthFormerConfig::official_nyu`) over procedural official-size weights,
-//! f32, batch 1, eval, forward only, with a per-stage breakdown against the PyTorch CPU
-//! figures of reference/pytorch_cpu_timing.md.
+//! f32, batch 1, eval, forward only, with a per-stage breakdown and the peak RSS.
 //!
 //! Backbone, neck and head are timed in one pass, called as `DepthFormer::forward_all` calls
 //! them. The neck's two deformable attentions are then timed alone, on inputs of the shapes
@@ -18,26 +17,17 @@ use candle_dprompt::ops::deform_sampling::SpatialShapes;
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use std::time::Instant;
 
+use super::baseline::{Key, Report};
 use super::rss;
 use super::{parse_size, BenchArgs};
 use dprompt_tools::progress::starting;
-
-/// PyTorch 2.15 CPU seconds (2 threads) of (backbone, neck, self-attention, cross-attention,
-/// head + clamp + resize), from the staged official forward in reference/pytorch_cpu_timing.md.
-fn pytorch_s(h: usize, w: usize) -> Option<[f64; 5]> {
-    match (h, w) {
-        (228, 304) => Some([0.78, 3.04, 0.59, 2.06, 0.28]),
-        (240, 1216) => Some([3.65, 28.28, 2.83, 22.96, 1.13]),
-        _ => None,
-    }
-}
 
 pub(super) fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
 
-pub fn run(args: &BenchArgs) -> Result<()> {
+pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
     if !rss::is_child() {
         println!(
             "foundation: DepthFormer (Swin-L + HAHI + DenseDepth), procedural official-size \
@@ -47,14 +37,11 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             args.reps
         );
         for size in &args.sizes {
-            rss::run_child(size, &[])?;
+            report.extend(rss::run_child(size, &[])?);
         }
         println!(
-            "\nPyTorch figures: reference/pytorch_cpu_timing.md (staged official forward, mmcv \
-             pure-PyTorch MSDA, 2 threads, clean runs on this kind of 2-core VM; its head row \
-             includes the model's clamp + resize). Ratio = this / PyTorch (target: foundation \
-             <= 0.5x, cross-attention <= 0.2x). 'rest of neck' = neck - both attentions timed \
-             alone."
+            "\n'rest of the neck' = neck - both attentions timed alone; 'head' is the decode \
+             head alone (no clamp or resize)."
         );
         return Ok(());
     }
@@ -134,35 +121,51 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         }
         let (b, n, hd, t) = (median(tb), median(tn), median(th), median(tt));
         let (s, c) = (median(ts), median(tc));
-        let pt = pytorch_s(h, w);
+        let peak = rss::peak_rss();
         println!(
             "\n{h}x{w}: weights built in {build_s:.1} s; {nq} cross-attention queries, {nk} keys; \
              load average {load0} (start) / {} (end); peak RSS {}",
             rss::load_average(),
-            rss::gb(rss::peak_rss())
+            rss::gb(peak)
         );
-        println!(
-            "  {:<30} {:>9} {:>11} {:>8}",
-            "stage", "this (s)", "PyTorch (s)", "ratio"
-        );
+        let key = Key::new("foundation", size.as_str());
+        let comparing = report.comparing();
+        if comparing {
+            println!(
+                "  {:<30} {:>9} {:>12} {:>8}",
+                "stage",
+                "this (s)",
+                "baseline (s)",
+                report.compare.as_ref().map_or("", |c| c.ratio_title())
+            );
+        } else {
+            println!("  {:<30} {:>9}", "stage", "this (s)");
+        }
         let rows = [
-            ("backbone", b, pt.map(|p| p[0])),
-            ("neck", n, pt.map(|p| p[1])),
-            ("  self-attention (alone)", s, pt.map(|p| p[2])),
-            ("  cross-attention (alone)", c, pt.map(|p| p[3])),
-            (
-                "  rest of the neck",
-                (n - s - c).max(0.0),
-                pt.map(|p| p[1] - p[2] - p[3]),
-            ),
-            ("head", hd, pt.map(|p| p[4])),
-            ("foundation total", t, pt.map(|p| p[0] + p[1] + p[4])),
+            ("backbone", b),
+            ("neck", n),
+            ("  self-attention (alone)", s),
+            ("  cross-attention (alone)", c),
+            ("  rest of the neck", (n - s - c).max(0.0)),
+            ("head", hd),
+            ("foundation total", t),
         ];
-        for (name, v, p) in rows {
-            match p {
-                Some(p) => println!("  {name:<30} {v:>9.3} {p:>11.2} {:>7.2}x", v / p),
-                None => println!("  {name:<30} {v:>9.3} {:>11} {:>8}", "-", "-"),
+        for (name, v) in rows {
+            match report.seconds(&key, name.trim_start(), v) {
+                Some(p) => println!("  {name:<30} {v:>9.3} {p:>12.3} {:>8}", report.ratio(v, p)),
+                None if comparing => println!("  {name:<30} {v:>9.3} {:>12} {:>8}", "-", "-"),
+                None => println!("  {name:<30} {v:>9.3}"),
             }
+        }
+        if let Some(p) = report.peak_rss(&key, peak) {
+            let v = peak.unwrap_or(0);
+            println!(
+                "  {:<30} {:>9} {:>12} {:>8}",
+                "peak RSS",
+                rss::gb(peak),
+                rss::gb(Some(p)),
+                report.ratio(v as f64, p as f64)
+            );
         }
     }
     Ok(())

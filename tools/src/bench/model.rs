@@ -1,11 +1,11 @@
 //! `dprompt bench model`: the whole official model (`DepthPrompting::forward_timed`, the same
 //! computation as `forward`), f32, batch 1, eval, over procedural official-size weights:
-//! median time per stage and peak RSS per input size, against reference/pytorch_cpu_timing.md.
+//! median time per stage and peak RSS per input size.
 //!
 //! Sizes: 228x304 runs the NYU preset, 1216-wide sizes the KITTI preset (unless `--preset`).
-//! Sparse input as in the PyTorch runs: NYU 500 random points; KITTI a LiDAR-like pattern of 64
-//! scan rows in the lower 70% of the frame, 5% of the pixels drawn from them
-//! (`sampling::random_points`).
+//! Sparse input (the one a PyTorch timing must use too, see docs/benchmarks.md): NYU 500
+//! random points; KITTI a LiDAR-like pattern of 64 scan rows in the lower 70% of the frame, 5%
+//! of the pixels drawn from them (`sampling::random_points`).
 //!
 //! `--weights-dtype f16|bf16`: the procedural weights are first written once, in that dtype,
 //! to a temporary safetensors file, and every size loads it through the real loader
@@ -24,6 +24,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use super::baseline::{Key, Report};
 use super::foundation::median;
 use super::rss;
 use super::{parse_size, BenchArgs, ModelPreset, WeightsDtype};
@@ -33,21 +34,20 @@ use dprompt_tools::progress::starting;
 const WEIGHTS_ENV: &str = "DPROMPT_BENCH_WEIGHTS";
 const SEED: u64 = 1001;
 
-/// PyTorch 2.15 CPU seconds (2 threads): (foundation, init, encoder, decoder, propagation,
-/// whole forward median) and peak RSS in GB, from reference/pytorch_cpu_timing.md.
-fn pytorch(h: usize, w: usize) -> Option<([f64; 6], f64)> {
-    match (h, w) {
-        (228, 304) => Some(([0.78 + 3.04 + 0.28, 0.001, 0.77, 0.61, 0.13, 5.9], 6.1)),
-        (240, 1216) => Some(([3.65 + 28.28 + 1.13, 0.003, 5.04, 3.87, 1.89, 43.0], 17.9)),
-        _ => None,
-    }
-}
-
 fn preset_for(args: &BenchArgs, w: usize) -> Preset {
     match ModelPreset::or_by_width(args.preset, w) {
         ModelPreset::Tiny => Preset::Tiny,
         ModelPreset::Nyu => Preset::Nyu,
         ModelPreset::Kitti => Preset::Kitti,
+    }
+}
+
+/// The preset's name in `--preset` and in the figures saved: "nyu", "kitti", "tiny".
+fn preset_name(p: Preset) -> &'static str {
+    match p {
+        Preset::Nyu => "nyu",
+        Preset::Kitti => "kitti",
+        Preset::Tiny => "tiny",
     }
 }
 
@@ -67,7 +67,7 @@ fn sizes(args: &BenchArgs) -> Vec<String> {
     v.iter().map(|s| s.to_string()).collect()
 }
 
-/// The sparse input of the PyTorch runs at `h x w` for `preset`.
+/// The sparse input at `h x w` for `preset` (the one a PyTorch timing must use too).
 pub fn sparse_input(preset: Preset, h: usize, w: usize) -> Result<Tensor> {
     // A smooth dense source, 1-10 m.
     let dense = |valid: &dyn Fn(usize) -> bool| -> Vec<f32> {
@@ -119,7 +119,7 @@ fn write_weights(path: &Path, dtype: DType) -> Result<()> {
     Ok(())
 }
 
-pub fn run(args: &BenchArgs) -> Result<()> {
+pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
     let dtype = match args.dtype.as_str() {
         "f32" => DType::F32,
         "f64" => DType::F64,
@@ -164,18 +164,17 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             env.push((WEIGHTS_ENV, path.display().to_string()));
             file = Some(path);
         }
-        let result = sizes(args)
-            .iter()
-            .try_for_each(|size| rss::run_child(size, &env));
+        let result = sizes(args).iter().try_for_each(|size| {
+            report.extend(rss::run_child(size, &env)?);
+            anyhow::Ok(())
+        });
         if let Some(f) = file {
             let _ = std::fs::remove_file(f);
         }
         result?;
         println!(
-            "\nPyTorch figures: reference/pytorch_cpu_timing.md (staged official forward, 2 \
-             threads, clean runs on this kind of 2-core VM; 'total' is its whole-forward median, \
-             peak RSS from /usr/bin/time -v; at 352x1216 the PyTorch model does not fit in 24 \
-             GB). Ratio = this / PyTorch (target: total <= 0.5x, peak RSS <= 0.6x)."
+            "\n'total' is the whole forward, timed around it; peak RSS is the child's VmHWM \
+             (weights included)."
         );
         return Ok(());
     }
@@ -250,44 +249,60 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             rss::gb(peak_built),
             rss::gb(rss_warm)
         );
-        println!(
-            "  {:<24} {:>9} {:>11} {:>8}",
-            "stage", "this (s)", "PyTorch (s)", "ratio"
-        );
-        let pt = pytorch(h, w);
+        let mut key = Key::new("model", size.as_str()).preset(preset_name(preset));
+        if args.weights_dtype != WeightsDtype::F32 {
+            key = key.variant(format!("{} weights on disk", args.weights_dtype.name()));
+        }
+        let comparing = report.comparing();
+        if comparing {
+            println!(
+                "  {:<24} {:>9} {:>12} {:>8}",
+                "stage",
+                "this (s)",
+                "baseline (s)",
+                report.compare.as_ref().map_or("", |c| c.ratio_title())
+            );
+        } else {
+            println!("  {:<24} {:>9}", "stage", "this (s)");
+        }
         let names = [
             "foundation",
             "least-squares init",
             "prompt encoder",
             "prompt decoder",
             "propagation",
-            "total (whole forward)",
+            "total",
         ];
-        for (i, name) in names.iter().enumerate() {
-            let v = ours[i];
-            match pt {
-                Some((p, _)) if i != 1 => {
-                    println!("  {name:<24} {v:>9.3} {:>11.2} {:>7.2}x", p[i], v / p[i])
+        for (name, v) in names.into_iter().zip(ours) {
+            // The least-squares fit takes about a millisecond: more digits.
+            let prec = if name == "least-squares init" { 4 } else { 3 };
+            match report.seconds(&key, name, v) {
+                Some(p) => println!(
+                    "  {name:<24} {v:>9.prec$} {p:>12.prec$} {:>8}",
+                    report.ratio(v, p)
+                ),
+                None if comparing => {
+                    println!("  {name:<24} {v:>9.prec$} {:>12} {:>8}", "-", "-")
                 }
-                Some((p, _)) => println!("  {name:<24} {v:>9.4} {:>11.3} {:>8}", p[i], "-"),
-                None => println!("  {name:<24} {v:>9.3} {:>11} {:>8}", "-", "-"),
+                None => println!("  {name:<24} {v:>9.prec$}"),
             }
         }
-        match (pt, peak) {
-            (Some((_, p)), Some(b)) => println!(
-                "  {:<24} {:>9} {:>8.1} GB {:>7.2}x",
+        match report.peak_rss(&key, peak) {
+            Some(p) => println!(
+                "  {:<24} {:>9} {:>12} {:>8}",
                 "peak RSS",
                 rss::gb(peak),
-                p,
-                b as f64 / 1e9 / p
+                rss::gb(Some(p)),
+                report.ratio(peak.unwrap_or(0) as f64, p as f64)
             ),
-            _ => println!(
-                "  {:<24} {:>9} {:>11} {:>8}",
+            None if comparing => println!(
+                "  {:<24} {:>9} {:>12} {:>8}",
                 "peak RSS",
                 rss::gb(peak),
                 "-",
                 "-"
             ),
+            None => println!("  {:<24} {:>9}", "peak RSS", rss::gb(peak)),
         }
     }
     Ok(())

@@ -4,6 +4,7 @@
 //! 8 heads (head_dim 64), 4 levels, 8 points, f32, batch 1. Times the sampling core (fast op vs
 //! the tensor-op reference, forward and backward) and the whole module, in one run.
 
+use super::baseline::{Key, Report, Unit};
 use super::{median_time, median_time_setup, parse_size, BenchArgs};
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var};
@@ -21,22 +22,12 @@ use std::time::Duration;
 /// it runs on the first `REFERENCE_BWD_QUERIES` queries only, and the time is scaled up.
 const REFERENCE_BWD_QUERIES: usize = 2048;
 
-/// PyTorch 2.15 CPU seconds of the whole cross-attention module (mmcv's
-/// multi_scale_deformable_attn_pytorch, 2 threads), reference/pytorch_cpu_timing.md.
-fn pytorch_cross_attention_s(h: usize, w: usize) -> Option<f64> {
-    match (h, w) {
-        (228, 304) => Some(2.06),
-        (240, 1216) => Some(22.96),
-        _ => None,
-    }
-}
-
 /// `ceil(n / 2^k)`.
 fn ceil_div_pow2(n: usize, k: u32) -> usize {
     n.div_ceil(1 << k)
 }
 
-pub(super) fn run(args: &BenchArgs) -> Result<()> {
+pub(super) fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
     let dev = Device::Cpu;
     let cfg = MsdaConfig::hahi();
     println!(
@@ -171,8 +162,15 @@ pub(super) fn run(args: &BenchArgs) -> Result<()> {
         )?;
 
         let ms = |d: Duration| d.as_secs_f64() * 1e3;
-        let row = |name: &str, d: Duration, note: String| {
-            println!("  {name:<44} {:>9.1} ms   {note}", ms(d));
+        let key = Key::new("msda", size.as_str());
+        let mut row = |name: &str, d: Duration, note: String| {
+            let vs = report.note(&key, name, d.as_secs_f64(), Unit::Millis);
+            let note = if note.is_empty() {
+                note
+            } else {
+                format!("   {note}")
+            };
+            println!("  {name:<44} {:>9.1} ms{note}{vs}", ms(d));
         };
         row("core op forward", op_fwd, String::new());
         row(
@@ -210,18 +208,12 @@ pub(super) fn run(args: &BenchArgs) -> Result<()> {
             module_bwd,
             String::new(),
         );
-        if let Some(pt) = pytorch_cross_attention_s(h, w) {
-            println!(
-                "  {:<44} {:>9.1} ms   PyTorch / this module forward: {:.1}x",
-                "PyTorch cross-attention module (reference)",
-                pt * 1e3,
-                pt * 1e3 / ms(module_fwd)
-            );
-        }
+        // The op on the reference's query subset (printed in the reference's row above).
+        report.seconds(
+            &key,
+            &format!("core op backward, first {sub} queries"),
+            op_bwd_sub.as_secs_f64(),
+        );
     }
-    println!(
-        "\nPyTorch figures: reference/pytorch_cpu_timing.md (mmcv pure-PyTorch MSDA, 2 threads, \
-         another run on this kind of machine)."
-    );
     Ok(())
 }

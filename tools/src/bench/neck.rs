@@ -3,8 +3,7 @@
 //! an `H x W` image gives (stem at ceil(H/2), Swin levels at ceil(H/4) .. ceil(H/32)).
 //!
 //! Besides the whole neck it times its two attentions alone on the same inputs (the deformable
-//! self-attention over the 4 transformer levels and the cross-attention from the H/2 level),
-//! which is how reference/pytorch_cpu_timing.md splits the PyTorch time.
+//! self-attention over the 4 transformer levels and the cross-attention from the H/2 level).
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
@@ -14,20 +13,11 @@ use candle_dprompt::ops::deform_sampling::SpatialShapes;
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use std::time::{Duration, Instant};
 
+use super::baseline::{Key, Report, Unit};
 use super::{median_time, parse_size, BenchArgs};
 use dprompt_tools::progress::starting;
 
-/// PyTorch 2.15 CPU seconds (2 threads) of the neck, its self-attention and its
-/// cross-attention, from reference/pytorch_cpu_timing.md (staged runs of the whole model).
-fn pytorch_neck_s(h: usize, w: usize) -> Option<(f64, f64, f64)> {
-    match (h, w) {
-        (228, 304) => Some((3.04, 0.59, 2.06)),
-        (240, 1216) => Some((28.28, 2.83, 22.96)),
-        _ => None,
-    }
-}
-
-pub fn run(args: &BenchArgs) -> Result<()> {
+pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
     let dev = Device::Cpu;
     let cfg = NeckConfig::official();
     let start = Instant::now();
@@ -95,27 +85,16 @@ pub fn run(args: &BenchArgs) -> Result<()> {
 
         let s = |d: Duration| d.as_secs_f64();
         println!("\n{h}x{w}: levels {sizes:?}, {nq} cross-attention queries, {nk} keys");
-        let pt = pytorch_neck_s(h, w);
+        let key = Key::new("neck", size.as_str());
         let rows = [
-            ("neck forward", whole, pt.map(|p| p.0)),
-            ("  self-attention module alone", self_attn, pt.map(|p| p.1)),
-            ("  cross-attention module alone", cross, pt.map(|p| p.2)),
+            ("neck forward", whole),
+            ("  self-attention module alone", self_attn),
+            ("  cross-attention module alone", cross),
         ];
-        for (name, d, pt) in rows {
-            match pt {
-                Some(p) => println!(
-                    "  {name:<34} {:>8.3} s   PyTorch {p:.2} s   PyTorch / this: {:.1}x",
-                    s(d),
-                    p / s(d)
-                ),
-                None => println!("  {name:<34} {:>8.3} s", s(d)),
-            }
+        for (name, d) in rows {
+            let note = report.note(&key, name.trim_start(), s(d), Unit::Seconds);
+            println!("  {name:<34} {:>8.3} s{note}", s(d));
         }
     }
-    println!(
-        "\nPyTorch figures: reference/pytorch_cpu_timing.md (staged official forward, mmcv \
-         pure-PyTorch MSDA, 2 threads, another run on this kind of machine; no figure exists \
-         at 352x1216, where the PyTorch model does not fit in 24 GB)."
-    );
     Ok(())
 }

@@ -3,10 +3,14 @@
 //! The kernel's high-water mark of resident memory (`VmHWM` in `/proc/self/status`) cannot be
 //! reset from inside a process, so every input size runs in a child process of the same
 //! binary (re-executed with [`CHILD_ENV`] set and `--sizes` narrowed to that one size): each
-//! size's peak RSS is then its own, weights included.
+//! size's peak RSS is then its own, weights included. A child writes its figures to the file
+//! named by [`super::baseline::RESULTS_ENV`], which the parent reads back (for `--save` and
+//! the baseline summary).
 
 use anyhow::{bail, Context, Result};
 use std::process::Command;
+
+use super::baseline::{read_results, Results, RESULTS_ENV};
 
 /// Set in a child process: run the sizes given, do not re-spawn.
 pub const CHILD_ENV: &str = "DPROMPT_BENCH_CHILD";
@@ -50,8 +54,9 @@ pub fn load_average() -> String {
 }
 
 /// Re-runs this binary with the same arguments but `--sizes size`, [`CHILD_ENV`] set and
-/// `extra_env` added; its output goes to ours. Errors when it cannot start or fails.
-pub fn run_child(size: &str, extra_env: &[(&str, String)]) -> Result<()> {
+/// `extra_env` added; its output goes to ours. Returns the figures it measured (from the
+/// file it was told to write them to). Errors when it cannot start or fails.
+pub fn run_child(size: &str, extra_env: &[(&str, String)]) -> Result<Results> {
     let exe = std::env::current_exe().context("locating the dprompt binary")?;
     let mut args: Vec<String> = Vec::new();
     let mut skip = false;
@@ -71,8 +76,13 @@ pub fn run_child(size: &str, extra_env: &[(&str, String)]) -> Result<()> {
     }
     args.push("--sizes".into());
     args.push(size.into());
+    let results =
+        std::env::temp_dir().join(format!("dprompt-bench-{}-{size}.json", std::process::id()));
+    let _ = std::fs::remove_file(&results);
     let mut cmd = Command::new(exe);
-    cmd.args(&args).env(CHILD_ENV, "1");
+    cmd.args(&args)
+        .env(CHILD_ENV, "1")
+        .env(RESULTS_ENV, &results);
     for (k, v) in extra_env {
         cmd.env(k, v);
     }
@@ -80,7 +90,10 @@ pub fn run_child(size: &str, extra_env: &[(&str, String)]) -> Result<()> {
         .status()
         .context("starting the per-size child process")?;
     if !status.success() {
+        let _ = std::fs::remove_file(&results);
         bail!("the benchmark child process for {size} failed ({status})");
     }
-    Ok(())
+    let figures = read_results(&results);
+    let _ = std::fs::remove_file(&results);
+    figures.with_context(|| format!("the benchmark child process for {size}"))
 }

@@ -23,6 +23,7 @@ use dprompt_tools::finetune::data::synthetic_frame;
 use dprompt_tools::finetune::preset::{build_model, loss_config, ModelPreset as Preset};
 use dprompt_tools::finetune::vars::{build_trainable, InitFrom, DEPTH_HEAD_BIAS};
 
+use super::baseline::{Key, Report, Unit};
 use super::foundation::median;
 use super::{parse_size, rss, BenchArgs, ModelPreset};
 
@@ -53,7 +54,7 @@ fn sizes(args: &BenchArgs) -> Vec<String> {
     }
 }
 
-pub fn run(args: &BenchArgs) -> Result<()> {
+pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
     let sizes = sizes(args);
     if !rss::is_child() {
         println!(
@@ -65,7 +66,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             args.reps.max(1)
         );
         for size in &sizes {
-            rss::run_child(size, &[])?;
+            report.extend(rss::run_child(size, &[])?);
         }
         return Ok(());
     }
@@ -79,7 +80,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             seed: SEED,
             constants: vec![(DEPTH_HEAD_BIAS.to_string(), 3.0)],
         };
-        let built = build_trainable(&preset.config(), &init, &device, |c, vb| build_model(c, vb))
+        let built = build_trainable(&preset.config(), &init, &device, build_model)
             .context("building the model")?;
         let mut trainer = Trainer::new(&built.varmap, TrainerConfig::default())?;
         let trainable: usize = trainer
@@ -134,12 +135,24 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             preset.name(),
             rss::load_average()
         );
-        println!("  forward + loss (train mode)   {f:>8.3} s");
-        println!("  backward + Adam update        {b:>8.3} s");
-        println!("  one training step             {:>8.3} s", f + b);
+        let key = Key::new("train", size.as_str()).preset(preset.name());
+        for (name, v) in [
+            ("forward + loss (train mode)", f),
+            ("backward + Adam update", b),
+            ("one training step", f + b),
+        ] {
+            let note = report.note(&key, name, v, Unit::Seconds);
+            println!("  {name:<29} {v:>8.3} s{note}");
+        }
+        let peak = rss::peak_rss();
+        let vs = report.peak_rss(&key, peak).map(|p| {
+            let r = report.ratio(peak.unwrap_or(0) as f64, p as f64);
+            format!("   baseline {}, ratio {r}", rss::gb(Some(p)))
+        });
         println!(
-            "  peak RSS                      {:>8}",
-            rss::gb(rss::peak_rss())
+            "  peak RSS                      {:>8}{}",
+            rss::gb(peak),
+            vs.unwrap_or_default()
         );
     }
     Ok(())
