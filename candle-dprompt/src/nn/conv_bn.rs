@@ -25,39 +25,8 @@ use std::sync::{Arc, RwLock};
 use candle_core::{bail, DType, Module, Result, Tensor, Var};
 use candle_nn::{BatchNorm, Init, ModuleT, VarBuilder};
 
+use crate::nn::activation::Activation;
 use crate::nn::fast_conv::{self, PreparedConv, Winograd};
-
-/// An activation after the (folded) BatchNorm.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub enum Activation {
-    /// `nn.ReLU`.
-    Relu,
-    /// `nn.LeakyReLU(negative_slope)`.
-    LeakyRelu(f64),
-    /// `nn.Sigmoid`.
-    Sigmoid,
-}
-
-impl Module for Activation {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        match *self {
-            Activation::Relu => x.relu(),
-            Activation::LeakyRelu(slope) => leaky_relu(x, slope),
-            Activation::Sigmoid => candle_nn::ops::sigmoid(x),
-        }
-    }
-}
-
-/// `max(x, 0) + slope * min(x, 0)`, with PyTorch's gradient (slope for x < 0, 1 for x > 0;
-/// at exactly 0 the sum of both halves' conventions, as candle's `maximum`/`minimum` give).
-pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
-    if (0.0..=1.0).contains(&slope) {
-        // max(x, slope * x) is the same function for slope in [0, 1], in two passes.
-        x.maximum(&x.affine(slope, 0.0)?)
-    } else {
-        candle_nn::ops::leaky_relu(x, slope)
-    }
-}
 
 /// BatchNorm2d settings.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -644,6 +613,7 @@ impl ModuleT for ConvBn {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::nn::activation::leaky_relu;
     use crate::weights::procedural::ProceduralWeights;
     use candle_core::{Device, D};
     use candle_nn::VarMap;

@@ -14,7 +14,8 @@ use candle_core::{bail, Result, Tensor, TensorId};
 use candle_nn::VarBuilder;
 
 use crate::config::DepthPromptConfig;
-use crate::nn::conv_bn::{Activation, BnConfig, ConvBn, ConvBnConfig, ConvImpl};
+use crate::nn::activation::Activation;
+use crate::nn::conv_bn::{BnConfig, ConvBn, ConvBnConfig, ConvImpl};
 use crate::nn::fast_conv::{self, PreparedConv};
 use crate::prompt::encoder::EncoderFeatures;
 

@@ -10,7 +10,8 @@ use candle_core::{Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
 use crate::config::PromptConfig;
-use crate::nn::conv_bn::{Activation, BnConfig, ConvBn, ConvBnConfig, ConvImpl};
+use crate::nn::activation::Activation;
+use crate::nn::conv_bn::{BnConfig, ConvBn, ConvBnConfig, ConvImpl};
 
 /// torchvision's `BasicBlock` (expansion 1): `relu(bn2(conv2(relu(bn1(conv1(x))))) + identity)`,
 /// with `identity = downsample(x)` (1x1 conv with the block's stride, then BN) where the block

@@ -19,7 +19,8 @@
 use candle_core::{bail, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
-use crate::nn::conv_bn::{Activation, ConvBn, ConvBnConfig};
+use crate::nn::activation::Activation;
+use crate::nn::conv_bn::{ConvBn, ConvBnConfig};
 use crate::ops::bilinear;
 
 /// Architecture of the head.

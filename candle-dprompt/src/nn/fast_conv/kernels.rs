@@ -22,7 +22,7 @@ use rayon::prelude::*;
 use super::planes::Planes;
 use super::scratch::with_buffer;
 use super::simd::multiversion;
-use crate::nn::conv_bn::Activation;
+use crate::nn::activation::Activation;
 
 /// Floats of an im2col block (weight gradient).
 const COL_FLOATS: usize = 256 * 1024;

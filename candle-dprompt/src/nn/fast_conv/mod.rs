@@ -43,7 +43,7 @@ use candle_core::{
     bail, CpuStorage, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor,
 };
 
-use crate::nn::conv_bn::Activation;
+use crate::nn::activation::Activation;
 use kernels::Epilogue;
 use planes::{Part, Planes};
 

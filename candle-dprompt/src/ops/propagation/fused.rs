@@ -12,21 +12,10 @@
 //! sits in L1. The per-step op instead allocates, writes and sums one guide-sized gradient per
 //! step, which on these VMs costs more in page faults than in arithmetic.
 
-use super::{check_inputs, rows, run3, stencil, zeros_par, Dims, Kernel3, Real};
+use super::{check_inputs, rows, run3, stencil, zeros_par, Dims, Kernel3, PropagationOrder, Real};
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 use rayon::prelude::*;
 use std::mem::MaybeUninit;
-
-/// Where the sparse points are re-imposed relative to each propagation step.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
-pub enum PropagationOrder {
-    /// `d <- prop(d)`, then `d <- sparse` at the sparse pixels: the reference's order for NYU
-    /// and iPad (`data_name` `NYU`/`IPAD`). The output equals `confidence * sparse` there.
-    PropagateThenReimpose,
-    /// `d <- sparse` at the sparse pixels, then `d <- prop(d)`: the reference's order for KITTI
-    /// DC. The output at sparse pixels is a propagated value.
-    ReimposeThenPropagate,
-}
 
 /// Runs `steps` propagation steps from `depth0`, each followed (or preceded, per `order`) by
 /// the re-imposition `d <- imposed + keep * d`.

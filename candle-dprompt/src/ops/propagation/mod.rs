@@ -13,11 +13,13 @@
 //! k*k*H*W unfolded tensor the reference builds every step.
 
 mod fused;
+mod order;
 mod rows;
 mod stencil;
 mod step;
 
-pub use fused::{propagate, propagate_backward, PropagationOrder};
+pub use fused::{propagate, propagate_backward};
+pub use order::PropagationOrder;
 pub use step::{step, step_reference};
 
 use candle_core::backend::BackendStorage;

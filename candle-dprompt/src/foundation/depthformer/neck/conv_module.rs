@@ -7,7 +7,8 @@
 //! normalises with the batch statistics and updates the running ones (the reference trains
 //! with its frozen neck BNs in train mode).
 
-use crate::nn::conv_bn::{Activation, BnConfig, ConvBn, ConvBnConfig};
+use crate::nn::activation::Activation;
+use crate::nn::conv_bn::{BnConfig, ConvBn, ConvBnConfig};
 use candle_core::{bail, ModuleT, Result, Tensor};
 use candle_nn::VarBuilder;
 

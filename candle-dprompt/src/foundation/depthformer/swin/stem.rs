@@ -10,7 +10,8 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
-use crate::nn::conv_bn::{Activation, BnConfig, ConvBn, ConvBnConfig};
+use crate::nn::activation::Activation;
+use crate::nn::conv_bn::{BnConfig, ConvBn, ConvBnConfig};
 
 #[derive(Debug, Clone)]
 pub struct ConvStem {
