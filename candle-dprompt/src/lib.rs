@@ -29,6 +29,7 @@ pub mod metrics;
 pub mod model;
 pub mod nn;
 pub mod ops;
+pub mod preset;
 pub mod prompt;
 pub mod propagation;
 pub mod sampling;
@@ -38,3 +39,4 @@ pub mod tuning;
 pub mod weights;
 
 pub use error::{Error, Result};
+pub use preset::Preset;

@@ -77,6 +77,14 @@ impl LossConfig {
         }
     }
 
+    /// The reference loss over [1e-3, `max_depth`] m.
+    pub fn up_to(max_depth: f64) -> Self {
+        Self {
+            max_depth,
+            ..Self::nyu()
+        }
+    }
+
     /// KITTI DC: depth in [1e-3, 80] m, the reference loss.
     pub fn kitti() -> Self {
         Self {

@@ -33,7 +33,8 @@ use dprompt_tests::workspace_root;
 use dprompt_tools::demo::{self, DemoArgs};
 use dprompt_tools::finetune::batch::{micro_batch, BatchRecipe, Sparsity};
 use dprompt_tools::finetune::data::{synthetic_frame, TrainFrame};
-use dprompt_tools::finetune::{self, FinetuneArgs, ModelPreset};
+use candle_dprompt::preset::{Preset, TINY_WORKING_SIZE};
+use dprompt_tools::finetune::{self, FinetuneArgs};
 use safetensors::SafeTensors;
 
 // ---------------------------------------------------------------------------------------
@@ -376,7 +377,7 @@ fn sparsity_lines_draws_random_line_counts_of_the_frames_own_scan() {
     // The tiny preset's augmentation (scale, rotation, flip, crop) keeps the draw in range
     // and the map non-empty.
     let recipe = BatchRecipe {
-        augment: ModelPreset::Tiny.augment((64, 96)),
+        augment: Preset::Tiny.augment((64, 96)),
         ..recipe
     };
     for step in 0..4u64 {
@@ -443,8 +444,8 @@ fn demo_scores_three_methods_on_an_unseen_scene() {
     let args = finetune_args(&w, &["--steps", "1"]);
     finetune::run_with(&args, &toy_cfg(), &toy_build).expect("weights");
     // The toy foundation needs sizes divisible by 32; the demo renders TINY_SIZE.
-    assert_eq!(dprompt_tools::finetune::preset::TINY_SIZE.0 % 32, 0);
-    assert_eq!(dprompt_tools::finetune::preset::TINY_SIZE.1 % 32, 0);
+    assert_eq!(TINY_WORKING_SIZE.0 % 32, 0);
+    assert_eq!(TINY_WORKING_SIZE.1 % 32, 0);
     let args = DemoArgs {
         weights: Some(w),
         seed: 3,
@@ -552,7 +553,7 @@ fn cli_finetune_tiny_writes_everything_and_resumes_at_the_next_step() {
     }
     // The weights load as the tiny preset, every key checked.
     candle_dprompt::api::build_checked(&straight, DType::F32, &Device::Cpu, |vb| {
-        dprompt_tools::finetune::preset::build_model(&DepthPromptConfig::tiny(), vb)
+        DepthPrompting::new(&DepthPromptConfig::tiny(), vb)
     })
     .expect("keys match")
     .expect("model");

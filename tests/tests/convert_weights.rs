@@ -13,7 +13,7 @@ use candle_core::DType;
 use common_checkpoints::*;
 use weights_convert::kinds::DropReason;
 use weights_convert::torch_format::Format;
-use weights_convert::{Error, Kind, Options, Preset};
+use weights_convert::{Error, Kind, Options};
 
 fn convert(
     input: &Path,
@@ -331,7 +331,7 @@ fn failed_conversions_leave_the_output_untouched() {
     let official = checkpoints_dir().join("Depthprompting_depthformer_nyu.tar");
     let opts = Options {
         kind: Some(Kind::DepthPrompting),
-        check: Some(Preset::Nyu),
+        check: Some("nyu"),
         ..Options::default()
     };
     assert!(matches!(
@@ -479,7 +479,7 @@ fn check_nyu_reports_every_missing_unexpected_and_misshaped_key() {
     let file = manifest_file("Depthprompting_depthformer_nyu.tar");
     let dir = tempfile::tempdir().expect("tempdir");
     let out = dir.path().join("x.safetensors");
-    for preset in [Preset::Nyu, Preset::Kitti] {
+    for preset in dprompt_schema::OFFICIAL_MODELS {
         let opts = Options {
             kind: Some(Kind::DepthPrompting),
             check: Some(preset),
@@ -489,7 +489,7 @@ fn check_nyu_reports_every_missing_unexpected_and_misshaped_key() {
             panic!("the fixture's small shapes and 16 keys cannot pass --check");
         };
         assert!(!out.exists());
-        let official = official_rows(preset.name());
+        let official = official_rows(preset);
         let have: BTreeMap<&str, &[usize]> = file
             .tensors
             .iter()
@@ -539,7 +539,7 @@ fn check_nyu_reports_every_missing_unexpected_and_misshaped_key() {
 
 #[test]
 fn embedded_official_keys_equal_both_reference_lists() {
-    let embedded: Vec<(String, Vec<usize>)> = weights_convert::check::official_rows(Preset::Nyu)
+    let embedded: Vec<(String, Vec<usize>)> = weights_convert::check::official_rows()
         .into_iter()
         .map(|r| (r.key.to_string(), r.shape))
         .collect();

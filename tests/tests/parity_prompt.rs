@@ -227,9 +227,7 @@ fn sizes_that_are_not_multiples_of_32_give_the_reference_crops() {
 #[test]
 fn requested_variables_are_the_official_prompt_keys() {
     let official = official_keys(|k| {
-        !["backbone.", "neck.", "decode_head."]
-            .iter()
-            .any(|p| k.starts_with(p))
+        !dprompt_schema::is_foundation_key(k)
     });
     assert_eq!(official.len(), 226, "prompt rows of state_dict_nyu.tsv");
     let (vb, log) =
@@ -277,9 +275,7 @@ fn requested_variables_are_the_official_prompt_keys() {
 #[test]
 fn trainable_vars_are_the_official_trainable_rows() {
     let official = official_keys(|k| {
-        !["backbone.", "neck.", "decode_head."]
-            .iter()
-            .any(|p| k.starts_with(p))
+        !dprompt_schema::is_foundation_key(k)
     });
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
@@ -314,9 +310,7 @@ fn trainable_vars_are_the_official_trainable_rows() {
 fn official_tensors() -> HashMap<String, Tensor> {
     let w = ProceduralWeights::fixtures(1001);
     official_keys(|k| {
-        !["backbone.", "neck.", "decode_head."]
-            .iter()
-            .any(|p| k.starts_with(p))
+        !dprompt_schema::is_foundation_key(k)
     })
     .into_iter()
     .map(|(k, (s, _))| {
@@ -390,9 +384,7 @@ fn resnet34_initialiser_sets_conv2_to_conv5() {
     let w = ProceduralWeights::bare(42);
     let mut state = HashMap::new();
     for (k, (s, _)) in official_keys(|k| {
-        !["backbone.", "neck.", "decode_head."]
-            .iter()
-            .any(|p| k.starts_with(p))
+        !dprompt_schema::is_foundation_key(k)
     }) {
         if let Some(rk) = candle_dprompt::prompt::resnet_init::resnet_key(&k) {
             state.insert(rk.clone(), w.tensor(&rk, &s, &dev).expect("gen"));

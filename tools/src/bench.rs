@@ -4,6 +4,7 @@
 
 use anyhow::{Context, Result};
 use candle_core::DType;
+use candle_dprompt::Preset;
 use clap::{Args, ValueEnum};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime};
@@ -50,8 +51,8 @@ pub struct BenchArgs {
     /// Model and train stages: the preset (default: NYU at 228x304, KITTI at 1216-wide sizes;
     /// without --sizes, model runs nyu at 228x304, kitti at 240x1216 and 352x1216, tiny at
     /// 64x96; train runs each preset at its training crop, tiny and nyu by default).
-    #[arg(long, value_enum)]
-    preset: Option<ModelPreset>,
+    #[arg(long, value_parser = dprompt_tools::preset_arg::parser())]
+    preset: Option<Preset>,
     /// Worker threads (sets RAYON_NUM_THREADS, which sizes both rayon's global pool and
     /// candle's CPU kernels; default: that variable, else the core count).
     #[arg(long)]
@@ -86,22 +87,12 @@ pub struct BenchArgs {
     label: Option<String>,
 }
 
-#[derive(Clone, Copy, PartialEq, Eq, Debug, ValueEnum)]
-enum ModelPreset {
-    /// `DepthPromptConfig::tiny()` (train stage only).
-    Tiny,
-    Nyu,
-    Kitti,
-}
-
-impl ModelPreset {
-    /// `--preset` when given, else by the input width: KITTI for 1216-wide frames, NYU below.
-    fn or_by_width(preset: Option<ModelPreset>, width: usize) -> ModelPreset {
-        match preset {
-            Some(p) => p,
-            None if width >= 1000 => ModelPreset::Kitti,
-            None => ModelPreset::Nyu,
-        }
+/// `--preset` when given, else by the input width: KITTI for 1216-wide frames, NYU below.
+fn preset_or_by_width(preset: Option<Preset>, width: usize) -> Preset {
+    match preset {
+        Some(p) => p,
+        None if width >= 1000 => Preset::Kitti,
+        None => Preset::Nyu,
     }
 }
 

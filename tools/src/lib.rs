@@ -16,6 +16,7 @@ pub mod finetune;
 pub mod infer;
 pub mod io;
 pub mod predictor;
+pub mod preset_arg;
 pub mod progress;
 
 pub use error::{Error, Result};

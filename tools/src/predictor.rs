@@ -80,53 +80,8 @@ impl Method {
     }
 }
 
-/// The model presets (`--preset`): network config, input size and depth range.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Preset {
-    /// Indoor (NYUv2-trained): max depth 10 m, 16-bit PNG depth in millimetres.
-    Nyu,
-    /// Outdoor (KITTI DC-trained): max depth 80 m, 16-bit PNG depth in 1/256 m.
-    Kitti,
-    /// The small test architecture (`DepthPromptConfig::tiny()`, 96x128 input): max depth
-    /// 10 m, 16-bit PNG depth in millimetres.
-    Tiny,
-}
-
-impl Preset {
-    /// The name in reports.
-    pub fn name(self) -> &'static str {
-        match self {
-            Preset::Nyu => "nyu",
-            Preset::Kitti => "kitti",
-            Preset::Tiny => "tiny",
-        }
-    }
-
-    /// The evaluation's upper depth bound (strict), as test_multiDataLoader.py sets it.
-    pub fn max_depth(self) -> f64 {
-        match self {
-            Preset::Nyu | Preset::Tiny => 10.0,
-            Preset::Kitti => 80.0,
-        }
-    }
-
-    /// The library preset: network config, input size and weights file name.
-    pub fn api_preset(self) -> candle_dprompt::api::Preset {
-        match self {
-            Preset::Nyu => candle_dprompt::api::Preset::Nyu,
-            Preset::Kitti => candle_dprompt::api::Preset::Kitti,
-            Preset::Tiny => candle_dprompt::api::Preset::Tiny,
-        }
-    }
-
-    /// The usual 16-bit PNG scale (units per metre) of the preset's sensors.
-    pub fn depth_scale(self) -> f32 {
-        match self {
-            Preset::Nyu | Preset::Tiny => 1000.0,
-            Preset::Kitti => 256.0,
-        }
-    }
-}
+/// The presets are the library's.
+pub use candle_dprompt::Preset;
 
 /// What building a predictor needs.
 #[derive(Debug, Clone, PartialEq)]
@@ -250,7 +205,7 @@ impl ModelPredictor {
             )));
         }
         let completer =
-            DepthCompleter::load(Some(weights), preset.api_preset(), &Device::Cpu, DType::F32)?;
+            DepthCompleter::load(Some(weights), preset, &Device::Cpu, DType::F32)?;
         Ok(Self::from_completer(completer, method))
     }
 
@@ -363,7 +318,7 @@ mod tests {
 
     /// The tiny model on procedural weights, as `method`.
     fn tiny(method: Method) -> Result<ModelPredictor> {
-        let preset = Preset::Tiny.api_preset();
+        let preset = Preset::Tiny;
         let vb = candle_dprompt::weights::procedural::ProceduralWeights::fixtures(1)
             .into_var_builder(DType::F32, &Device::Cpu);
         let model = candle_dprompt::model::DepthPrompting::new(&preset.config(), vb)?;

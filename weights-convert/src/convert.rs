@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 
 use sha2::{Digest, Sha256};
 
-use crate::check::{self, Preset};
+use crate::check;
 use crate::error::{Error, Result};
 use crate::kinds::{self, DropReason, Kind};
 use crate::safetensors_out::{self, OutTensor};
@@ -30,8 +30,9 @@ pub struct Options {
     pub kind: Option<Kind>,
     /// Convert floating-point tensors to this dtype (F32, F16 or BF16); integers stay.
     pub dtype: Option<DType>,
-    /// Check the output's keys and shapes against the official state_dict.
-    pub check: Option<Preset>,
+    /// Check the output's keys and shapes against the official state_dict of this model
+    /// (`nyu` or `kitti`, [`check::official_model`]).
+    pub check: Option<&'static str>,
     /// Keep `num_batches_tracked` and `relative_position_index` even with a kind.
     pub keep_derived: bool,
     /// The nesting path of the state dict, instead of finding it.
@@ -278,14 +279,13 @@ pub fn convert_observed(
         tensors.push(t);
     }
 
-    if let Some(preset) = opts.check {
-        let expected =
-            check::expected_rows(preset, opts.kind, opts.keep_derived || opts.kind.is_none());
+    if let Some(model) = opts.check {
+        let expected = check::expected_rows(opts.kind, opts.keep_derived || opts.kind.is_none());
         let got: Vec<(String, Vec<usize>)> = tensors
             .iter()
             .map(|t| (t.name.clone(), t.view.shape.clone()))
             .collect();
-        check::check(preset, Kind::describe_expected(opts.kind), &expected, &got)?;
+        check::check(model, Kind::describe_expected(opts.kind), &expected, &got)?;
     }
 
     let source_file = input

@@ -31,7 +31,6 @@ pub mod tensor;
 pub mod torch_format;
 pub mod zip;
 
-pub use check::Preset;
 pub use convert::{
     convert, convert_observed, list, Listing, Options, Progress, Report, Stage, TensorInfo,
     CONVERTER,

@@ -12,7 +12,7 @@ use std::process::ExitCode;
 use anyhow::{bail, Context, Result};
 use clap::{Parser, ValueEnum};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
-use weights_convert::{DType, Kind, Options, Preset, Stage};
+use weights_convert::{DType, Kind, Options, Stage};
 
 /// Convert a PyTorch checkpoint to safetensors without executing anything from it.
 #[derive(Debug, Parser)]
@@ -37,10 +37,10 @@ struct Cli {
     #[arg(long, value_enum)]
     dtype: Option<DTypeArg>,
 
-    /// Check the output's keys and shapes against the official state_dict; write nothing on
-    /// a mismatch.
-    #[arg(long, value_enum)]
-    check: Option<PresetArg>,
+    /// Check the output's keys and shapes against the official state_dict of this model
+    /// (Depthprompting_depthformer_<nyu|kitti>.tar); write nothing on a mismatch.
+    #[arg(long, value_parser = official_model_parser())]
+    check: Option<String>,
 
     /// With --kind, keep num_batches_tracked and relative_position_index.
     #[arg(long)]
@@ -75,12 +75,14 @@ enum DTypeArg {
     Bf16,
 }
 
-#[derive(Debug, Clone, Copy, ValueEnum)]
-enum PresetArg {
-    /// The official NYUv2 model (Depthprompting_depthformer_nyu.tar).
-    Nyu,
-    /// The official KITTI model (Depthprompting_depthformer_kitti.tar).
-    Kitti,
+/// `--check`'s values: the official models of the key schema, each with its checkpoint.
+fn official_model_parser() -> clap::builder::PossibleValuesParser {
+    clap::builder::PossibleValuesParser::new(dprompt_schema::OFFICIAL_MODELS.map(|m| {
+        clap::builder::PossibleValue::new(m).help(format!(
+            "The official {} model (Depthprompting_depthformer_{m}.tar)",
+            m.to_uppercase()
+        ))
+    }))
 }
 
 /// A bar over the `total` bytes of a long step (hashing the input, writing the output) for
@@ -171,10 +173,10 @@ fn run_convert(cli: &Cli) -> Result<()> {
             DTypeArg::F16 => DType::F16,
             DTypeArg::Bf16 => DType::BF16,
         }),
-        check: cli.check.map(|p| match p {
-            PresetArg::Nyu => Preset::Nyu,
-            PresetArg::Kitti => Preset::Kitti,
-        }),
+        check: cli
+            .check
+            .as_deref()
+            .and_then(weights_convert::check::official_model),
         keep_derived: cli.keep_derived,
         state_dict_path: state_dict_path(cli),
     };
@@ -228,11 +230,8 @@ fn run_convert(cli: &Cli) -> Result<()> {
     for (why, n) in reasons {
         eprintln!("dropped {n} tensors: {why}");
     }
-    if let Some(p) = opts.check {
-        eprintln!(
-            "--check {}: keys and shapes match the official state_dict",
-            p.name()
-        );
+    if let Some(model) = opts.check {
+        eprintln!("--check {model}: keys and shapes match the official state_dict");
     }
     eprintln!(
         "wrote {} ({} tensors, {} bytes, dtype {})",

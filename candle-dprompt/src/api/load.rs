@@ -19,8 +19,8 @@ use crate::weights::loader::{LoadError, SafetensorsFile};
 
 /// Buffers a checkpoint holds that a port derives or never reads: not reported as unexpected
 /// when the model does not ask for them (`num_batches_tracked` of every BatchNorm, Swin's
-/// `relative_position_index`).
-pub const DERIVED_BUFFER_SUFFIXES: [&str; 2] = ["num_batches_tracked", "relative_position_index"];
+/// `relative_position_index`). The key schema is shared with `convert-weights`.
+pub use dprompt_schema::DERIVED_BUFFER_SUFFIXES;
 
 /// What a model asked of a weights file: the keys requested, and those missing or stored at
 /// another shape. [`Self::report`] turns it, with the file's unrequested keys, into one

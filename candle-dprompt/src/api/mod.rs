@@ -54,6 +54,8 @@ mod sparse;
 pub use input::{Fit, InputSpec, Plan, IMAGENET_MEAN, IMAGENET_STD};
 pub use load::{build_checked, CheckingBackend, KeyAudit, DERIVED_BUFFER_SUFFIXES};
 pub use sparse::SparseDepth;
+// The preset of a model and its test protocol lives in its own module; the API names it here.
+pub use crate::preset::{Preset, TINY_WORKING_SIZE};
 
 use std::path::{Path, PathBuf};
 
@@ -88,57 +90,6 @@ pub enum ApiError {
 impl From<candle_core::Error> for ApiError {
     fn from(e: candle_core::Error) -> Self {
         ApiError::Model(crate::Error::Candle(e))
-    }
-}
-
-/// The official models, and the small test architecture.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Preset {
-    /// NYU Depth v2 (indoor, 10 m range; propagate then re-impose).
-    Nyu,
-    /// KITTI depth completion (outdoor LiDAR, 80 m; re-impose then propagate).
-    Kitti,
-    /// [`DepthPromptConfig::tiny`] (a small Swin, narrow prompt branch, k = 3; indoor order
-    /// and 10 m range) at a [`TINY_WORKING_SIZE`] letterbox: for tests and the demo, with
-    /// weights trained here or procedural ones, never the official checkpoints.
-    Tiny,
-}
-
-/// The network input (height, width) of [`Preset::Tiny`].
-pub const TINY_WORKING_SIZE: (usize, usize) = (64, 96);
-
-impl Preset {
-    /// The model's configuration.
-    pub fn config(self) -> DepthPromptConfig {
-        match self {
-            Preset::Nyu => DepthPromptConfig::nyu(),
-            Preset::Kitti => DepthPromptConfig::kitti(),
-            Preset::Tiny => DepthPromptConfig::tiny(),
-        }
-    }
-
-    /// The preprocessing of its test protocol.
-    pub fn input_spec(self) -> InputSpec {
-        match self {
-            Preset::Nyu => InputSpec::nyu(),
-            Preset::Kitti => InputSpec::kitti(),
-            Preset::Tiny => InputSpec {
-                working_size: TINY_WORKING_SIZE,
-                fit: Fit::Letterbox,
-                ..InputSpec::nyu()
-            },
-        }
-    }
-
-    /// The safetensors file name looked up in `$DPROMPT_WEIGHTS` and the cache folder (what
-    /// `convert-weights` writes for `Depthprompting_depthformer_{nyu,kitti}.tar`; for the
-    /// tiny preset, what `dprompt finetune` writes).
-    pub fn file_name(self) -> &'static str {
-        match self {
-            Preset::Nyu => "depthprompting_depthformer_nyu.safetensors",
-            Preset::Kitti => "depthprompting_depthformer_kitti.safetensors",
-            Preset::Tiny => "depthprompting_tiny.safetensors",
-        }
     }
 }
 

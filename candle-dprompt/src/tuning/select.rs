@@ -11,27 +11,8 @@ use candle_core::Var;
 use candle_nn::VarMap;
 use serde::{Deserialize, Serialize};
 
-/// The state_dict prefixes of the foundation model (DepthFormer's three parts).
-pub const FOUNDATION_PREFIXES: [&str; 3] = ["backbone.", "neck.", "decode_head."];
-
-/// Name suffixes of the reference's buffers (registered with `register_buffer` in PyTorch).
-const BUFFER_SUFFIXES: [&str; 4] = [
-    "running_mean",
-    "running_var",
-    "num_batches_tracked",
-    "relative_position_index",
-];
-
-/// Whether `key` belongs to the foundation model.
-pub fn is_foundation_key(key: &str) -> bool {
-    FOUNDATION_PREFIXES.iter().any(|p| key.starts_with(p))
-}
-
-/// Whether `key` is a buffer, not a parameter, in the reference.
-pub fn is_buffer(key: &str) -> bool {
-    let last = key.rsplit('.').next().unwrap_or(key);
-    BUFFER_SUFFIXES.contains(&last)
-}
+// The key schema (foundation prefixes, buffer names) is shared with `convert-weights`.
+pub use dprompt_schema::{is_buffer, is_foundation_key, FOUNDATION_PREFIXES};
 
 /// What a variable does during fine-tuning.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

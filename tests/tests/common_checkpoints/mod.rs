@@ -162,9 +162,7 @@ pub fn official_rows(preset: &str) -> Vec<(String, Vec<usize>)> {
 }
 
 /// Buffers the converter drops with a `--kind`.
-pub fn is_derived(key: &str) -> bool {
-    key.ends_with("num_batches_tracked") || key.ends_with("relative_position_index")
-}
+pub use dprompt_schema::is_derived_buffer as is_derived;
 
 /// A safetensors file's tensors (stored dtypes) and metadata.
 pub fn load_safetensors(path: &Path) -> (HashMap<String, Tensor>, BTreeMap<String, String>) {

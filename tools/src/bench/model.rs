@@ -27,7 +27,7 @@ use std::time::Instant;
 use super::baseline::{Key, Report};
 use super::foundation::median;
 use super::rss;
-use super::{parse_size, BenchArgs, ModelPreset, WeightsDtype};
+use super::{parse_size, preset_or_by_width, BenchArgs, WeightsDtype};
 use dprompt_tools::progress::starting;
 
 /// The env var that hands the children the weights file written by the parent.
@@ -35,20 +35,7 @@ const WEIGHTS_ENV: &str = "DPROMPT_BENCH_WEIGHTS";
 const SEED: u64 = 1001;
 
 fn preset_for(args: &BenchArgs, w: usize) -> Preset {
-    match ModelPreset::or_by_width(args.preset, w) {
-        ModelPreset::Tiny => Preset::Tiny,
-        ModelPreset::Nyu => Preset::Nyu,
-        ModelPreset::Kitti => Preset::Kitti,
-    }
-}
-
-/// The preset's name in `--preset` and in the figures saved: "nyu", "kitti", "tiny".
-fn preset_name(p: Preset) -> &'static str {
-    match p {
-        Preset::Nyu => "nyu",
-        Preset::Kitti => "kitti",
-        Preset::Tiny => "tiny",
-    }
+    preset_or_by_width(args.preset, w)
 }
 
 /// The sizes to run: `--sizes` when given (anything but the shared default), else the
@@ -59,9 +46,9 @@ fn sizes(args: &BenchArgs) -> Vec<String> {
         return args.sizes.clone();
     }
     let v: &[&str] = match args.preset {
-        Some(ModelPreset::Tiny) => &["64x96"],
-        Some(ModelPreset::Nyu) => &["228x304"],
-        Some(ModelPreset::Kitti) => &["240x1216", "352x1216"],
+        Some(Preset::Tiny) => &["64x96"],
+        Some(Preset::Nyu) => &["228x304"],
+        Some(Preset::Kitti) => &["240x1216", "352x1216"],
         None => &["228x304", "240x1216", "352x1216"],
     };
     v.iter().map(|s| s.to_string()).collect()
@@ -249,7 +236,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             rss::gb(peak_built),
             rss::gb(rss_warm)
         );
-        let mut key = Key::new("model", size.as_str()).preset(preset_name(preset));
+        let mut key = Key::new("model", size.as_str()).preset(preset.name());
         if args.weights_dtype != WeightsDtype::F32 {
             key = key.variant(format!("{} weights on disk", args.weights_dtype.name()));
         }

@@ -16,25 +16,23 @@ use std::time::Instant;
 use anyhow::{Context, Result};
 use candle_core::Device;
 use candle_dprompt::loss::loss;
+use candle_dprompt::loss::LossConfig;
+use candle_dprompt::model::DepthPrompting;
 use candle_dprompt::synthetic::SceneKind;
 use candle_dprompt::tuning::{AugmentConfig, Crop, Trainer, TrainerConfig};
+use candle_dprompt::Preset;
 use dprompt_tools::finetune::batch::{micro_batch, BatchRecipe, Sparsity};
 use dprompt_tools::finetune::data::synthetic_frame;
-use dprompt_tools::finetune::preset::{build_model, loss_config, ModelPreset as Preset};
 use dprompt_tools::finetune::vars::{build_trainable, InitFrom, DEPTH_HEAD_BIAS};
 
 use super::baseline::{Key, Report, Unit};
 use super::foundation::median;
-use super::{parse_size, rss, BenchArgs, ModelPreset};
+use super::{parse_size, preset_or_by_width, rss, BenchArgs};
 
 const SEED: u64 = 0;
 
 fn preset_for(args: &BenchArgs, w: usize) -> Preset {
-    match ModelPreset::or_by_width(args.preset, w) {
-        ModelPreset::Tiny => Preset::Tiny,
-        ModelPreset::Nyu => Preset::Nyu,
-        ModelPreset::Kitti => Preset::Kitti,
-    }
+    preset_or_by_width(args.preset, w)
 }
 
 /// `--sizes` when given, else the preset's training crop (all three presets without one).
@@ -47,9 +45,9 @@ fn sizes(args: &BenchArgs) -> Vec<String> {
         format!("{h}x{w}")
     };
     match args.preset {
-        Some(ModelPreset::Tiny) => vec![crop(Preset::Tiny)],
-        Some(ModelPreset::Nyu) => vec![crop(Preset::Nyu)],
-        Some(ModelPreset::Kitti) => vec![crop(Preset::Kitti)],
+        Some(Preset::Tiny) => vec![crop(Preset::Tiny)],
+        Some(Preset::Nyu) => vec![crop(Preset::Nyu)],
+        Some(Preset::Kitti) => vec![crop(Preset::Kitti)],
         None => vec![crop(Preset::Tiny), crop(Preset::Nyu)],
     }
 }
@@ -80,7 +78,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             seed: SEED,
             constants: vec![(DEPTH_HEAD_BIAS.to_string(), 3.0)],
         };
-        let built = build_trainable(&preset.config(), &init, &device, build_model)
+        let built = build_trainable(&preset.config(), &init, &device, DepthPrompting::new)
             .context("building the model")?;
         let mut trainer = Trainer::new(&built.varmap, TrainerConfig::default())?;
         let trainable: usize = trainer
@@ -106,7 +104,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             sp_max: 500,
             seed: SEED,
         };
-        let loss_cfg = loss_config(preset.max_depth());
+        let loss_cfg = LossConfig::up_to(preset.max_depth());
         let build_s = t0.elapsed().as_secs_f64();
         let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
         for step in 0..=args.reps.max(1) as u64 {

@@ -76,7 +76,7 @@ pub struct EvalArgs {
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// Model preset and metric range (nyu: gt < 10 m, kitti: gt < 80 m); default by dataset.
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = crate::preset_arg::parser())]
     pub preset: Option<Preset>,
     /// Units per metre of the folder dataset's 16-bit PNGs (KITTI 256, NYU/ARKit 1000, TUM 5000).
     #[arg(long, default_value_t = 1000.0)]

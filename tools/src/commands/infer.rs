@@ -12,8 +12,8 @@ use std::path::PathBuf;
 /// Dense metric depth from an RGB image and sparse depth (or two folders of them).
 #[derive(Debug, Clone, clap::Args)]
 pub struct InferArgs {
-    /// Model preset (nyu: indoor, depth PNG in mm; kitti: outdoor, depth PNG in 1/256 m).
-    #[arg(long, value_enum, default_value = "nyu")]
+    /// Model preset.
+    #[arg(long, value_parser = crate::preset_arg::parser(), default_value = "nyu")]
     pub preset: Preset,
     /// RGB image (PNG/JPEG), or a folder of them.
     #[arg(long)]

@@ -23,7 +23,7 @@ use candle_nn::VarBuilder;
 use crate::finetune::args::SceneArg;
 use crate::finetune::data::{kind_name, synthetic_frame, DEMO_SEED_BASE};
 use crate::finetune::error::{FinetuneError, Result};
-use crate::finetune::preset::{ModelPreset, TINY_SIZE};
+use candle_dprompt::preset::{Preset, TINY_WORKING_SIZE};
 use crate::finetune::vars::load_model;
 use crate::io::rgb::{write_rgb_png, RgbImage};
 
@@ -125,8 +125,8 @@ fn score(name: &'static str, pred: &DepthMap, gt: &DepthMap) -> Result<MethodSco
 pub fn run(args: &DemoArgs) -> Result<DemoReport> {
     run_with(
         args,
-        &ModelPreset::Tiny.config(),
-        &crate::finetune::preset::build_model,
+        &Preset::Tiny.config(),
+        &|cfg, vb| DepthPrompting::new(cfg, vb),
     )
 }
 
@@ -156,7 +156,7 @@ pub fn run_with(
     let model = load_model(cfg, &weights, &device, |c, vb| build(c, vb))?;
     let kind: SceneKind = args.scene.kind();
     let seed = DEMO_SEED_BASE + args.seed;
-    let size = TINY_SIZE;
+    let size = TINY_WORKING_SIZE;
     let frame = synthetic_frame(kind, size, seed)?;
     let gt = frame.gt.clone();
     let sparse = random_points(&gt, args.points, seed)?;

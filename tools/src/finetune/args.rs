@@ -8,7 +8,7 @@ use candle_dprompt::tuning::{AdamConfig, LrSchedule, TrainableSet, TrainerConfig
 use super::batch::Sparsity;
 use super::data::DataSource;
 use super::error::{FinetuneError, Result};
-use super::preset::ModelPreset;
+use candle_dprompt::Preset;
 use super::vars::InitFrom;
 use crate::datasets::kind::DatasetKind;
 use crate::io::depth_png::DepthEncoding;
@@ -78,8 +78,8 @@ pub struct FinetuneArgs {
     #[arg(long, default_value_t = 3.0)]
     pub head_bias: f64,
     /// Model preset.
-    #[arg(long, value_enum, default_value = "tiny")]
-    pub preset: ModelPreset,
+    #[arg(long, value_parser = crate::preset_arg::parser(), default_value = "tiny")]
+    pub preset: Preset,
     /// A folder of rgb/, sparse/ and gt/ files paired by stem (the generic reader).
     #[arg(long)]
     pub data: Option<PathBuf>,
@@ -207,7 +207,7 @@ impl FinetuneArgs {
     /// Where the frames come from.
     pub fn source(&self) -> Result<DataSource> {
         let default_scale = match self.preset {
-            ModelPreset::Kitti => 256.0,
+            Preset::Kitti => 256.0,
             _ => 1000.0,
         };
         let units_per_metre = self.depth_scale.unwrap_or(default_scale);
@@ -267,7 +267,7 @@ impl FinetuneArgs {
     pub fn sparsity(&self) -> Sparsity {
         self.sparsity
             .unwrap_or(match (self.preset, self.synthetic) {
-                (ModelPreset::Kitti, _) | (_, Some(SceneArg::Outdoor)) => Sparsity::Lines,
+                (Preset::Kitti, _) | (_, Some(SceneArg::Outdoor)) => Sparsity::Lines,
                 _ => Sparsity::Points,
             })
     }

@@ -24,7 +24,6 @@ use super::batch::{micro_batch, BatchRecipe};
 use super::data::load_training_set;
 use super::error::{FinetuneError, Result};
 use super::log::{write_loss_png, RunLog};
-use super::preset::loss_config;
 use super::schedule::StepPlan;
 use super::vars::{build_trainable, save_weights, TrainableModel};
 
@@ -74,10 +73,12 @@ fn progress(total: u64, start: u64, quiet: bool) -> ProgressBar {
     bar
 }
 
-/// Runs `dprompt finetune` with the DepthFormer model builder ([`super::preset::build_model`]) and the
+/// Runs `dprompt finetune` with the DepthFormer model builder ([`DepthPrompting::new`]) and the
 /// preset's network config.
 pub fn run(args: &FinetuneArgs) -> Result<FinetuneReport> {
-    run_with(args, &args.preset.config(), &super::preset::build_model)
+    run_with(args, &args.preset.config(), &|cfg, vb| {
+        candle_dprompt::model::DepthPrompting::new(cfg, vb)
+    })
 }
 
 /// Runs `dprompt finetune` on the model that `build` makes of `cfg` (another foundation, a
@@ -156,7 +157,7 @@ pub fn run_with(
         sp_max: args.sp_max,
         seed: args.seed,
     };
-    let loss_cfg = loss_config(args.max_depth());
+    let loss_cfg = candle_dprompt::loss::LossConfig::up_to(args.max_depth());
     let every = args.checkpoint_every.unwrap_or(plan.steps_per_epoch());
     if every == 0 {
         return Err(FinetuneError::InvalidArgument(
