@@ -9,7 +9,7 @@
 //! O(H·W) in all. Ties (several points at the same distance) go to one of them; which one is an
 //! implementation detail.
 
-use crate::sampling::DepthMap;
+use crate::frame::DepthMap;
 use crate::{Error, Result};
 
 /// The result of [`nearest_fill_with_source`]: the filled map and, for every pixel, the flat

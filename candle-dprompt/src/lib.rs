@@ -24,6 +24,7 @@ pub mod baseline;
 pub mod config;
 pub mod error;
 pub mod foundation;
+pub mod frame;
 pub mod loss;
 pub mod metrics;
 pub mod model;

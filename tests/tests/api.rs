@@ -11,9 +11,9 @@ use candle_dprompt::api::{
 };
 use candle_dprompt::config::DepthPromptConfig;
 use candle_dprompt::foundation::{Foundation, FoundationOutput};
+use candle_dprompt::frame::DepthMap;
 use candle_dprompt::model::DepthPrompting;
 use candle_dprompt::ops::bilinear;
-use candle_dprompt::sampling::DepthMap;
 use candle_dprompt::weights::loader::LoadError;
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::weights::recording::RecordingBackend;

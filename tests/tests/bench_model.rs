@@ -4,8 +4,9 @@
 
 use candle_core::{DType, Device, Tensor};
 use candle_dprompt::config::DepthPromptConfig;
+use candle_dprompt::frame::DepthMap;
 use candle_dprompt::model::DepthPrompting;
-use candle_dprompt::sampling::{random_points, DepthMap};
+use candle_dprompt::sampling::random_points;
 use candle_dprompt::weights::procedural::ProceduralWeights;
 
 fn bits(t: &Tensor) -> Vec<u32> {

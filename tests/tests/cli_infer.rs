@@ -6,7 +6,8 @@
 //!
 //! The binary is the one cargo built beside this test (`dprompt_tests::dprompt_cli`).
 
-use candle_dprompt::sampling::{random_points, DepthMap};
+use candle_dprompt::frame::DepthMap;
+use candle_dprompt::sampling::random_points;
 use dprompt_tests::dprompt_cli::{output_text as text, path_arg as s, run_dprompt as run};
 use dprompt_tests::layouts::{kitti_test_data as kitti, nyu_metric3d as nyu};
 use dprompt_tools::io::depth_png::{read_depth_png, read_u16_png, write_depth_png, DepthEncoding};

@@ -8,7 +8,7 @@
 //! 4,085. KITTI's columns differ from any rigid projection by up to ~3 px (rows agree), so
 //! the overlap, not the depth, is what stays low.
 
-use candle_dprompt::sampling::DepthMap;
+use candle_dprompt::frame::DepthMap;
 use dprompt_tests::data_dir;
 use dprompt_tools::io::calib::{KittiCalib, KittiCamera};
 use dprompt_tools::io::depth_png::{read_depth_png, DepthEncoding};

@@ -6,7 +6,7 @@
 //! uint16 / 256 encoding).
 
 use candle_core::Device;
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 use dprompt_tests::layouts::{
     arkit_dir, arkit_export, kitti_anonymous, kitti_train_val, kitti_val_selection, nyu_gt_folder,
     nyu_metric3d, nyu_unidepth, open3d, put, sunrgbd_scene, tum_sequence, void_sequence,

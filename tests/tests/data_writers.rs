@@ -2,7 +2,7 @@
 //! and the error cases a person meets: an 8-bit PNG as depth, mismatched sizes, a bad CSV
 //! line, a missing calibration key, an empty sparse map.
 
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 use dprompt_tests::data_dir;
 use dprompt_tools::datasets::folder::{FolderDataset, FolderOptions};
 use dprompt_tools::datasets::{Dataset, Sample, SparseSource};

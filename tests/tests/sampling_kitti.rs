@@ -5,8 +5,9 @@
 //! The expected label sets are computed here from the labels present in the scan, with the
 //! reference's test `(l + r/2) % r == 0`, `r = 1 / (L / 64)`, and from hand-derived sets.
 
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 use candle_dprompt::sampling::{
-    lidar_line_labels, lidar_lines, lidar_lines_with, DepthMap, Intrinsics, LinePoint, LineRule,
+    lidar_line_labels, lidar_lines, lidar_lines_with, LinePoint, LineRule,
 };
 use dprompt_tests::data_dir;
 use std::collections::{BTreeMap, BTreeSet};

@@ -7,9 +7,9 @@
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_dprompt::config::DepthPromptConfig;
+use candle_dprompt::frame::DepthMap;
 use candle_dprompt::loss::{loss, LossConfig};
 use candle_dprompt::prompt::DepthPrompt;
-use candle_dprompt::sampling::DepthMap;
 use candle_dprompt::tuning::{
     augment_sample, canonical_header, sample_rng, write_safetensors, AdamConfig, AugmentConfig,
     Crop, LrSchedule, Resample, ResizeBase, Rgb, SaveWeights, TrainableSet, Trainer, TrainerConfig,

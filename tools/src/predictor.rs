@@ -15,7 +15,7 @@ use crate::progress::with_spinner;
 use candle_core::{DType, Device};
 use candle_dprompt::api::{DenseDepth, DepthCompleter};
 use candle_dprompt::baseline::nearest_fill;
-use candle_dprompt::sampling::DepthMap;
+use candle_dprompt::frame::DepthMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -204,8 +204,7 @@ impl ModelPredictor {
                 preset.name()
             )));
         }
-        let completer =
-            DepthCompleter::load(Some(weights), preset, &Device::Cpu, DType::F32)?;
+        let completer = DepthCompleter::load(Some(weights), preset, &Device::Cpu, DType::F32)?;
         Ok(Self::from_completer(completer, method))
     }
 

@@ -11,8 +11,8 @@
 
 use candle_core::{DType, Device, Tensor};
 
+use crate::frame::DepthMap;
 use crate::ops::bilinear;
-use crate::sampling::DepthMap;
 use crate::{Error, Result};
 
 /// ImageNet mean, RGB, on [0, 1] values (the reference's `Normalize`).

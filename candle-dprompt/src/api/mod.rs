@@ -64,8 +64,8 @@ use candle_nn::VarBuilder;
 
 use crate::align::SampleFit;
 use crate::config::DepthPromptConfig;
+use crate::frame::DepthMap;
 use crate::model::DepthPrompting;
-use crate::sampling::DepthMap;
 use crate::weights::loader::{self, LoadError};
 
 /// Errors of the high-level API.

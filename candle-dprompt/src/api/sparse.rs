@@ -4,7 +4,7 @@
 use std::path::Path;
 
 use super::ApiError;
-use crate::sampling::DepthMap;
+use crate::frame::DepthMap;
 use crate::{Error, Result};
 
 /// Sparse depth in metres on the frame's pixel grid (0 = no measurement): every value finite

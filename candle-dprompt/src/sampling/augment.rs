@@ -2,9 +2,10 @@
 //! :269-284 `lidar_lines == 'random_lidar'`) and [`SparsePattern`], one enum for every
 //! deterministic pattern.
 
-use super::lidar::{lidar_lines_with, Intrinsics, LineRule, LIDAR_LINES};
+use super::lidar::{lidar_lines_with, LineRule, LIDAR_LINES};
 use super::points::{grid, random_points, random_points_with_rng, range_cut, uniform_below};
-use super::DepthMap;
+use crate::frame::DepthMap;
+use crate::frame::Intrinsics;
 use crate::{Error, Result};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;

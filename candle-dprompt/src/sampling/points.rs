@@ -1,7 +1,7 @@
 //! Pixel samplers: N random valid points (`get_sparse_depth`, data/nyu.py:180-215), a regular
 //! grid and a depth-range cut.
 
-use super::DepthMap;
+use crate::frame::DepthMap;
 use crate::{Error, Result};
 use rand::{RngCore, SeedableRng};
 use rand_chacha::ChaCha8Rng;

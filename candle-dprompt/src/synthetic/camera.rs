@@ -8,7 +8,7 @@
 
 use super::geometry::Ray;
 use super::math::{Mat3, Pose, Vec3};
-use crate::sampling::Intrinsics;
+use crate::frame::Intrinsics;
 use crate::{Error, Result};
 
 /// A pinhole camera: intrinsics, image size and pose (camera frame to world).

@@ -10,7 +10,7 @@ use super::draw::Draw;
 use super::geometry::Ray;
 use super::math::{Mat3, Pose, Vec3};
 use super::scenes::Scene;
-use crate::sampling::DepthMap;
+use crate::frame::DepthMap;
 use crate::{Error, Result};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};

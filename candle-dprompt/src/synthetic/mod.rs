@@ -61,7 +61,7 @@ pub fn sample(
     scene_seed: u64,
     sensor: &SparseSensor,
     sensor_seed: u64,
-) -> Result<(Frame, crate::sampling::DepthMap)> {
+) -> Result<(Frame, crate::frame::DepthMap)> {
     let scene = spec.build(scene_seed)?;
     let frame = scene.render()?;
     let sparse = sensor.measure(&scene, &frame, sensor_seed)?;

@@ -7,7 +7,7 @@ use super::bvh::Bvh;
 use super::geometry::{Hit, Ray};
 use super::scenes::{Light, Scene};
 use super::textures::Rgb;
-use crate::sampling::{DepthMap, Intrinsics};
+use crate::frame::{DepthMap, Intrinsics};
 use crate::{Error, Result};
 use candle_core::{Device, Tensor};
 use rayon::prelude::*;

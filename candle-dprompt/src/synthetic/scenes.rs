@@ -6,7 +6,7 @@ use super::geometry::{Hit, Ray, Shape};
 use super::math::Vec3;
 use super::textures::{Rgb, Texture};
 use super::{indoor, outdoor};
-use crate::sampling::Intrinsics;
+use crate::frame::Intrinsics;
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 

@@ -6,7 +6,8 @@ use super::draw::Draw;
 use super::lidar::{Lidar, Noise};
 use super::render::Frame;
 use super::scenes::Scene;
-use crate::sampling::{grid, random_points, range_cut, DepthMap};
+use crate::frame::DepthMap;
+use crate::sampling::{grid, random_points, range_cut};
 use crate::{Error, Result};
 use serde::{Deserialize, Serialize};
 

@@ -3,7 +3,7 @@
 //! with the requested line count, range cuts, noise, dropout and typed errors.
 
 use super::*;
-use crate::sampling::Intrinsics;
+use crate::frame::Intrinsics;
 use crate::Error;
 
 fn camera_along_x(w: usize, h: usize, k: Intrinsics) -> Camera {
@@ -176,10 +176,7 @@ fn indoor_depth_is_dense_and_outdoor_sky_is_empty() -> Result<()> {
 /// cm) of its depth, or, where the depth changes fast across pixels (the ground far ahead,
 /// an edge), within the range of the 3x3 neighbourhood: the point projects anywhere inside its
 /// pixel while the render samples the pixel centre.
-fn agreement(
-    scan: &crate::sampling::DepthMap,
-    dense: &crate::sampling::DepthMap,
-) -> (usize, usize) {
+fn agreement(scan: &crate::frame::DepthMap, dense: &crate::frame::DepthMap) -> (usize, usize) {
     let (w, h) = (dense.width(), dense.height());
     let mut agree = 0;
     let mut total = 0;

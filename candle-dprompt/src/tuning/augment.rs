@@ -32,9 +32,9 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::resample::{hflip_plane, resize_plane, rotate_plane, Resample};
 use super::{Result, TuningError};
-use crate::sampling::DepthMap;
+use crate::frame::resample::{hflip_plane, resize_plane, rotate_plane, Resample};
+use crate::frame::DepthMap;
 
 /// A planar RGB image, `data[c * h * w + y * w + x]`, values in [0, 1].
 #[derive(Debug, Clone, PartialEq)]

@@ -12,17 +12,17 @@
 //! Files: `select` (trainable sets), `adam` (optimizer + schedule), `checkpoint` (safetensors
 //! state), `safetensors_file` (files whose bytes are a function of their content), `trainer`
 //! (step API with accumulation), `log` (CSV lines, loss-curve raster),
-//! `augment` and `resample` (training transforms).
+//! `augment` (training transforms, over [`crate::frame::resample`]).
 
 mod adam;
 mod augment;
 mod checkpoint;
 mod log;
-mod resample;
 mod safetensors_file;
 mod select;
 mod trainer;
 
+pub use crate::frame::Resample;
 pub use adam::{Adam, AdamConfig, LrSchedule, ParamState};
 pub use augment::{
     augment_sample, sample_rng, AugmentConfig, AugmentParams, AugmentedSample, ColorJitter, Crop,
@@ -30,7 +30,6 @@ pub use augment::{
 };
 pub use checkpoint::{Checkpoint, SaveWeights, CHECKPOINT_FORMAT};
 pub use log::{render_loss_curve, CsvLog};
-pub use resample::Resample;
 pub use safetensors_file::{canonical_header, write_safetensors};
 pub use select::{is_buffer, is_foundation_key, TrainableSet, VarRole, FOUNDATION_PREFIXES};
 pub use trainer::{StepReport, Trainer, TrainerConfig};

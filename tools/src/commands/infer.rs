@@ -6,7 +6,7 @@ use crate::infer::inputs::SparseOptions;
 use crate::infer::{run_infer, InferJob, InferOutput};
 use crate::io::calib::KittiCamera;
 use crate::predictor::{make_predictor, Method, PredictorOptions, Preset};
-use candle_dprompt::sampling::Intrinsics;
+use candle_dprompt::frame::Intrinsics;
 use std::path::PathBuf;
 
 /// Dense metric depth from an RGB image and sparse depth (or two folders of them).

@@ -20,7 +20,7 @@ use crate::error::{Error, Result};
 use crate::io::depth_png::{read_depth_png, read_u16_png, DepthEncoding};
 use crate::io::resize::{adjust_intrinsics, resize_depth_nearest, resize_rgb, scatter_depth};
 use crate::io::rgb::read_rgb;
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 use std::path::{Path, PathBuf};
 
 /// How the low-resolution depth is brought to the image size.

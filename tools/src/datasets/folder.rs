@@ -14,7 +14,7 @@ use crate::io::csv::read_points_csv;
 use crate::io::depth_png::{read_depth_png, DepthEncoding};
 use crate::io::npy::read_depth_npy;
 use crate::io::rgb::read_rgb;
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 use std::path::{Path, PathBuf};
 
 /// Reads depth in metres by extension: `.png` with `encoding`, `.npy` (float metres), `.csv`

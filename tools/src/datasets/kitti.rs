@@ -18,7 +18,7 @@ use crate::io::calib::{read_intrinsics_txt, KittiCalib, KittiCamera};
 use crate::io::depth_png::{read_depth_png, DepthEncoding};
 use crate::io::rgb::read_rgb;
 use crate::io::velodyne::{project_scan, read_velodyne_bin, PixelRounding};
-use candle_dprompt::sampling::Intrinsics;
+use candle_dprompt::frame::Intrinsics;
 use std::path::{Path, PathBuf};
 
 /// Which sparse input the train/val layout gives.

@@ -27,7 +27,7 @@ pub use sparse_source::{Protocol, SparseSource};
 
 use crate::error::{Error, Result};
 use crate::io::rgb::RgbImage;
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 
 /// One frame of a dataset.
 #[derive(Debug, Clone, PartialEq)]

@@ -11,7 +11,7 @@ use super::files::walk_files;
 use super::{out_of_range, Dataset, Sample};
 use crate::error::{Error, Result};
 use crate::io::rgb::RgbImage;
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 use hdf5_reader::{Datatype, Hdf5File};
 use std::path::{Path, PathBuf};
 

@@ -8,7 +8,7 @@ use crate::io::resize::{
     adjust_intrinsics, center_crop_offsets, crop_depth, resize_depth_bilinear,
     resize_depth_nearest, resize_rgb, resize_short_side,
 };
-use candle_dprompt::sampling::DepthMap;
+use candle_dprompt::frame::DepthMap;
 
 /// NYUv2 test input: the short side resized to `height` (240) and a centre crop of
 /// `crop_h` x `crop_w` (228 x 304). RGB and ground truth are resized bilinearly as

@@ -9,7 +9,8 @@
 
 use super::Sample;
 use crate::error::{Error, Result};
-use candle_dprompt::sampling::{DepthMap, LineRule, SparsePattern};
+use candle_dprompt::frame::DepthMap;
+use candle_dprompt::sampling::{LineRule, SparsePattern};
 
 /// One sampling step.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -12,7 +12,7 @@ use super::{out_of_range, Dataset, Sample};
 use crate::error::{Error, Result};
 use crate::io::depth_png::{read_depth_png, DepthEncoding};
 use crate::io::rgb::read_rgb;
-use candle_dprompt::sampling::Intrinsics;
+use candle_dprompt::frame::Intrinsics;
 use std::path::{Path, PathBuf};
 
 /// The benchmark's largest colour/depth time difference for a pair, seconds.

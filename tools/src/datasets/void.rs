@@ -13,7 +13,7 @@ use super::{out_of_range, Dataset, Sample};
 use crate::error::{Error, Result};
 use crate::io::calib::read_intrinsics_txt;
 use crate::io::depth_png::DepthEncoding;
-use candle_dprompt::sampling::Intrinsics;
+use candle_dprompt::frame::Intrinsics;
 use std::collections::BTreeSet;
 use std::path::Path;
 

@@ -14,18 +14,19 @@ use std::path::{Path, PathBuf};
 use candle_core::Device;
 use candle_dprompt::baseline::nearest_fill;
 use candle_dprompt::config::DepthPromptConfig;
+use candle_dprompt::frame::DepthMap;
 use candle_dprompt::metrics::{evaluate_all_metric_values, Metrics};
 use candle_dprompt::model::DepthPrompting;
-use candle_dprompt::sampling::{random_points, DepthMap};
+use candle_dprompt::sampling::random_points;
 use candle_dprompt::synthetic::SceneKind;
 use candle_nn::VarBuilder;
 
 use crate::finetune::args::SceneArg;
 use crate::finetune::data::{kind_name, synthetic_frame, DEMO_SEED_BASE};
 use crate::finetune::error::{FinetuneError, Result};
-use candle_dprompt::preset::{Preset, TINY_WORKING_SIZE};
 use crate::finetune::vars::load_model;
 use crate::io::rgb::{write_rgb_png, RgbImage};
+use candle_dprompt::preset::{Preset, TINY_WORKING_SIZE};
 
 /// The committed tiny weights, relative to the workspace root.
 pub const TINY_WEIGHTS: &str = "weights/tiny.safetensors";
@@ -123,11 +124,9 @@ fn score(name: &'static str, pred: &DepthMap, gt: &DepthMap) -> Result<MethodSco
 
 /// Runs the demo with the official builder on the tiny preset.
 pub fn run(args: &DemoArgs) -> Result<DemoReport> {
-    run_with(
-        args,
-        &Preset::Tiny.config(),
-        &|cfg, vb| DepthPrompting::new(cfg, vb),
-    )
+    run_with(args, &Preset::Tiny.config(), &|cfg, vb| {
+        DepthPrompting::new(cfg, vb)
+    })
 }
 
 /// Runs the demo on the model `build` makes of `cfg`.

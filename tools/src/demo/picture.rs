@@ -2,7 +2,7 @@
 //! scaled up by an integer factor (nearest) and colourised with the tools' colormap and
 //! legend. Sparse points are drawn as small squares so that they can be seen.
 
-use candle_dprompt::sampling::DepthMap;
+use candle_dprompt::frame::DepthMap;
 
 use crate::error::Result;
 use crate::io::colorize::{colorize_depth, legend_height, ColorizeOptions, LEGEND_BG};

@@ -12,11 +12,11 @@ use crate::datasets::Dataset;
 use crate::error::{Error, Result};
 use crate::predictor::{Predictor, Preset};
 use crate::progress::frames_bar;
+use candle_dprompt::frame::DepthMap;
 use candle_dprompt::metrics::{
     eval_metric2_values, evaluate_all_metric_values, EvalConfig, EvalCrop, MetricAccumulator,
     EVAL_MIN_DEPTH,
 };
-use candle_dprompt::sampling::DepthMap;
 use std::path::Path;
 
 /// What to evaluate.

@@ -9,7 +9,8 @@
 
 use candle_core::{Device, Tensor};
 use candle_dprompt::api::{IMAGENET_MEAN, IMAGENET_STD};
-use candle_dprompt::sampling::{Intrinsics, LineRule, SparsityAugment, LIDAR_LINES};
+use candle_dprompt::frame::Intrinsics;
+use candle_dprompt::sampling::{LineRule, SparsityAugment, LIDAR_LINES};
 use candle_dprompt::tuning::{augment_sample, sample_rng, AugmentConfig, AugmentParams};
 
 use super::data::TrainFrame;

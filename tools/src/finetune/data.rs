@@ -6,7 +6,7 @@
 
 use std::path::PathBuf;
 
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 use candle_dprompt::synthetic::{Lidar, Noise, SceneKind, SceneSpec};
 use candle_dprompt::tuning::Rgb;
 use rand::seq::SliceRandom;

@@ -11,7 +11,7 @@ use crate::io::depth_png::{read_depth_png, DepthEncoding};
 use crate::io::npy::read_depth_npy;
 use crate::io::rgb::{read_rgb, RgbImage};
 use crate::io::velodyne::{project_scan, read_velodyne_bin, PixelRounding};
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 use std::path::{Path, PathBuf};
 
 /// The sparse file types `infer` reads (by extension).

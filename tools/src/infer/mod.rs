@@ -10,7 +10,7 @@ pub mod outputs;
 use crate::error::Result;
 use crate::predictor::Predictor;
 use crate::progress::{frames_bar, steps_spinner};
-use candle_dprompt::sampling::Intrinsics;
+use candle_dprompt::frame::Intrinsics;
 use inputs::{pair_folders, read_input, SparseOptions};
 use outputs::{write_outputs, OutputOptions};
 use std::path::{Path, PathBuf};

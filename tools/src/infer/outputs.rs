@@ -10,7 +10,7 @@ use crate::io::npy::write_depth_npy;
 use crate::io::ply::{write_depth_ply, PlyFormat};
 use crate::io::rgb::RgbImage;
 use crate::predictor::Prediction;
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 use std::path::{Path, PathBuf};
 
 /// Which optional outputs to write.

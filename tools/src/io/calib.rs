@@ -3,7 +3,7 @@
 //! matrix text files (KITTI DC `intrinsics/*.txt`, VOID `K.txt`).
 
 use crate::error::{Error, Result};
-use candle_dprompt::sampling::Intrinsics;
+use candle_dprompt::frame::Intrinsics;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 

@@ -6,7 +6,7 @@ use crate::error::{Error, Result};
 use crate::io::colormap::Colormap;
 use crate::io::font::{draw_text, text_width, GLYPH_H};
 use crate::io::rgb::{write_rgb_png, RgbImage};
-use candle_dprompt::sampling::DepthMap;
+use candle_dprompt::frame::DepthMap;
 use std::path::Path;
 
 /// Colour of pixels without depth.

@@ -7,7 +7,7 @@
 //! kept. A depth of 0 is allowed and means "no measurement".
 
 use crate::error::{Error, Result};
-use candle_dprompt::sampling::DepthMap;
+use candle_dprompt::frame::DepthMap;
 use std::path::Path;
 
 /// Parses CSV text (see the module doc) into a `width` x `height` map; `path` names the

@@ -3,7 +3,7 @@
 //! into a [`DepthMap`] in metres and written back from one.
 
 use crate::error::{Error, Result};
-use candle_dprompt::sampling::DepthMap;
+use candle_dprompt::frame::DepthMap;
 use image::DynamicImage;
 use std::path::Path;
 

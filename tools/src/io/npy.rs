@@ -3,7 +3,7 @@
 //! writing go through `npyz`.
 
 use crate::error::{Error, Result};
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 use npyz::{DType, Order, TypeChar, WriterBuilder};
 use std::io::BufReader;
 use std::path::Path;

@@ -4,7 +4,7 @@
 
 use crate::error::{Error, Result};
 use crate::io::rgb::RgbImage;
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 use std::io::Write;
 use std::path::Path;
 

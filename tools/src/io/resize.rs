@@ -4,77 +4,16 @@
 //! low-resolution depth map's points into a larger image (ARKit's 256x192 LiDAR depth beside
 //! its 1920x1440 RGB).
 //!
-//! The bilinear filter follows PIL's `ImagingResample` (triangle filter, support scaled by
-//! the shrink factor, weights normalised per output pixel), computed in f32. PIL works on
-//! 8-bit images in fixed point with an 8-bit intermediate between the horizontal and the
-//! vertical pass, so RGB results can differ from PIL's by one grey level.
+//! The resampling itself is the library's port of PIL's (`candle_dprompt::frame::resample`:
+//! triangle filter, support scaled by the shrink factor, weights normalised per output pixel),
+//! the same one the training augmentation uses. PIL works on 8-bit images in fixed point with
+//! an 8-bit intermediate between the horizontal and the vertical pass, so RGB results can
+//! differ from PIL's by one grey level.
 
 use crate::error::{Error, Result};
 use crate::io::rgb::RgbImage;
-use candle_dprompt::sampling::{DepthMap, Intrinsics};
-
-/// Per output index: first input index and normalised weights (PIL's `precompute_coeffs`).
-fn bilinear_coeffs(in_size: usize, out_size: usize) -> Vec<(usize, Vec<f32>)> {
-    let scale = in_size as f64 / out_size as f64;
-    let filterscale = scale.max(1.0);
-    let support = filterscale; // bilinear support 1.0
-    (0..out_size)
-        .map(|xx| {
-            let center = (xx as f64 + 0.5) * scale;
-            let xmin = ((center - support + 0.5) as i64).max(0) as usize;
-            let xmax = ((center + support + 0.5) as i64).min(in_size as i64) as usize;
-            let mut w: Vec<f64> = (xmin..xmax)
-                .map(|x| {
-                    let t = (x as f64 - center + 0.5) / filterscale;
-                    (1.0 - t.abs()).max(0.0)
-                })
-                .collect();
-            let sum: f64 = w.iter().sum();
-            if sum > 0.0 {
-                w.iter_mut().for_each(|v| *v /= sum);
-            }
-            (xmin, w.into_iter().map(|v| v as f32).collect())
-        })
-        .collect()
-}
-
-/// Separable bilinear resize of `channels`-interleaved f32 planes.
-fn resize_planar(
-    src: &[f32],
-    w: usize,
-    h: usize,
-    channels: usize,
-    nw: usize,
-    nh: usize,
-) -> Vec<f32> {
-    let cx = bilinear_coeffs(w, nw);
-    let cy = bilinear_coeffs(h, nh);
-    let mut tmp = vec![0f32; nw * h * channels];
-    for y in 0..h {
-        for (xx, (x0, ws)) in cx.iter().enumerate() {
-            for c in 0..channels {
-                let mut acc = 0f32;
-                for (k, &wt) in ws.iter().enumerate() {
-                    acc += wt * src[(y * w + x0 + k) * channels + c];
-                }
-                tmp[(y * nw + xx) * channels + c] = acc;
-            }
-        }
-    }
-    let mut out = vec![0f32; nw * nh * channels];
-    for (yy, (y0, ws)) in cy.iter().enumerate() {
-        for x in 0..nw {
-            for c in 0..channels {
-                let mut acc = 0f32;
-                for (k, &wt) in ws.iter().enumerate() {
-                    acc += wt * tmp[((y0 + k) * nw + x) * channels + c];
-                }
-                out[(yy * nw + x) * channels + c] = acc;
-            }
-        }
-    }
-    out
-}
+use candle_dprompt::frame::resample::{resize, Resample};
+use candle_dprompt::frame::{DepthMap, Intrinsics};
 
 fn check_size(w: usize, h: usize) -> Result<()> {
     if w == 0 || h == 0 {
@@ -88,12 +27,19 @@ fn check_size(w: usize, h: usize) -> Result<()> {
 /// Bilinear (PIL-style, antialiased when shrinking) resize of an RGB image.
 pub fn resize_rgb(rgb: &RgbImage, width: usize, height: usize) -> Result<RgbImage> {
     check_size(width, height)?;
-    let src: Vec<f32> = rgb.data().iter().map(|&v| f32::from(v)).collect();
-    let out = resize_planar(&src, rgb.width(), rgb.height(), 3, width, height);
-    let data = out
-        .iter()
-        .map(|&v| v.round().clamp(0.0, 255.0) as u8)
-        .collect();
+    let (w, h) = (rgb.width(), rgb.height());
+    let mut data = vec![0u8; width * height * 3];
+    for c in 0..3 {
+        let plane: Vec<f32> = rgb.data()[c..]
+            .iter()
+            .step_by(3)
+            .map(|&v| f32::from(v))
+            .collect();
+        let out = resize(&plane, (w, h), (width, height), Resample::Bilinear)?;
+        for (i, v) in out.into_iter().enumerate() {
+            data[i * 3 + c] = v.round().clamp(0.0, 255.0) as u8;
+        }
+    }
     RgbImage::new(width, height, data)
 }
 
@@ -102,14 +48,8 @@ pub fn resize_rgb(rgb: &RgbImage, width: usize, height: usize) -> Result<RgbImag
 /// [`resize_depth_nearest`] on sparse ones.
 pub fn resize_depth_bilinear(depth: &DepthMap, width: usize, height: usize) -> Result<DepthMap> {
     check_size(width, height)?;
-    let out = resize_planar(
-        depth.data(),
-        depth.width(),
-        depth.height(),
-        1,
-        width,
-        height,
-    );
+    let size = (depth.width(), depth.height());
+    let out = resize(depth.data(), size, (width, height), Resample::Bilinear)?;
     let out = out.into_iter().map(|v| v.max(0.0)).collect();
     Ok(DepthMap::new(width, height, out)?)
 }
@@ -117,15 +57,8 @@ pub fn resize_depth_bilinear(depth: &DepthMap, width: usize, height: usize) -> R
 /// Nearest-neighbour resize (PIL's `NEAREST`: source index `floor((i + 0.5) * in / out)`).
 pub fn resize_depth_nearest(depth: &DepthMap, width: usize, height: usize) -> Result<DepthMap> {
     check_size(width, height)?;
-    let (w, h) = (depth.width(), depth.height());
-    let src_x: Vec<usize> = (0..width)
-        .map(|x| (((x as f64 + 0.5) * w as f64 / width as f64) as usize).min(w - 1))
-        .collect();
-    let mut out = Vec::with_capacity(width * height);
-    for y in 0..height {
-        let sy = (((y as f64 + 0.5) * h as f64 / height as f64) as usize).min(h - 1);
-        out.extend(src_x.iter().map(|&sx| depth.data()[sy * w + sx]));
-    }
+    let size = (depth.width(), depth.height());
+    let out = resize(depth.data(), size, (width, height), Resample::Nearest)?;
     Ok(DepthMap::new(width, height, out)?)
 }
 
@@ -220,19 +153,6 @@ pub fn adjust_intrinsics(
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn halving_averages_pairs_like_pil() {
-        // PIL bilinear 4 -> 2 (support 2): output 0 has centre 1.0 and taps x = 0, 1, 2 at
-        // t = -0.25, 0.25, 0.75, weights 0.75, 0.75, 0.25 before normalising (x = -1 is cut).
-        let c = bilinear_coeffs(4, 2);
-        assert_eq!(c[0].0, 0);
-        let w = &c[0].1;
-        assert_eq!(w.len(), 3);
-        assert!((w[0] - 0.75 / 1.75).abs() < 1e-6 && (w[2] - 0.25 / 1.75).abs() < 1e-6);
-        let sum: f32 = w.iter().sum();
-        assert!((sum - 1.0).abs() < 1e-6);
-    }
 
     #[test]
     fn constant_stays_constant_and_identity_is_exact() {

@@ -5,7 +5,7 @@
 
 use crate::error::{Error, Result};
 use crate::io::calib::KittiCalib;
-use candle_dprompt::sampling::DepthMap;
+use candle_dprompt::frame::DepthMap;
 use std::path::Path;
 
 /// One Velodyne return in the sensor frame (metres; x forward, y left, z up).

@@ -1,8 +1,9 @@
 //! Geometric resampling of one image plane as PIL does it under torchvision's PIL backend
 //! (`TF.hflip`, `TF.rotate`, `TF.resize` in data/nyu.py:89-106 and data/kittidc.py:100-125).
 //!
-//! A plane is row-major f32, `data[y * w + x]`, of exactly `w * h` values (the callers in
-//! [`super::augment`] guarantee it; these functions are crate-private for that reason). Rotation is PIL's `Image.rotate` (angle in
+//! A plane is row-major f32, `data[y * w + x]`, of exactly `w * h` values (the callers
+//! guarantee it: the training augmentation and the tools' resizers; so these functions are
+//! not public API). Rotation is PIL's `Image.rotate` (angle in
 //! degrees counter-clockwise, about the image centre `(w/2, h/2)`, same size, 0 outside):
 //! output pixel centres are mapped back into the source; nearest takes the source pixel the
 //! point falls in, so nearest never mixes values (sparse depth keeps its exact readings).
@@ -150,6 +151,29 @@ fn coeffs(in_size: usize, out_size: usize, resample: Resample) -> Vec<(usize, Ve
         .collect()
 }
 
+/// PIL's `Image.resize((new_w, new_h), resample)` of a `w` x `h` plane, checked: the plane
+/// must hold `w * h > 0` values and the target be non-empty.
+pub fn resize(
+    src: &[f32],
+    (w, h): (usize, usize),
+    (new_w, new_h): (usize, usize),
+    resample: Resample,
+) -> crate::Result<Vec<f32>> {
+    if w == 0 || h == 0 || src.len() != w * h {
+        return Err(crate::Error::InvalidConfig(format!(
+            "resize: a {w}x{h} (W x H) plane needs {} values, got {}",
+            w * h,
+            src.len()
+        )));
+    }
+    if new_w == 0 || new_h == 0 {
+        return Err(crate::Error::InvalidConfig(format!(
+            "resize target {new_w}x{new_h} (W x H) must be non-empty"
+        )));
+    }
+    Ok(resize_plane(src, w, h, new_w, new_h, resample))
+}
+
 /// PIL's `Image.resize((new_w, new_h), resample)`.
 pub(crate) fn resize_plane(
     src: &[f32],
@@ -204,6 +228,27 @@ pub(crate) fn resize_plane(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn halving_averages_pairs_like_pil() {
+        // PIL bilinear 4 -> 2 (support 2): output 0 has centre 1.0 and taps x = 0, 1, 2 at
+        // t = -0.25, 0.25, 0.75, weights 0.75, 0.75, 0.25 before normalising (x = -1 is cut).
+        let c = coeffs(4, 2, Resample::Bilinear);
+        assert_eq!(c[0].0, 0);
+        let w = &c[0].1;
+        assert_eq!(w.len(), 3);
+        assert!((w[0] - 0.75 / 1.75).abs() < 1e-12 && (w[2] - 0.25 / 1.75).abs() < 1e-12);
+        assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_checked_resize_refuses_bad_sizes() {
+        assert!(resize(&[1.0; 5], (3, 2), (2, 2), Resample::Bilinear).is_err());
+        assert!(resize(&[1.0; 6], (3, 2), (0, 2), Resample::Nearest).is_err());
+        assert!(resize(&[], (0, 0), (2, 2), Resample::Nearest).is_err());
+        let ok = resize(&[1.0; 6], (3, 2), (6, 4), Resample::Bicubic).expect("resize");
+        assert_eq!(ok.len(), 24);
+    }
 
     #[test]
     fn flip_rotate_resize_basics() {
