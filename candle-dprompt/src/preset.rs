@@ -185,7 +185,11 @@ mod tests {
     fn facts_agree_with_the_config_and_the_input_spec() {
         for p in Preset::ALL {
             let cfg = p.config();
-            let df = cfg.foundation.depthformer.as_ref().expect("a DepthFormer preset");
+            let df = cfg
+                .foundation
+                .depthformer
+                .as_ref()
+                .expect("a DepthFormer preset");
             assert_eq!(df.max_depth, p.max_depth(), "{p}");
         }
         assert_eq!(Preset::Tiny.input_spec().working_size, TINY_WORKING_SIZE);

@@ -24,6 +24,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_dprompt::config::DepthPromptConfig;
 use candle_dprompt::foundation::{Foundation, FoundationOutput};
 use candle_dprompt::model::DepthPrompting;
+use candle_dprompt::preset::{Preset, TINY_WORKING_SIZE};
 use candle_dprompt::sampling::{lidar_lines_with, LineRule, LIDAR_LINES};
 use candle_dprompt::synthetic::SceneKind;
 use candle_dprompt::tuning::AugmentConfig;
@@ -33,7 +34,6 @@ use dprompt_tests::workspace_root;
 use dprompt_tools::demo::{self, DemoArgs};
 use dprompt_tools::finetune::batch::{micro_batch, BatchRecipe, Sparsity};
 use dprompt_tools::finetune::data::{synthetic_frame, TrainFrame};
-use candle_dprompt::preset::{Preset, TINY_WORKING_SIZE};
 use dprompt_tools::finetune::{self, FinetuneArgs};
 use safetensors::SafeTensors;
 

@@ -226,9 +226,7 @@ fn sizes_that_are_not_multiples_of_32_give_the_reference_crops() {
 
 #[test]
 fn requested_variables_are_the_official_prompt_keys() {
-    let official = official_keys(|k| {
-        !dprompt_schema::is_foundation_key(k)
-    });
+    let official = official_keys(|k| !dprompt_schema::is_foundation_key(k));
     assert_eq!(official.len(), 226, "prompt rows of state_dict_nyu.tsv");
     let (vb, log) =
         RecordingBackend::var_builder(ProceduralWeights::fixtures(1001), DType::F32, &Device::Cpu);
@@ -274,9 +272,7 @@ fn requested_variables_are_the_official_prompt_keys() {
 
 #[test]
 fn trainable_vars_are_the_official_trainable_rows() {
-    let official = official_keys(|k| {
-        !dprompt_schema::is_foundation_key(k)
-    });
+    let official = official_keys(|k| !dprompt_schema::is_foundation_key(k));
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
     let branch = DepthPrompt::new(&DepthPromptConfig::nyu(), vb).expect("build");
@@ -309,15 +305,13 @@ fn trainable_vars_are_the_official_trainable_rows() {
 /// Every official prompt tensor, generated, in a plain map (the safetensors-like backend).
 fn official_tensors() -> HashMap<String, Tensor> {
     let w = ProceduralWeights::fixtures(1001);
-    official_keys(|k| {
-        !dprompt_schema::is_foundation_key(k)
-    })
-    .into_iter()
-    .map(|(k, (s, _))| {
-        let t = w.tensor(&k, &s, &Device::Cpu).expect("generate");
-        (k, t)
-    })
-    .collect()
+    official_keys(|k| !dprompt_schema::is_foundation_key(k))
+        .into_iter()
+        .map(|(k, (s, _))| {
+            let t = w.tensor(&k, &s, &Device::Cpu).expect("generate");
+            (k, t)
+        })
+        .collect()
 }
 
 #[test]
@@ -383,9 +377,7 @@ fn resnet34_initialiser_sets_conv2_to_conv5() {
     // layer1..layer4, plus stem, fc and num_batches_tracked entries.
     let w = ProceduralWeights::bare(42);
     let mut state = HashMap::new();
-    for (k, (s, _)) in official_keys(|k| {
-        !dprompt_schema::is_foundation_key(k)
-    }) {
+    for (k, (s, _)) in official_keys(|k| !dprompt_schema::is_foundation_key(k)) {
         if let Some(rk) = candle_dprompt::prompt::resnet_init::resnet_key(&k) {
             state.insert(rk.clone(), w.tensor(&rk, &s, &dev).expect("gen"));
         }

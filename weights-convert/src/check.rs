@@ -15,7 +15,9 @@ pub fn model_prefixes() -> Vec<&'static str> {
 
 /// An official model name (`nyu` or `kitti`), or an error listing them.
 pub fn official_model(name: &str) -> Option<&'static str> {
-    dprompt_schema::OFFICIAL_MODELS.into_iter().find(|m| *m == name)
+    dprompt_schema::OFFICIAL_MODELS
+        .into_iter()
+        .find(|m| *m == name)
 }
 
 /// The official rows a conversion of `kind` should produce: all of them for the whole model

@@ -8,10 +8,10 @@ use candle_dprompt::tuning::{AdamConfig, LrSchedule, TrainableSet, TrainerConfig
 use super::batch::Sparsity;
 use super::data::DataSource;
 use super::error::{FinetuneError, Result};
-use candle_dprompt::Preset;
 use super::vars::InitFrom;
 use crate::datasets::kind::DatasetKind;
 use crate::io::depth_png::DepthEncoding;
+use candle_dprompt::Preset;
 
 /// The synthetic scene families (`--synthetic`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
