@@ -64,9 +64,10 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Bench(args) => bench::run(&args),
         Command::Infer(args) => {
-            let outs = exit_on(commands::infer::run(&args))
+            let summary = exit_on(commands::infer::run(&args))
                 .with_context(|| format!("dprompt infer --rgb {}", args.rgb.display()))?;
-            for o in &outs {
+            let run = &summary.run;
+            for o in &run.outputs {
                 println!(
                     "{}: {}x{}, {} sparse points -> depth {:.3}..{:.3} m, {} files in {}",
                     o.stem,
@@ -79,31 +80,79 @@ fn main() -> anyhow::Result<()> {
                     args.out.display()
                 );
             }
-            Ok(())
-        }
-        Command::Eval(args) => {
-            let report = exit_on(commands::eval::run(&args)).with_context(|| {
-                let raw_root = args
-                    .raw_root
-                    .as_ref()
-                    .map(|r| format!(" --raw-root {}", r.display()))
-                    .unwrap_or_default();
-                format!(
-                    "dprompt eval --dataset {} --root {}{raw_root}",
-                    args.dataset.name(),
-                    args.root.display()
-                )
-            })?;
-            print!("{}", report.tables());
-            if let Some(dir) = &args.out {
+            if args.rgb.is_dir() {
+                let shard = match args.shard.filter(|s| !s.is_whole()) {
+                    Some(s) => format!(
+                        " (shard {s}: {} of {} pairs)",
+                        run.outputs.len(),
+                        run.pairs_total
+                    ),
+                    None => String::new(),
+                };
                 println!(
-                    "wrote {} and {}",
-                    dir.join("eval.json").display(),
-                    dir.join("eval.csv").display()
+                    "{}{shard}; predictor built once in {:.1} s",
+                    run.throughput.describe(),
+                    summary.load.as_secs_f64()
                 );
             }
             Ok(())
         }
+        Command::Eval(args) => match &args.command {
+            Some(commands::eval::EvalCommand::Merge(m)) => {
+                let summary = exit_on(commands::eval::merge(m)).with_context(|| {
+                    let dirs: Vec<String> =
+                        m.shards.iter().map(|d| d.display().to_string()).collect();
+                    format!("dprompt eval merge {}", dirs.join(" "))
+                })?;
+                print!("{}", summary.report.tables());
+                let shards: Vec<String> = summary.shards.iter().map(|s| s.to_string()).collect();
+                println!(
+                    "merged {} frames of shards {}; wrote {} and {}",
+                    summary.report.frames,
+                    shards.join(", "),
+                    m.out.join("eval.json").display(),
+                    m.out.join("eval.csv").display()
+                );
+                Ok(())
+            }
+            None => {
+                let summary = exit_on(commands::eval::run(&args)).with_context(|| {
+                    let raw_root = args
+                        .raw_root
+                        .as_ref()
+                        .map(|r| format!(" --raw-root {}", r.display()))
+                        .unwrap_or_default();
+                    format!(
+                        "dprompt eval --dataset {} --root {}{raw_root}",
+                        args.dataset.map_or("?", |d| d.name()),
+                        args.root
+                            .as_deref()
+                            .map_or("?".into(), |r| r.display().to_string())
+                    )
+                })?;
+                let outcome = &summary.outcome;
+                print!("{}", outcome.report.tables());
+                let resumed = match (&args.out, outcome.resumed) {
+                    (Some(dir), n) if n > 0 => {
+                        format!(", {n} finished earlier (records in {})", dir.display())
+                    }
+                    _ => String::new(),
+                };
+                println!(
+                    "{}{resumed}; predictors built once in {:.1} s",
+                    outcome.throughput.describe(),
+                    summary.load.as_secs_f64()
+                );
+                if let Some(dir) = &args.out {
+                    println!(
+                        "wrote {} and {}",
+                        dir.join("eval.json").display(),
+                        dir.join("eval.csv").display()
+                    );
+                }
+                Ok(())
+            }
+        },
         Command::Finetune(args) => {
             let r = dprompt_tools::finetune::run(&args)
                 .with_context(|| format!("dprompt finetune --out {}", args.out.display()))?;
@@ -146,5 +195,6 @@ fn exit_on<T>(r: Result<T, CommandError>) -> anyhow::Result<T> {
             std::process::exit(e.exit_code());
         }
         Err(CommandError::Failed(e)) => Err(e.into()),
+        Err(e @ CommandError::EvalRun(_)) => Err(e.into()),
     }
 }

@@ -1,31 +1,54 @@
-//! `dprompt eval`: arguments and the run (open, plan the settings, build the predictors, run,
-//! write JSON and CSV).
+//! `dprompt eval`: arguments and the run (open, plan the settings, build the predictors, run
+//! into the output folder or in memory, write JSON and CSV), and `dprompt eval merge` (the
+//! shards' folders into the whole set's report).
+//!
+//! `eval` is a command with flags and one optional subcommand, `merge`: clap's
+//! `subcommand_negates_reqs` lifts `--dataset` and `--root` for `eval merge`, and
+//! `args_conflicts_with_subcommands` keeps the two apart, so `dprompt eval --dataset ...`
+//! reads as before.
 
 use super::CommandError;
 use crate::datasets::kitti::KittiSparse;
 use crate::datasets::kitti_train_val::{KittiCameras, KittiSplit, KittiTrainVal};
 use crate::error::Error;
 use crate::eval::output::write_report;
+use crate::eval::prefetch::timed;
 use crate::eval::protocol::{
     DefaultSparsity, EvalDataset, OpenOptions, DEFAULT_LINES, DEFAULT_SAMPLES,
 };
-use crate::eval::runner::select_frames;
+use crate::eval::run_dir::{merge as merge_dirs, WeightsId};
+use crate::eval::runner::{report_from_records, report_header, select_frames};
 use crate::eval::settings::parse_counts;
-use crate::eval::{run_eval, EvalPlan, EvalReport, PointPattern, RangeBias, Setting, Sparsity};
+use crate::eval::shard::parse_shard;
+use crate::eval::{
+    run_eval_in_memory, run_eval_into, EvalOutcome, EvalPlan, EvalReport, PointPattern, RangeBias,
+    RunManifest, RunOptions, RunPlaces, RunSettings, Setting, Shard, Sparsity,
+};
 use crate::io::velodyne::PixelRounding;
 use crate::predictor::{make_predictors, Method, Predictor, PredictorOptions, Preset};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// The test hook that pauses a run after N records (see [`RunOptions`]).
+pub const PAUSE_ENV: &str = "DPROMPT_TEST_PAUSE_AFTER_FRAMES";
 
 /// Evaluate methods on a dataset with the paper's test protocols.
 #[derive(Debug, Clone, clap::Args)]
+#[command(
+    args_conflicts_with_subcommands = true,
+    subcommand_negates_reqs = true,
+    disable_help_subcommand = true
+)]
 pub struct EvalArgs {
+    #[command(subcommand)]
+    pub command: Option<EvalCommand>,
     /// Dataset layout of --root.
-    #[arg(long, value_enum)]
-    pub dataset: EvalDataset,
+    #[arg(long, value_enum, required = true)]
+    pub dataset: Option<EvalDataset>,
     /// Dataset root folder (or one .h5 file for nyu; for kitti with --raw-root, the folder
     /// holding <split>/<drive>/proj_depth/ or data_depth_velodyne/ and data_depth_annotated/).
-    #[arg(long)]
-    pub root: PathBuf,
+    #[arg(long, required = true)]
+    pub root: Option<PathBuf>,
     /// KITTI raw data root (<date>/<drive>/image_0X/data/, <date>/calib_cam_to_cam.txt): reads
     /// --dataset kitti in its train/val layout, RGB and K from here.
     #[arg(long)]
@@ -81,12 +104,55 @@ pub struct EvalArgs {
     /// Units per metre of the folder dataset's 16-bit PNGs (KITTI 256, NYU/ARKit 1000, TUM 5000).
     #[arg(long, default_value_t = 1000.0)]
     pub depth_scale: f32,
-    /// Folder for eval.json and eval.csv.
+    /// Output folder: eval.json, eval.csv, and a record per finished frame (frames/), so that
+    /// the same command run again continues an interrupted run (docs/evaluation.md).
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Evaluate shard K of N only (0 <= K < N): the frames at positions i with i mod N == K
+    /// of the list after --split and --limit. Needs --out; `dprompt eval merge` joins the
+    /// shards' folders into the whole set's report.
+    #[arg(long, value_name = "K/N", value_parser = parse_shard)]
+    pub shard: Option<Shard>,
     /// Hide the progress display (bar, spinners).
     #[arg(long)]
     pub quiet: bool,
+}
+
+/// The subcommands of `dprompt eval`.
+#[derive(Debug, Clone, clap::Subcommand)]
+pub enum EvalCommand {
+    /// Merge the output folders of a sharded evaluation into the whole set's report.
+    ///
+    /// The folders are those of `dprompt eval --shard K/N --out DIR`; the merge prints the
+    /// table and writes eval.json and eval.csv, the same as one unsharded run's. Shards of
+    /// other settings, and frames missing or given twice, are refused with their names.
+    Merge(EvalMergeArgs),
+}
+
+/// `dprompt eval merge`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalMergeArgs {
+    /// The shards' --out folders, in any order.
+    #[arg(required = true, value_name = "SHARD_DIR")]
+    pub shards: Vec<PathBuf>,
+    /// Folder for the merged eval.json and eval.csv (not one of the shards').
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+impl EvalArgs {
+    /// `--dataset` (clap requires it without a subcommand).
+    pub fn dataset(&self) -> Result<EvalDataset, Error> {
+        self.dataset
+            .ok_or_else(|| Error::InvalidArgument("dprompt eval needs --dataset".into()))
+    }
+
+    /// `--root` (clap requires it without a subcommand).
+    pub fn root(&self) -> Result<&Path, Error> {
+        self.root
+            .as_deref()
+            .ok_or_else(|| Error::InvalidArgument("dprompt eval needs --root".into()))
+    }
 }
 
 /// The methods of `--compare`, in table order.
@@ -118,7 +184,7 @@ pub fn kitti_train_val(args: &EvalArgs) -> Result<Option<KittiTrainVal>, Error> 
         };
     };
     Ok(Some(KittiTrainVal {
-        depth_root: args.root.clone(),
+        depth_root: args.root()?.to_path_buf(),
         raw_root: raw_root.clone(),
         split: args.kitti_split.unwrap_or(KittiSplit::Val),
         cameras: args.kitti_cameras.unwrap_or(KittiCameras::Both),
@@ -181,9 +247,34 @@ pub fn plan_settings(args: &EvalArgs, default: DefaultSparsity) -> Result<Vec<Se
         .collect())
 }
 
-/// Runs `dprompt eval`; writes eval.json and eval.csv when --out is given.
-pub fn run(args: &EvalArgs) -> Result<EvalReport, CommandError> {
-    let preset = args.preset.unwrap_or(args.dataset.default_preset());
+/// The clap name of a value (`val`, `image02`, `velodyne-raw`).
+fn value_name<T: clap::ValueEnum>(v: &T) -> String {
+    v.to_possible_value()
+        .map(|p| p.get_name().to_string())
+        .unwrap_or_default()
+}
+
+/// What `dprompt eval` did.
+#[derive(Debug, Clone)]
+pub struct EvalSummary {
+    pub outcome: EvalOutcome,
+    /// Building the predictors (loading the checkpoint once).
+    pub load: Duration,
+}
+
+/// Runs `dprompt eval` (or `eval merge`, see [`merge`]). With --out, into that folder
+/// (continuing a run of the same settings there) and writes eval.json and eval.csv.
+pub fn run(args: &EvalArgs) -> Result<EvalSummary, CommandError> {
+    let dataset = args.dataset()?;
+    let root = args.root()?;
+    let shard = args.shard.unwrap_or_default();
+    if !shard.is_whole() && args.out.is_none() {
+        return Err(Error::InvalidArgument(format!(
+            "--shard {shard} needs --out DIR: the shard's records go there for `dprompt eval merge`"
+        ))
+        .into());
+    }
+    let preset = args.preset.unwrap_or(dataset.default_preset());
     // Build the predictors first, so a method that cannot run says so before any data is read.
     let mut methods = if args.compare {
         COMPARED.to_vec()
@@ -198,28 +289,88 @@ pub fn run(args: &EvalArgs) -> Result<EvalReport, CommandError> {
         weights: args.weights.clone(),
         progress: !args.quiet,
     };
-    let predictors: Vec<Box<dyn Predictor>> = make_predictors(&methods, &opts)?;
+    let (predictors, load) = timed(|| make_predictors(&methods, &opts));
+    let predictors: Vec<Box<dyn Predictor>> = predictors?;
     let open = OpenOptions {
         folder_scale: args.depth_scale,
         kitti_train_val: kitti_train_val(args)?,
     };
-    let ds = args.dataset.open(&args.root, &open)?;
+    let ds = dataset.open(root, &open)?;
     let frames = select_frames(ds.as_ref(), args.split.as_deref(), args.limit)?;
-    let ships_sparse = match (args.dataset, frames.first()) {
+    let ships_sparse = match (dataset, frames.first()) {
         (EvalDataset::Folder, Some(&first)) => ds.load(first)?.sparse.is_some(),
         _ => false,
     };
-    let settings = plan_settings(args, args.dataset.default_sparsity(ships_sparse))?;
+    let settings = plan_settings(args, dataset.default_sparsity(ships_sparse))?;
     let plan = EvalPlan {
-        dataset: args.dataset,
+        dataset,
         preset,
         settings,
         frames,
         seed: args.seed,
     };
-    let report = run_eval(ds.as_ref(), &plan, &predictors, !args.quiet)?;
-    if let Some(dir) = &args.out {
-        write_report(dir, &report)?;
-    }
-    Ok(report)
+    let Some(dir) = &args.out else {
+        let outcome = run_eval_in_memory(ds.as_ref(), &plan, &predictors, !args.quiet)?;
+        return Ok(EvalSummary { outcome, load });
+    };
+    let weights = match (&args.weights, methods.iter().any(|m| m.needs_weights())) {
+        (Some(w), true) => Some(WeightsId::of_file(w)?),
+        _ => None,
+    };
+    let run_settings = RunSettings {
+        header: report_header(ds.as_ref(), &plan, &predictors),
+        kitti_train_val: args.raw_root.as_ref().map(|_| {
+            format!(
+                "split {}, cameras {}, sparse {}",
+                value_name(&args.kitti_split.unwrap_or(KittiSplit::Val)),
+                value_name(&args.kitti_cameras.unwrap_or(KittiCameras::Both)),
+                value_name(&args.kitti_sparse.unwrap_or(KittiSparseInput::VelodyneRaw))
+            )
+        }),
+        depth_scale: (dataset == EvalDataset::Folder).then_some(args.depth_scale),
+        limit: args.limit,
+        weights,
+        frames: plan
+            .frames
+            .iter()
+            .map(|&i| ds.id(i))
+            .collect::<Result<_, _>>()?,
+    };
+    let places = RunPlaces {
+        root: RunPlaces::place(root),
+        raw_root: args.raw_root.as_deref().map(RunPlaces::place),
+        split: args.split.as_deref().map(RunPlaces::place),
+        weights: args.weights.as_deref().map(RunPlaces::place),
+    };
+    let run_opts = RunOptions {
+        progress: !args.quiet,
+        pause_after_records: std::env::var(PAUSE_ENV)
+            .ok()
+            .and_then(|v| v.trim().parse().ok()),
+    };
+    let manifest = RunManifest::new(run_settings, places, shard);
+    let outcome = run_eval_into(ds.as_ref(), &plan, &predictors, dir, manifest, &run_opts)?;
+    write_report(dir, &outcome.report)?;
+    Ok(EvalSummary { outcome, load })
+}
+
+/// What `dprompt eval merge` did.
+#[derive(Debug, Clone)]
+pub struct MergeSummary {
+    /// The whole set's report.
+    pub report: EvalReport,
+    /// The shards merged, in the order given.
+    pub shards: Vec<Shard>,
+}
+
+/// Runs `dprompt eval merge`: the shards' records, checked, into the whole set's report,
+/// written to `--out` as eval.json and eval.csv.
+pub fn merge(args: &EvalMergeArgs) -> Result<MergeSummary, CommandError> {
+    let merged = merge_dirs(&args.shards, Some(&args.out))?;
+    let report = report_from_records(&merged.manifest.run.header, &merged.records, None)?;
+    write_report(&args.out, &report)?;
+    Ok(MergeSummary {
+        report,
+        shards: merged.shards,
+    })
 }

@@ -2,8 +2,10 @@
 
 use super::CommandError;
 use crate::error::Error;
+use crate::eval::prefetch::timed;
+use crate::eval::shard::{parse_shard, Shard};
 use crate::infer::inputs::SparseOptions;
-use crate::infer::{run_infer, InferJob, InferOutput};
+use crate::infer::{run_infer, InferJob, InferRun};
 use crate::io::calib::KittiCamera;
 use crate::predictor::{make_predictor, Method, PredictorOptions, Preset};
 use candle_dprompt::frame::Intrinsics;
@@ -62,6 +64,10 @@ pub struct InferArgs {
     /// Also write the aligned foundation prediction (model only).
     #[arg(long)]
     pub save_foundation: bool,
+    /// For a folder, run shard K of N only (0 <= K < N): the pairs at positions i with
+    /// i mod N == K of the stem-sorted list, so N processes share a folder.
+    #[arg(long, value_name = "K/N", value_parser = parse_shard)]
+    pub shard: Option<Shard>,
     /// Hide the progress display (bar, spinners).
     #[arg(long)]
     pub quiet: bool,
@@ -78,16 +84,27 @@ pub fn flag_intrinsics(args: &InferArgs) -> Result<Option<Intrinsics>, Error> {
     }
 }
 
+/// What `dprompt infer` did.
+#[derive(Debug, Clone)]
+pub struct InferSummary {
+    pub run: InferRun,
+    /// Building the predictor (loading the checkpoint once).
+    pub load: std::time::Duration,
+}
+
 /// Runs `dprompt infer`.
-pub fn run(args: &InferArgs) -> Result<Vec<InferOutput>, CommandError> {
-    let predictor = make_predictor(
-        args.method,
-        &PredictorOptions {
-            preset: args.preset,
-            weights: args.weights.clone(),
-            progress: !args.quiet,
-        },
-    )?;
+pub fn run(args: &InferArgs) -> Result<InferSummary, CommandError> {
+    let (predictor, load) = timed(|| {
+        make_predictor(
+            args.method,
+            &PredictorOptions {
+                preset: args.preset,
+                weights: args.weights.clone(),
+                progress: !args.quiet,
+            },
+        )
+    });
+    let predictor = predictor?;
     let depth_scale = args.depth_scale.unwrap_or(args.preset.depth_scale());
     if !(depth_scale.is_finite() && depth_scale > 0.0) {
         return Err(Error::InvalidArgument(format!(
@@ -112,6 +129,8 @@ pub fn run(args: &InferArgs) -> Result<Vec<InferOutput>, CommandError> {
         intrinsics: flag_intrinsics(args)?,
         save_confidence: args.save_confidence,
         save_foundation: args.save_foundation,
+        shard: args.shard.unwrap_or_default(),
     };
-    Ok(run_infer(&job, predictor.as_ref(), !args.quiet)?)
+    let run = run_infer(&job, predictor.as_ref(), !args.quiet)?;
+    Ok(InferSummary { run, load })
 }

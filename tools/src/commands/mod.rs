@@ -18,6 +18,10 @@ pub enum CommandError {
     /// Anything else (bad input, I/O): exit status 1.
     #[error(transparent)]
     Failed(#[from] Error),
+    /// An evaluation's output folder cannot be continued or merged (other settings, frames
+    /// missing or given twice): exit status 1.
+    #[error(transparent)]
+    EvalRun(#[from] crate::eval::RunDirError),
 }
 
 impl CommandError {
@@ -25,7 +29,7 @@ impl CommandError {
     pub fn exit_code(&self) -> i32 {
         match self {
             CommandError::Unavailable { .. } => 2,
-            CommandError::Failed(_) => 1,
+            CommandError::Failed(_) | CommandError::EvalRun(_) => 1,
         }
     }
 }

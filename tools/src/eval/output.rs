@@ -3,6 +3,7 @@
 
 use super::report::{EvalReport, MetricValues};
 use crate::error::{Error, Result};
+use crate::io::atomic::write_atomic;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -44,12 +45,13 @@ pub fn to_csv(report: &EvalReport) -> String {
     out
 }
 
-/// Writes `eval.json` and `eval.csv` into `dir` (created); returns both paths.
+/// Writes `eval.json` and `eval.csv` into `dir` (created), each atomically (a reader never
+/// sees half a file); returns both paths.
 pub fn write_report(dir: &Path, report: &EvalReport) -> Result<(PathBuf, PathBuf)> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let json = dir.join("eval.json");
     let csv = dir.join("eval.csv");
-    std::fs::write(&json, to_json(report)?).map_err(|e| Error::io(&json, e))?;
-    std::fs::write(&csv, to_csv(report)).map_err(|e| Error::io(&csv, e))?;
+    write_atomic(&json, to_json(report)?.as_bytes())?;
+    write_atomic(&csv, to_csv(report).as_bytes())?;
     Ok((json, csv))
 }

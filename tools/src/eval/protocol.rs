@@ -15,12 +15,17 @@
 //! - A generic folder (`folder`): no transform; the shipped `sparse/` when present, else N
 //!   points of `gt/`.
 
+use super::runner::SharedDataset;
 use crate::datasets::arkit::{Arkit, ArkitOptions, Registration};
-use crate::datasets::kind::DatasetKind;
+use crate::datasets::folder::{FolderDataset, FolderOptions};
 use crate::datasets::kitti::KittiDc;
 use crate::datasets::kitti_train_val::KittiTrainVal;
+use crate::datasets::nyu_h5::NyuH5;
 use crate::datasets::preprocess::nyu_test_input;
-use crate::datasets::{Dataset, Sample};
+use crate::datasets::sunrgbd::SunRgbd;
+use crate::datasets::tum::TumRgbd;
+use crate::datasets::void::VoidDataset;
+use crate::datasets::Sample;
 use crate::error::{Error, Result};
 use crate::io::depth_png::DepthEncoding;
 use crate::predictor::Preset;
@@ -126,15 +131,16 @@ impl EvalDataset {
     }
 
     /// Opens `root` as `opts` says. The train/val layout is KITTI's alone: other datasets
-    /// refuse it.
-    pub fn open(self, root: &Path, opts: &OpenOptions) -> Result<Box<dyn Dataset>> {
+    /// refuse it. The reader is shared with `dprompt eval`'s reader thread, hence `Send +
+    /// Sync` (each reader holds paths and options only).
+    pub fn open(self, root: &Path, opts: &OpenOptions) -> Result<Box<SharedDataset>> {
         match (self, &opts.kitti_train_val) {
             (EvalDataset::Kitti, Some(layout)) => {
                 return Ok(Box::new(KittiDc::open_train_val(layout)?))
             }
             (EvalDataset::Kitti, None) => {
                 return KittiDc::open_val_selection(root)
-                    .map(|ds| Box::new(ds) as Box<dyn Dataset>)
+                    .map(|ds| Box::new(ds) as Box<SharedDataset>)
                     .map_err(|e| kitti_hint(root, e))
             }
             (_, Some(_)) => {
@@ -145,28 +151,31 @@ impl EvalDataset {
             }
             (_, None) => {}
         }
-        let kind = match self {
-            EvalDataset::Nyu => DatasetKind::NyuH5,
-            EvalDataset::Kitti => DatasetKind::KittiVal,
-            EvalDataset::Void => DatasetKind::Void,
-            EvalDataset::Sunrgbd => DatasetKind::SunRgbd,
-            EvalDataset::Tum => DatasetKind::Tum,
+        // The readers of `DatasetKind::open`, whose box is not `Send + Sync`.
+        Ok(match self {
+            EvalDataset::Nyu => Box::new(NyuH5::open(root)?),
+            EvalDataset::Kitti => Box::new(KittiDc::open_val_selection(root)?),
+            EvalDataset::Void => Box::new(VoidDataset::open(root)?),
+            EvalDataset::Sunrgbd => Box::new(SunRgbd::open(root)?),
+            EvalDataset::Tum => Box::new(TumRgbd::open(root)?),
             EvalDataset::Arkit => {
                 let opts = ArkitOptions {
                     size: Some((304, 228)),
                     registration: Registration::UpsampleNearest,
                     min_confidence: None,
                 };
-                return Ok(Box::new(Arkit::open(root, opts)?));
+                Box::new(Arkit::open(root, opts)?)
             }
-            EvalDataset::Folder => DatasetKind::Folder,
-        };
-        kind.open(
-            root,
-            DepthEncoding::Scaled {
-                units_per_metre: opts.folder_scale,
-            },
-        )
+            EvalDataset::Folder => Box::new(FolderDataset::open(
+                root,
+                FolderOptions {
+                    encoding: DepthEncoding::Scaled {
+                        units_per_metre: opts.folder_scale,
+                    },
+                    intrinsics: None,
+                },
+            )?),
+        })
     }
 
     /// The test-time transform of one loaded sample.

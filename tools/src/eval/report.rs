@@ -61,8 +61,34 @@ pub struct SettingReport {
     pub results: Vec<MethodResult>,
 }
 
+/// What a report says about the run besides its results: the dataset, the metric mask, the
+/// seed, the methods and the settings (also the compared part of a run's `eval-run.json`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ReportHeader {
+    /// `--dataset`.
+    pub dataset: String,
+    /// The reader's name.
+    pub reader: String,
+    pub preset: String,
+    /// The metric mask: `min_depth < gt < max_depth` (strict), metres.
+    pub min_depth: f64,
+    pub max_depth: f64,
+    pub seed: u64,
+    pub methods: Vec<String>,
+    pub settings: Vec<Setting>,
+}
+
+/// The shard a partial report covers (`--shard K/N` with N > 1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct ShardReport {
+    pub index: usize,
+    pub count: usize,
+    /// Frames of the whole evaluation (every shard).
+    pub frames_total: usize,
+}
+
 /// Everything one `dprompt eval` measured. Holds no timing and no path, so the same
-/// inputs and seed give the same JSON.
+/// inputs and seed give the same JSON; a merge of shards gives the JSON of one unsharded run.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct EvalReport {
     /// `--dataset`.
@@ -74,25 +100,35 @@ pub struct EvalReport {
     pub min_depth: f64,
     pub max_depth: f64,
     pub seed: u64,
-    /// Frames evaluated (after `--split` and `--limit`).
+    /// Frames evaluated (after `--split` and `--limit`; of a partial result, its shard's).
     pub frames: usize,
     /// Size (W, H) of the first frame after the test transform.
     pub frame_size: (usize, usize),
     pub methods: Vec<String>,
     pub settings: Vec<SettingReport>,
+    /// The shard of a partial result; absent for the whole set (unsharded, or merged).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub shard: Option<ShardReport>,
 }
 
 impl EvalReport {
     /// One table per setting, methods as rows.
     pub fn tables(&self) -> String {
         let mut out = String::new();
+        let frames = match &self.shard {
+            Some(sh) => format!(
+                "shard {}/{}: {} of {} frames",
+                sh.index, sh.count, self.frames, sh.frames_total
+            ),
+            None => format!("{} frames", self.frames),
+        };
         for s in &self.settings {
             let _ = writeln!(
                 out,
-                "== {} | {} | {} frames at {}x{} | mask {} < gt < {} m",
+                "== {} | {} | {} at {}x{} | mask {} < gt < {} m",
                 self.reader,
                 s.label,
-                self.frames,
+                frames,
                 self.frame_size.0,
                 self.frame_size.1,
                 self.min_depth as f32,

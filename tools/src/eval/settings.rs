@@ -15,7 +15,9 @@ use crate::error::{Error, Result};
 use candle_dprompt::sampling::LineRule;
 
 /// How N points are placed (`--pattern`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum PointPattern {
     /// N pixels drawn uniformly without replacement under the seed (the reference).
@@ -25,12 +27,19 @@ pub enum PointPattern {
 }
 
 /// A depth range the sparse input is cut to before sampling (`--range`).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RangeBias {
     /// Metres, inclusive.
     pub min: f32,
-    /// Metres, inclusive; infinite for "over".
+    /// Metres, inclusive; infinite for "over" (JSON `null`, which JSON has for no infinity).
+    #[serde(deserialize_with = "max_or_infinity")]
     pub max: f32,
+}
+
+/// Reads back [`RangeBias::max`]: serde_json writes an infinite f32 as `null`.
+fn max_or_infinity<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<f32, D::Error> {
+    use serde::Deserialize as _;
+    Ok(Option::<f32>::deserialize(d)?.unwrap_or(f32::INFINITY))
 }
 
 impl RangeBias {
@@ -82,7 +91,7 @@ impl RangeBias {
 }
 
 /// How much sparse input a setting gives.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase", tag = "kind", content = "count")]
 pub enum Sparsity {
     /// The dataset's own sparse input as it ships (VOID, SUN RGB-D raw depth, a folder's
@@ -95,7 +104,7 @@ pub enum Sparsity {
 }
 
 /// One row of the evaluation: a sparsity, pattern, range and seed.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Setting {
     pub sparsity: Sparsity,
     /// Used by [`Sparsity::Points`].
@@ -199,6 +208,34 @@ mod tests {
         assert_eq!(RangeBias::parse("2.5-inf")?.max, f32::INFINITY);
         for bad in ["3", "5-2", "a-b", "-1-3"] {
             assert!(RangeBias::parse(bad).is_err(), "{bad}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn settings_read_back_from_json_infinite_ranges_included() -> Result<()> {
+        for range in [
+            None,
+            Some(RangeBias::parse("0-3")?),
+            Some(RangeBias::parse("over30")?),
+        ] {
+            for sparsity in [
+                Sparsity::Shipped,
+                Sparsity::Points(500),
+                Sparsity::Lines(16),
+            ] {
+                let s = Setting {
+                    sparsity,
+                    pattern: PointPattern::Grid,
+                    range,
+                    seed: 77,
+                };
+                let json =
+                    serde_json::to_string(&s).map_err(|e| Error::InvalidArgument(e.to_string()))?;
+                let back: Setting = serde_json::from_str(&json)
+                    .map_err(|e| Error::InvalidArgument(format!("{json}: {e}")))?;
+                assert_eq!(back, s, "{json}");
+            }
         }
         Ok(())
     }

@@ -3,17 +3,26 @@
 //!
 //! Files: [`inputs`] (reading and checking the pair, pairing folders by stem), [`outputs`]
 //! (writing one prediction).
+//!
+//! A folder runs as a pipeline of three threads: a reader decodes the next pairs (a queue of
+//! [`READ_AHEAD`]) while the predictor runs on the calling thread, and a writer encodes the
+//! finished predictions (PNG, `.npy`, colourised PNG) behind it, so the predictor waits for
+//! neither. `--shard K/N` keeps the pairs at positions `i mod N == K` of the stem-sorted list.
 
 pub mod inputs;
 pub mod outputs;
 
-use crate::error::Result;
-use crate::predictor::Predictor;
+use crate::error::{Error, Result};
+use crate::eval::prefetch::{read_ahead, Throughput, READ_AHEAD};
+use crate::eval::shard::Shard;
+use crate::predictor::{Prediction, Predictor};
 use crate::progress::{frames_bar, steps_spinner};
 use candle_dprompt::frame::Intrinsics;
-use inputs::{pair_folders, read_input, SparseOptions};
+use indicatif::ProgressBar;
+use inputs::{pair_folders, read_input, InferInput, SparseOptions};
 use outputs::{write_outputs, OutputOptions};
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 /// Everything one `infer` run needs besides the predictor.
 #[derive(Debug, Clone, PartialEq)]
@@ -29,6 +38,8 @@ pub struct InferJob {
     pub intrinsics: Option<Intrinsics>,
     pub save_confidence: bool,
     pub save_foundation: bool,
+    /// The part of a folder to run (`--shard K/N`); [`Shard::WHOLE`] for all of it.
+    pub shard: Shard,
 }
 
 /// What one pair produced.
@@ -60,32 +71,157 @@ pub fn job_pairs(job: &InferJob) -> Result<Vec<(PathBuf, PathBuf)>> {
     }
 }
 
-/// Runs `predictor` on every pair of `job`. `progress`: a bar over the pairs of a batch, a
-/// spinner naming the step (read, predict, write) for a single pair.
-pub fn run_infer(
+/// What [`run_infer`] did.
+#[derive(Debug, Clone, PartialEq)]
+pub struct InferRun {
+    /// One per pair run, in stem order.
+    pub outputs: Vec<InferOutput>,
+    /// Pairs of the whole folder (every shard).
+    pub pairs_total: usize,
+    /// Of the pairs run (reading, predicting and writing them).
+    pub throughput: Throughput,
+}
+
+/// Runs `predictor` on every pair of `job` (of its shard, for a folder). `progress`: a bar
+/// over the pairs of a folder, a spinner naming the step (read, predict, write) for a single
+/// pair.
+pub fn run_infer(job: &InferJob, predictor: &dyn Predictor, progress: bool) -> Result<InferRun> {
+    let all = job_pairs(job)?;
+    let pairs_total = all.len();
+    let what = format!("infer ({})", predictor.name());
+    let start = Instant::now();
+    if !job.rgb.is_dir() {
+        if !job.shard.is_whole() {
+            return Err(Error::InvalidArgument(format!(
+                "--shard {} splits a folder of frames; --rgb {} is one file",
+                job.shard,
+                job.rgb.display()
+            )));
+        }
+        let bar = steps_spinner(&what, progress);
+        let mut outputs = Vec::with_capacity(1);
+        for (rgb_path, sparse_path) in &all {
+            let step = |s: &str| bar.set_message(format!("{what}: {s}"));
+            outputs.push(infer_one(job, predictor, rgb_path, sparse_path, &step)?);
+        }
+        bar.finish_and_clear();
+        return Ok(InferRun {
+            throughput: Throughput::since(start, outputs.len()),
+            outputs,
+            pairs_total,
+        });
+    }
+    let pairs: Vec<(PathBuf, PathBuf)> = all
+        .into_iter()
+        .enumerate()
+        .filter(|(i, _)| job.shard.contains(*i))
+        .map(|(_, p)| p)
+        .collect();
+    let bar = frames_bar(pairs.len(), &what);
+    if !progress {
+        bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    }
+    let outputs = infer_pipelined(job, predictor, pairs, &bar)?;
+    bar.finish_and_clear();
+    Ok(InferRun {
+        throughput: Throughput::since(start, outputs.len()),
+        outputs,
+        pairs_total,
+    })
+}
+
+/// A prediction on its way to the writer.
+struct Finished {
+    input: InferInput,
+    ply: Option<Intrinsics>,
+    pred: Prediction,
+}
+
+/// The pairs of a folder: read on one thread, predicted on this one, written on a third.
+/// The first error (in pair order where both sides fail) stops all three.
+fn infer_pipelined(
     job: &InferJob,
     predictor: &dyn Predictor,
-    progress: bool,
+    pairs: Vec<(PathBuf, PathBuf)>,
+    bar: &ProgressBar,
 ) -> Result<Vec<InferOutput>> {
-    let pairs = job_pairs(job)?;
-    let what = format!("infer ({})", predictor.name());
-    let bar = if pairs.len() == 1 {
-        steps_spinner(&what, progress)
-    } else {
-        let bar = frames_bar(pairs.len(), &what);
-        if !progress {
-            bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
+    let (to_writer, finished) = std::sync::mpsc::sync_channel::<Finished>(READ_AHEAD);
+    std::thread::scope(|scope| {
+        let writer = scope.spawn(move || -> Result<Vec<InferOutput>> {
+            let mut outs = Vec::new();
+            for f in finished {
+                outs.push(write_one(job, &f.input, f.ply, &f.pred)?);
+                bar.inc(1);
+            }
+            Ok(outs)
+        });
+        let predicted = read_ahead(
+            pairs,
+            READ_AHEAD,
+            |(rgb, sparse)| read_input(&rgb, &sparse, &job.sparse_options),
+            |input| {
+                let ply = ply_intrinsics(job, &input)?;
+                bar.set_message(format!("infer ({}): {}", predictor.name(), input.stem));
+                let pred = predictor.predict(&input.rgb, &input.sparse)?;
+                // A closed queue: the writer stopped on an error, which it returns.
+                to_writer
+                    .send(Finished { input, ply, pred })
+                    .map_err(|_| Error::InvalidArgument("the output writer stopped".into()))
+            },
+        );
+        // No more predictions: the writer finishes the queue and returns.
+        drop(to_writer);
+        let written = match writer.join() {
+            Ok(w) => w,
+            Err(panic) => std::panic::resume_unwind(panic),
+        };
+        match (predicted, written) {
+            // The writer's error is of an earlier pair than the one predicted when it stopped.
+            (_, Err(e)) | (Err(e), Ok(_)) => Err(e),
+            (Ok(()), Ok(outs)) => Ok(outs),
         }
-        bar
-    };
-    let mut outs = Vec::with_capacity(pairs.len());
-    for (rgb_path, sparse_path) in &pairs {
-        let step = |s: &str| bar.set_message(format!("{what}: {s}"));
-        outs.push(infer_one(job, predictor, rgb_path, sparse_path, &step)?);
-        bar.inc(1);
+    })
+}
+
+/// The intrinsics of `--ply`: the flags', else the input's (a scan's calibration).
+fn ply_intrinsics(job: &InferJob, input: &InferInput) -> Result<Option<Intrinsics>> {
+    if !job.ply {
+        return Ok(None);
     }
-    bar.finish_and_clear();
-    Ok(outs)
+    job.intrinsics
+        .or(input.intrinsics)
+        .map(Some)
+        .ok_or_else(|| {
+            Error::InvalidArgument(
+            "--ply needs intrinsics: pass --fx --fy --cx --cy (or a Velodyne .bin with --calib)"
+                .into(),
+        )
+        })
+}
+
+/// Writes one prediction's files and describes them.
+fn write_one(
+    job: &InferJob,
+    input: &InferInput,
+    ply: Option<Intrinsics>,
+    pred: &Prediction,
+) -> Result<InferOutput> {
+    let opts = OutputOptions {
+        depth_scale: job.sparse_options.depth_scale,
+        ply,
+        save_confidence: job.save_confidence,
+        save_foundation: job.save_foundation,
+    };
+    let files = write_outputs(&job.out, &input.stem, &input.rgb, pred, &opts)?;
+    let d = pred.depth.data();
+    Ok(InferOutput {
+        stem: input.stem.clone(),
+        size: (pred.depth.width(), pred.depth.height()),
+        sparse_points: input.sparse.num_valid(),
+        min: d.iter().copied().fold(f32::INFINITY, f32::min),
+        max: d.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+        files,
+    })
 }
 
 /// One pair; `step` is told each step as it starts.
@@ -98,33 +234,9 @@ fn infer_one(
 ) -> Result<InferOutput> {
     step("reading the inputs");
     let input = read_input(rgb_path, sparse_path, &job.sparse_options)?;
-    let ply = if job.ply {
-        Some(job.intrinsics.or(input.intrinsics).ok_or_else(|| {
-            crate::Error::InvalidArgument(
-                "--ply needs intrinsics: pass --fx --fy --cx --cy (or a Velodyne .bin with --calib)"
-                    .into(),
-            )
-        })?)
-    } else {
-        None
-    };
+    let ply = ply_intrinsics(job, &input)?;
     step(&format!("running {} on {}", predictor.name(), input.stem));
     let pred = predictor.predict(&input.rgb, &input.sparse)?;
-    let opts = OutputOptions {
-        depth_scale: job.sparse_options.depth_scale,
-        ply,
-        save_confidence: job.save_confidence,
-        save_foundation: job.save_foundation,
-    };
     step("writing the outputs");
-    let files = write_outputs(&job.out, &input.stem, &input.rgb, &pred, &opts)?;
-    let d = pred.depth.data();
-    Ok(InferOutput {
-        stem: input.stem,
-        size: (pred.depth.width(), pred.depth.height()),
-        sparse_points: input.sparse.num_valid(),
-        min: d.iter().copied().fold(f32::INFINITY, f32::min),
-        max: d.iter().copied().fold(f32::NEG_INFINITY, f32::max),
-        files,
-    })
+    write_one(job, &input, ply, &pred)
 }

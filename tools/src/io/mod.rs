@@ -2,8 +2,9 @@
 //! `.npy` ([`npy`]), CSV points ([`csv`]), raw KITTI Velodyne scans ([`velodyne`]) with their
 //! calibration ([`calib`]); RGB ([`rgb`]); resampling to the model's sizes ([`resize`]);
 //! depth visualisation ([`colorize`] with [`colormap`] and the legend [`font`]) and point
-//! clouds ([`ply`]).
+//! clouds ([`ply`]); writing a file whole or not at all ([`atomic`]).
 
+pub mod atomic;
 pub mod calib;
 pub mod colorize;
 pub mod colormap;
