@@ -12,7 +12,8 @@
 //!   [`config`] its settings and presets.
 //! - The stages: [`foundation`] (the `Foundation` trait and DepthFormer), [`align`] (the
 //!   least-squares fit), [`prompt`] (the depth prompt encoder/decoder), [`propagation`] (the
-//!   propagation loop); [`nn`] and [`ops`] the layers and custom ops they are made of.
+//!   propagation loop); [`nn`] and [`ops`] the layers and custom ops they are made of (the
+//!   hand-written CPU loops under the ops are in the crate-private `kernels`).
 //! - Training and evaluation: [`tuning`], [`loss`], [`metrics`], [`sampling`] (sparse
 //!   patterns), [`synthetic`] (rendered scenes), [`baseline`] (nearest-neighbour fill).
 //! - [`weights`]: weight sources, including the procedural generator of the parity fixtures.
@@ -25,6 +26,7 @@ pub mod config;
 pub mod error;
 pub mod foundation;
 pub mod frame;
+mod kernels;
 pub mod loss;
 pub mod metrics;
 pub mod model;
@@ -34,10 +36,11 @@ pub mod preset;
 pub mod prompt;
 pub mod propagation;
 pub mod sampling;
-pub mod simd;
 pub mod synthetic;
 pub mod tuning;
 pub mod weights;
 
 pub use error::{Error, Result};
+/// The x86 vector level the kernels detected ([`simd::detected_name`]).
+pub use kernels::simd;
 pub use preset::Preset;

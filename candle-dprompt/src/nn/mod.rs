@@ -3,4 +3,5 @@
 pub mod activation;
 pub mod conv_bn;
 pub mod fast_conv;
+pub mod linear;
 pub mod random_stream;

@@ -4,7 +4,7 @@
 //! reference calls through `resize` (model/ours/mde_ops/wrappers.py: the model's final resize of
 //! the MDE depth to the input size, the neck's optional `scales`) and directly in the DenseDepth
 //! head's `UpSample` (align_corners=True). [`resize`] is a `CustomOp1` (rows in parallel, f32 and
-//! f64, any layout) whose backward runs as two separable passes; [`resize_reference`] is the
+//! f64, any layout; kernels in `kernels::bilinear`) whose backward runs as two separable passes; [`resize_reference`] is the
 //! exact separable product `A_h . x . A_w^T` with interpolation matrices, from tensor ops, so
 //! candle's autodiff checks the op.
 //!
@@ -16,19 +16,10 @@
 //! `i1 = min(i0 + 1, in - 1)` and the weights are `1 - l, l` with `l = clamp(src - i0, 0, 1)`.
 //! Without align_corners an unchanged size copies the input (PyTorch's shortcut).
 
-use super::deform_sampling::c_order;
+use super::c_order;
+use crate::kernels::bilinear::{self as kernel, Tap};
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, DType, Device, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
-
-/// One output index: the two source indices and their weights.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Tap {
-    i0: usize,
-    i1: usize,
-    w0: f64,
-    w1: f64,
-}
 
 /// The taps of one axis resized from `input` to `output` (both >= 1); `scale_factor` is the
 /// user's factor when the call gave one (it changes the coordinates without align_corners).
@@ -170,11 +161,6 @@ fn check_input(x: &Tensor, (h, w): (usize, usize)) -> Result<(usize, usize, usiz
     Ok((b, c, h_in, w_in))
 }
 
-/// The element types of the kernels.
-trait Real: candle_core::WithDType {}
-impl Real for f32 {}
-impl Real for f64 {}
-
 /// The resize op: both axes' taps, and the sizes they came from.
 #[derive(Debug, Clone)]
 struct Resize {
@@ -202,66 +188,15 @@ impl Resize {
         })
     }
 
-    /// Forward: one output row per task, from the two source rows of its tap.
-    fn forward<T: Real>(&self, x: &[T]) -> Vec<T> {
-        let ((h_in, w_in), (h, w)) = (self.input, self.output);
-        let cols: Vec<(usize, usize, T, T)> = self
-            .cols
-            .iter()
-            .map(|t| (t.i0, t.i1, T::from_f64(t.w0), T::from_f64(t.w1)))
-            .collect();
-        let mut out = vec![T::zero(); self.planes * h * w];
-        out.par_chunks_mut(w)
-            .with_min_len((4096 / w).max(1))
-            .enumerate()
-            .for_each(|(r, out_row)| {
-                let (p, y) = (r / h, r % h);
-                let t = self.rows[y];
-                let (l0, l1) = (T::from_f64(t.w0), T::from_f64(t.w1));
-                let plane = &x[p * h_in * w_in..][..h_in * w_in];
-                let (r0, r1) = (&plane[t.i0 * w_in..][..w_in], &plane[t.i1 * w_in..][..w_in]);
-                for (o, &(j0, j1, a0, a1)) in out_row.iter_mut().zip(&cols) {
-                    *o = l0 * (a0 * r0[j0] + a1 * r0[j1]) + l1 * (a0 * r1[j0] + a1 * r1[j1]);
-                }
-            });
-        out
-    }
-
-    /// Backward, separable: scatter every gradient row along W (rows in parallel), then gather
-    /// the input rows from the rows of output that read them (input rows in parallel).
-    fn backward<T: Real>(&self, g: &[T]) -> Vec<T> {
-        let ((h_in, w_in), (h, w)) = (self.input, self.output);
-        let mut tmp = vec![T::zero(); self.planes * h * w_in];
-        tmp.par_chunks_mut(w_in)
-            .with_min_len((4096 / w_in).max(1))
-            .enumerate()
-            .for_each(|(r, tmp_row)| {
-                let g_row = &g[r * w..][..w];
-                for (&gv, t) in g_row.iter().zip(&self.cols) {
-                    tmp_row[t.i0] += T::from_f64(t.w0) * gv;
-                    tmp_row[t.i1] += T::from_f64(t.w1) * gv;
-                }
-            });
-        // For each input row, the output rows reading it and their weights.
-        let mut readers: Vec<Vec<(usize, T)>> = vec![Vec::new(); h_in];
-        for (y, t) in self.rows.iter().enumerate() {
-            readers[t.i0].push((y, T::from_f64(t.w0)));
-            readers[t.i1].push((y, T::from_f64(t.w1)));
+    /// The kernel's view of this resize.
+    fn kernel(&self) -> kernel::Resize<'_> {
+        kernel::Resize {
+            planes: self.planes,
+            input: self.input,
+            output: self.output,
+            rows: &self.rows,
+            cols: &self.cols,
         }
-        let mut out = vec![T::zero(); self.planes * h_in * w_in];
-        out.par_chunks_mut(w_in)
-            .with_min_len((4096 / w_in).max(1))
-            .enumerate()
-            .for_each(|(r, out_row)| {
-                let (p, yy) = (r / h_in, r % h_in);
-                for &(y, l) in &readers[yy] {
-                    let src = &tmp[(p * h + y) * w_in..][..w_in];
-                    for (o, &s) in out_row.iter_mut().zip(src) {
-                        *o += l * s;
-                    }
-                }
-            });
-        out
     }
 
     fn run(&self, s: &CpuStorage, l: &Layout, grad: bool) -> Result<(CpuStorage, Shape)> {
@@ -278,18 +213,18 @@ impl Resize {
             CpuStorage::F32(x) => {
                 let x = c_order(x, l);
                 let v = if grad {
-                    self.backward(&x)
+                    self.kernel().backward(&x)
                 } else {
-                    self.forward(&x)
+                    self.kernel().forward(&x)
                 };
                 CpuStorage::F32(v)
             }
             CpuStorage::F64(x) => {
                 let x = c_order(x, l);
                 let v = if grad {
-                    self.backward(&x)
+                    self.kernel().backward(&x)
                 } else {
-                    self.forward(&x)
+                    self.kernel().forward(&x)
                 };
                 CpuStorage::F64(v)
             }

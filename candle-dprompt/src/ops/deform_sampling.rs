@@ -18,17 +18,16 @@
 //! one fused pass over the same corners, parallel over query ranges (about two per thread),
 //! each range scattering its value gradient into a private value-sized buffer (at most 1 GiB
 //! of them in all), summed at the end. [`ms_deform_attn_softmax`] takes the attention logits
-//! and applies MultiScaleDeformableAttention's softmax inside the kernels.
+//! and applies MultiScaleDeformableAttention's softmax inside the kernels
+//! (`kernels::deform_sampling`).
 
-mod kernels;
-mod simd;
-
+use super::c_order;
+use crate::kernels::deform_sampling as kernels;
 use candle_core::backend::BackendStorage;
 use candle_core::{
     bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor, WithDType,
 };
-use kernels::{Level, Weights};
-use std::borrow::Cow;
+use kernels::{Dims, Level, Weights};
 
 /// The levels of a flattened multi-scale value: `(H_l, W_l)` of each level and the index of its
 /// first key (mmcv's `spatial_shapes` and `level_start_index`).
@@ -108,18 +107,6 @@ impl SpatialShapes {
             .map(|(&(h, w), &start)| Level { h, w, start })
             .collect()
     }
-}
-
-/// Problem size of one call.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Dims {
-    bs: usize,
-    keys: usize,
-    heads: usize,
-    head_dim: usize,
-    queries: usize,
-    levels: usize,
-    points: usize,
 }
 
 /// Multi-scale deformable sampling, differentiable in all three tensor inputs.
@@ -315,32 +302,6 @@ fn check_inputs(
         levels,
         points,
     })
-}
-
-/// The values of `data` under `layout` in C order: borrowed when contiguous, gathered
-/// otherwise (any rank, strides, offsets and broadcasts).
-pub(super) fn c_order<'a, T: Copy>(data: &'a [T], layout: &Layout) -> Cow<'a, [T]> {
-    if let Some((start, end)) = layout.contiguous_offsets() {
-        return Cow::Borrowed(&data[start..end]);
-    }
-    let (dims, stride) = (layout.dims(), layout.stride());
-    let n = layout.shape().elem_count();
-    let mut out = Vec::with_capacity(n);
-    let mut index = vec![0usize; dims.len()];
-    let mut offset = layout.start_offset();
-    for _ in 0..n {
-        out.push(data[offset]);
-        for k in (0..dims.len()).rev() {
-            index[k] += 1;
-            offset += stride[k];
-            if index[k] < dims[k] {
-                break;
-            }
-            offset -= stride[k] * dims[k];
-            index[k] = 0;
-        }
-    }
-    Cow::Owned(out)
 }
 
 /// Checks that a storage's layout has the shape a kernel expects.

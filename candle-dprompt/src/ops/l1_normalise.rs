@@ -8,13 +8,13 @@
 //! Backward, with `s = sum_d |x_d|`, `y = x / s` and `g` the gradient at `y`:
 //! `dL/dx_c = (g_c - sign(x_c) * sum_d g_d y_d) / s`, with `sign(0) = 0` as PyTorch's `abs`
 //! (candle's takes +1 there).
+//!
+//! The passes are in `kernels::norms::l1`.
 
+use crate::kernels::float::Float;
+use crate::kernels::norms::l1::{self as kernel, Dims};
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, Layout, Result, Shape, Storage, Tensor};
-use rayon::prelude::*;
-
-/// Pixels per task of the per-pixel passes: the 81 channel slices of a chunk stay in L2.
-const CHUNK: usize = 2048;
 
 /// `x / sum_c |x_c|` over dim 1 of `x` (B, C, H, W); gradients flow to `x`. A pixel whose
 /// channels are all zero gives NaN, as the division does in the reference. CPU f32/f64 run
@@ -35,123 +35,6 @@ pub fn l1_normalise_reference(x: &Tensor) -> Result<Tensor> {
 }
 
 struct L1Normalise;
-
-/// The elements the passes run on.
-trait Float: candle_core::WithDType + Send + Sync {
-    fn abs_val(self) -> Self;
-    fn sign(self) -> Self;
-}
-
-macro_rules! float {
-    ($t:ty) => {
-        impl Float for $t {
-            #[inline(always)]
-            fn abs_val(self) -> Self {
-                self.abs()
-            }
-            #[inline(always)]
-            fn sign(self) -> Self {
-                if self > 0.0 {
-                    1.0
-                } else if self < 0.0 {
-                    -1.0
-                } else {
-                    0.0
-                }
-            }
-        }
-    };
-}
-float!(f32);
-float!(f64);
-
-/// `(b, c, p)`: samples, channels, pixels per channel plane.
-type Dims = (usize, usize, usize);
-
-/// For every pixel of every sample, `f(channel slices of the chunk, out chunk)`: `out` is
-/// (B, P), one value per pixel, written chunk by chunk in parallel.
-fn per_pixel<T: Float>(
-    (b, c, p): Dims,
-    inputs: &[&[T]],
-    f: impl Fn(&[&[T]], usize, &mut [T]) + Sync,
-) -> Vec<T> {
-    let mut out = vec![T::zero(); b * p];
-    out.par_chunks_mut(p.max(1))
-        .enumerate()
-        .for_each(|(bi, sample)| {
-            sample
-                .par_chunks_mut(CHUNK)
-                .enumerate()
-                .for_each(|(ci, chunk)| {
-                    let p0 = ci * CHUNK;
-                    let len = chunk.len();
-                    // The chunk's slice of every channel plane of every input, channel-major.
-                    let slices: Vec<&[T]> = inputs
-                        .iter()
-                        .flat_map(|x| (0..c).map(move |ch| &x[(bi * c + ch) * p + p0..][..len]))
-                        .collect();
-                    f(&slices, c, chunk);
-                });
-        });
-    out
-}
-
-/// `sum_c |x_c|` per pixel.
-fn l1_sums<T: Float>(d: Dims, x: &[T]) -> Vec<T> {
-    per_pixel(d, &[x], |planes, _, s| {
-        for plane in planes {
-            for (acc, &v) in s.iter_mut().zip(*plane) {
-                *acc += v.abs_val();
-            }
-        }
-    })
-}
-
-/// `out[b, c, p] = f(b * P + p, x[b, c, p], ...)` over every element, plane by plane in
-/// parallel.
-fn per_element<T: Float>(
-    (_, c, p): Dims,
-    len: usize,
-    f: impl Fn(usize, usize, &mut [T]) + Sync,
-) -> Vec<T> {
-    let mut out = vec![T::zero(); len];
-    out.par_chunks_mut(p.max(1))
-        .enumerate()
-        .for_each(|(plane, o)| f(plane / c.max(1), plane, o));
-    out
-}
-
-fn forward<T: Float>(d: Dims, x: &[T]) -> Vec<T> {
-    let s = l1_sums(d, x);
-    let p = d.2;
-    per_element(d, x.len(), |b, plane, out| {
-        let (x, s) = (&x[plane * p..][..p], &s[b * p..][..p]);
-        for ((o, &v), &s) in out.iter_mut().zip(x).zip(s) {
-            *o = v / s;
-        }
-    })
-}
-
-fn backward<T: Float>(d: Dims, x: &[T], y: &[T], g: &[T]) -> Vec<T> {
-    let s = l1_sums(d, x);
-    // t = sum_d g_d y_d per pixel.
-    let t = per_pixel(d, &[g, y], |planes, c, t| {
-        let (gs, ys) = planes.split_at(c);
-        for (gp, yp) in gs.iter().zip(ys) {
-            for ((acc, &gv), &yv) in t.iter_mut().zip(*gp).zip(*yp) {
-                *acc += gv * yv;
-            }
-        }
-    });
-    let p = d.2;
-    per_element(d, x.len(), |b, plane, out| {
-        let (x, g) = (&x[plane * p..][..p], &g[plane * p..][..p]);
-        let (s, t) = (&s[b * p..][..p], &t[b * p..][..p]);
-        for ((((o, &xv), &gv), &sv), &tv) in out.iter_mut().zip(x).zip(g).zip(s).zip(t) {
-            *o = (gv - xv.sign() * tv) / sv;
-        }
-    })
-}
 
 /// The contiguous slice of a tensor's CPU storage.
 fn slice_of<'a, T: Float>(storage: &'a CpuStorage, layout: &Layout) -> Result<&'a [T]> {
@@ -174,8 +57,12 @@ impl CustomOp1 for L1Normalise {
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let d = dims(layout)?;
         let out = match storage {
-            CpuStorage::F32(_) => CpuStorage::F32(forward(d, slice_of::<f32>(storage, layout)?)),
-            CpuStorage::F64(_) => CpuStorage::F64(forward(d, slice_of::<f64>(storage, layout)?)),
+            CpuStorage::F32(_) => {
+                CpuStorage::F32(kernel::forward(d, slice_of::<f32>(storage, layout)?))
+            }
+            CpuStorage::F64(_) => {
+                CpuStorage::F64(kernel::forward(d, slice_of::<f64>(storage, layout)?))
+            }
             s => bail!("l1_normalise: unsupported dtype {:?}", s.dtype()),
         };
         Ok((out, layout.shape().clone()))
@@ -198,11 +85,11 @@ impl CustomOp1 for L1Normalise {
         let grad_x = match cpu[0].0 {
             CpuStorage::F32(_) => {
                 let [x, y, g] = [0, 1, 2].map(|i| slice_of::<f32>(cpu[i].0, cpu[i].1));
-                Tensor::from_vec(backward(d, x?, y?, g?), shape, dev)?
+                Tensor::from_vec(kernel::backward(d, x?, y?, g?), shape, dev)?
             }
             CpuStorage::F64(_) => {
                 let [x, y, g] = [0, 1, 2].map(|i| slice_of::<f64>(cpu[i].0, cpu[i].1));
-                Tensor::from_vec(backward(d, x?, y?, g?), shape, dev)?
+                Tensor::from_vec(kernel::backward(d, x?, y?, g?), shape, dev)?
             }
             s => bail!("l1_normalise: unsupported dtype {:?}", s.dtype()),
         };

@@ -1,9 +1,59 @@
-//! Custom Candle ops with forward and backward passes, each with a tensor-op reference beside it.
+//! Custom Candle ops with forward and backward passes, each with a tensor-op reference beside
+//! it: the `CustomOp` wrappers (shape and dtype checks, `cpu_fwd` / `bwd`, the fallback to
+//! the reference off the CPU) over the loops of [`crate::kernels`].
 
+pub mod attention;
 pub mod bilinear;
+pub(crate) mod conv;
 pub mod deform_sampling;
+pub mod elementwise;
 pub mod l1_normalise;
+pub mod layer_norm;
+pub mod linear;
 pub mod propagation;
+pub mod softmax;
+
+use candle_core::{bail, Layout, Result};
+use std::borrow::Cow;
+
+/// The values of `data` under `layout` in C order: borrowed when contiguous, gathered
+/// otherwise (any rank, strides, offsets and broadcasts).
+pub(crate) fn c_order<'a, T: Copy>(data: &'a [T], layout: &Layout) -> Cow<'a, [T]> {
+    if let Some((start, end)) = layout.contiguous_offsets() {
+        return Cow::Borrowed(&data[start..end]);
+    }
+    let (dims, stride) = (layout.dims(), layout.stride());
+    let n = layout.shape().elem_count();
+    let mut out = Vec::with_capacity(n);
+    let mut index = vec![0usize; dims.len()];
+    let mut offset = layout.start_offset();
+    for _ in 0..n {
+        out.push(data[offset]);
+        for k in (0..dims.len()).rev() {
+            index[k] += 1;
+            offset += stride[k];
+            if index[k] < dims[k] {
+                break;
+            }
+            offset -= stride[k] * dims[k];
+            index[k] = 0;
+        }
+    }
+    Cow::Owned(out)
+}
+
+/// The elements of a contiguous layout in its storage; an error naming `what` otherwise (the
+/// ops make their inputs contiguous before they run).
+pub(crate) fn contiguous_slice<'a, T>(
+    data: &'a [T],
+    layout: &Layout,
+    what: &str,
+) -> Result<&'a [T]> {
+    match layout.contiguous_offsets() {
+        Some((a, b)) => Ok(&data[a..b]),
+        None => bail!("{what}: inputs must be contiguous, got {layout:?}"),
+    }
+}
 
 /// Test support: a tensor of `shape` with values uniform in `[lo, hi)` from a tiny LCG (keeps
 /// the unit tests free of RNG crates and reproducible), f64.

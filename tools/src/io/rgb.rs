@@ -6,10 +6,8 @@ use crate::error::{Error, Result};
 use candle_core::{Device, Tensor};
 use std::path::Path;
 
-/// ImageNet channel means (R, G, B) on the [0, 1] scale.
-pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
-/// ImageNet channel standard deviations (R, G, B) on the [0, 1] scale.
-pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+/// The ImageNet normalisation is the library's (`candle_dprompt::api`).
+pub use candle_dprompt::api::{IMAGENET_MEAN, IMAGENET_STD};
 
 /// An 8-bit RGB image, row-major interleaved: `data[(y * width + x) * 3 + c]`, shape (H, W, 3).
 #[derive(Debug, Clone, PartialEq, Eq)]

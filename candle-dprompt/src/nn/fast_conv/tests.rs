@@ -2,7 +2,7 @@
 //! against candle's autodiff of the reference.
 
 use super::*;
-use candle_core::{Device, Shape, Var, D};
+use candle_core::{bail, Device, Shape, Var, D};
 use rand::{Rng, SeedableRng};
 use std::cell::RefCell;
 

@@ -10,143 +10,28 @@
 //! `t = dy*k + dx` is the offset `(dy - k/2, dx - k/2)`, `F.unfold`'s order):
 //! `out[p] = sum_t guide[t, p] * d[p + o_t]`, with zero padding outside the image, except that
 //! the centre tap reads `depth0[p]` instead of `d[p]`. No kernel ever materialises the
-//! k*k*H*W unfolded tensor the reference builds every step.
+//! k*k*H*W unfolded tensor the reference builds every step. The kernels are in
+//! `kernels::propagation`; here are the ops, their checks and the tensor-op reference.
 
 mod fused;
 mod order;
-mod rows;
-mod stencil;
 mod step;
 
 pub use fused::{propagate, propagate_backward};
 pub use order::PropagationOrder;
 pub use step::{step, step_reference};
 
+use crate::kernels::float::Float;
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, DType, Layout, Result, Tensor, WithDType};
+use candle_core::{bail, CpuStorage, DType, Layout, Result, Tensor};
 use std::borrow::Cow;
-
-/// The element types the kernels run on (f32 and f64), with a fused multiply-add that
-/// compiles to one instruction inside the kernels built with the `fma` target feature.
-pub(super) trait Real: WithDType {
-    /// `self * a + b`, rounded once.
-    fn mul_add_fused(self, a: Self, b: Self) -> Self;
-}
-
-impl Real for f32 {
-    #[inline(always)]
-    fn mul_add_fused(self, a: Self, b: Self) -> Self {
-        self.mul_add(a, b)
-    }
-}
-
-impl Real for f64 {
-    #[inline(always)]
-    fn mul_add_fused(self, a: Self, b: Self) -> Self {
-        self.mul_add(a, b)
-    }
-}
-
-/// `len` zeros, written by the rayon threads in parallel: a large buffer's fresh pages are then
-/// faulted in (and, when the allocator reuses memory, cleared) on every core at once instead
-/// of serially in the calling thread before the kernels start.
-pub(super) fn zeros_par<T: Real>(len: usize) -> Vec<T> {
-    use rayon::prelude::*;
-    let mut v = Vec::with_capacity(len);
-    v.par_extend(rayon::iter::repeat_n(T::zero(), len));
-    v
-}
-
-pub(super) use crate::simd::SimdLevel;
-
-/// The [`SimdLevel`] the kernels run at: this CPU's (in tests: at most the level a test
-/// forced on the calling thread).
-pub(super) fn simd_level() -> SimdLevel {
-    let detected = crate::simd::detected();
-    #[cfg(test)]
-    {
-        detected.min(forced_level::get())
-    }
-    #[cfg(not(test))]
-    {
-        detected
-    }
-}
-
-/// Test support: run a closure with the kernels capped at a lower [`SimdLevel`] on the calling
-/// thread, so that one machine tests every build. Per thread, so that tests running beside it
-/// are not affected: run it inside a one-thread rayon pool, where every kernel task of the
-/// closure runs on that same thread.
-#[cfg(test)]
-pub(super) mod forced_level {
-    use super::SimdLevel;
-    use std::cell::Cell;
-
-    thread_local! {
-        static CAP: Cell<SimdLevel> = const { Cell::new(SimdLevel::Avx512) };
-    }
-
-    pub(in crate::ops::propagation) fn get() -> SimdLevel {
-        CAP.with(Cell::get)
-    }
-
-    /// `f()` with this thread's level capped at `level`; lifted afterwards, even on a panic.
-    pub(in crate::ops::propagation) fn with<R>(level: SimdLevel, f: impl FnOnce() -> R) -> R {
-        struct Lift(SimdLevel);
-        impl Drop for Lift {
-            fn drop(&mut self) {
-                CAP.with(|c| c.set(self.0));
-            }
-        }
-        let _lift = Lift(CAP.with(|c| c.replace(level)));
-        f()
-    }
-}
 
 #[cfg(test)]
 pub(super) use super::max_diff;
 
-/// Problem size shared by the kernels.
-#[derive(Debug, Clone, Copy)]
-pub(super) struct Dims {
-    pub(super) b: usize,
-    pub(super) k: usize,
-    pub(super) h: usize,
-    pub(super) w: usize,
-}
-
-impl Dims {
-    pub(super) fn taps(&self) -> usize {
-        self.k * self.k
-    }
-    pub(super) fn centre(&self) -> usize {
-        self.taps() / 2
-    }
-    pub(super) fn plane(&self) -> usize {
-        self.h * self.w
-    }
-    /// The output columns `lo..hi` whose tap `dx` reads inside the row, and the first source
-    /// column `src_lo` they read (source column = x + dx - k/2); `None` when no column does.
-    pub(super) fn columns(&self, dx: usize) -> Option<(usize, usize, usize)> {
-        let r = self.k / 2;
-        let (lo, src_lo) = if dx >= r { (0, dx - r) } else { (r - dx, 0) };
-        let hi = if dx > r {
-            self.w.checked_sub(dx - r)?
-        } else {
-            self.w
-        };
-        (lo < hi).then_some((lo, hi, src_lo))
-    }
-    /// The source row `y + dy - r`, if inside the image.
-    pub(super) fn source_row(&self, y: usize, dy: usize) -> Option<usize> {
-        let yy = (y + dy).checked_sub(self.k / 2)?;
-        (yy < self.h).then_some(yy)
-    }
-}
-
 /// A kernel generic over the element type, run on three CPU storages by [`run3`].
 pub(super) trait Kernel3 {
-    fn run<T: Real>(&self, a: &[T], b: &[T], c: &[T]) -> Result<Vec<T>>;
+    fn run<T: Float>(&self, a: &[T], b: &[T], c: &[T]) -> Result<Vec<T>>;
 }
 
 /// Runs `kernel` on three f32 or three f64 storages (made contiguous for their layouts).
@@ -157,7 +42,7 @@ pub(super) fn run3<K: Kernel3>(
     (s2, l2): (&CpuStorage, &Layout),
     (s3, l3): (&CpuStorage, &Layout),
 ) -> Result<CpuStorage> {
-    fn go<T: Real, K: Kernel3>(
+    fn go<T: Float, K: Kernel3>(
         k: &K,
         a: (&[T], &Layout),
         b: (&[T], &Layout),
@@ -186,7 +71,7 @@ pub(super) fn run3<K: Kernel3>(
 }
 
 /// The storage's values in C order for `layout`: borrowed when contiguous, gathered otherwise.
-pub(super) fn contiguous<'a, T: Real>(data: &'a [T], layout: &Layout) -> Result<Cow<'a, [T]>> {
+pub(super) fn contiguous<'a, T: Float>(data: &'a [T], layout: &Layout) -> Result<Cow<'a, [T]>> {
     if let Some((start, end)) = layout.contiguous_offsets() {
         return Ok(Cow::Borrowed(&data[start..end]));
     }

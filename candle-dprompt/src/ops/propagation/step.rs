@@ -1,10 +1,11 @@
 //! One CSPN propagation step (`CSPNAccelerate`, model/ours/depth_prompt_main.py:12-30) as a
 //! `CustomOp3` with forward and backward, and the tensor-op reference it is checked against.
-//! The step op walks the k*k shifted rows of `d` in place, one output row per rayon task.
+//! The row kernels are in `kernels::propagation::step`.
 
-use super::{check_inputs, contiguous, rows, run3, stencil, Dims, Kernel3, Real};
+use super::{check_inputs, contiguous, run3, Kernel3};
+use crate::kernels::float::Float;
+use crate::kernels::propagation::{step as kernels, Dims};
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 /// One propagation step with a k x k window: `guide` (B, k*k, H, W), `depth` (B, 1, H, W),
 /// `depth0` (B, 1, H, W) -> (B, 1, H, W). Differentiable in all three inputs.
@@ -43,101 +44,21 @@ pub fn step_reference(
     Ok(out)
 }
 
-/// Forward: out[b, y, :] = sum_t guide[b, t, y, :] * tap_t(b, y, :).
-fn forward_kernel<T: Real>(d: Dims, guide: &[T], depth: &[T], depth0: &[T]) -> Vec<T> {
-    let mut out = vec![T::zero(); d.b * d.plane()];
-    out.par_chunks_mut(d.w)
-        .enumerate()
-        .for_each(|(row, out_row)| {
-            let (b, y) = (row / d.h, row % d.h);
-            let guide_b = &guide[b * d.taps() * d.plane()..];
-            let depth_b = &depth[b * d.plane()..(b + 1) * d.plane()];
-            let row_of = |t: usize| &guide_b[t * d.plane() + y * d.w..][..d.w];
-            let d0 = &depth0[b * d.plane() + y * d.w..][..d.w];
-            rows::mul(out_row, row_of(d.centre()), d0);
-            stencil::gather_row(d, out_row, &guide_b[y * d.w..], d.plane(), depth_b, 0, y);
-        });
-    out
-}
-
-/// d out / d guide: grad_guide[b, t, y, :] = grad[b, y, :] * tap_t(b, y, :).
-fn guide_grad_kernel<T: Real>(d: Dims, grad: &[T], depth: &[T], depth0: &[T]) -> Vec<T> {
-    let mut out = vec![T::zero(); d.b * d.taps() * d.plane()];
-    out.par_chunks_mut(d.w)
-        .enumerate()
-        .for_each(|(row, out_row)| {
-            let y = row % d.h;
-            let t = (row / d.h) % d.taps();
-            let b = row / (d.h * d.taps());
-            let g_row = &grad[b * d.plane() + y * d.w..][..d.w];
-            if t == d.centre() {
-                let d0 = &depth0[b * d.plane() + y * d.w..][..d.w];
-                rows::mul(out_row, g_row, d0);
-                return;
-            }
-            let (dy, dx) = (t / d.k, t % d.k);
-            let Some(yy) = d.source_row(y, dy) else {
-                return; // the whole row reads padding: zero gradient
-            };
-            let src_row = &depth[b * d.plane() + yy * d.w..][..d.w];
-            let Some((lo, hi, src_lo)) = d.columns(dx) else {
-                return; // every column reads padding
-            };
-            let src = &src_row[src_lo..src_lo + (hi - lo)];
-            rows::mul(&mut out_row[lo..hi], &g_row[lo..hi], src);
-        });
-    out
-}
-
-/// d out / d depth (the transpose of the shifts, centre excluded):
-/// grad_depth[b, q] = sum_{t != centre} grad[b, q - o_t] * guide[b, t, q - o_t].
-fn depth_grad_kernel<T: Real>(d: Dims, grad: &[T], guide: &[T]) -> Vec<T> {
-    let mut out = vec![T::zero(); d.b * d.plane()];
-    let r = d.k / 2;
-    out.par_chunks_mut(d.w)
-        .enumerate()
-        .for_each(|(row, out_row)| {
-            let (b, yy) = (row / d.h, row % d.h);
-            let guide_b = &guide[b * d.taps() * d.plane()..];
-            for dy in 0..d.k {
-                // The output row y that read row yy through tap row dy: yy = y + dy - r.
-                let Some(y) = (yy + r).checked_sub(dy).filter(|&y| y < d.h) else {
-                    continue;
-                };
-                let g_row = &grad[b * d.plane() + y * d.w..][..d.w];
-                for dx in 0..d.k {
-                    let t = dy * d.k + dx;
-                    if t == d.centre() {
-                        continue;
-                    }
-                    // Output columns lo..hi read source columns s_lo..s_hi of this row.
-                    let Some((lo, hi, s_lo)) = d.columns(dx) else {
-                        continue;
-                    };
-                    let s_hi = s_lo + (hi - lo);
-                    let a_row = &guide_b[t * d.plane() + y * d.w..][..d.w];
-                    rows::fma(&mut out_row[s_lo..s_hi], &g_row[lo..hi], &a_row[lo..hi]);
-                }
-            }
-        });
-    out
-}
-
-/// [`forward_kernel`] for [`run3`].
+/// [`kernels::forward`] for [`run3`].
 struct ForwardKernel(Dims);
 
 impl Kernel3 for ForwardKernel {
-    fn run<T: Real>(&self, guide: &[T], depth: &[T], depth0: &[T]) -> Result<Vec<T>> {
-        Ok(forward_kernel(self.0, guide, depth, depth0))
+    fn run<T: Float>(&self, guide: &[T], depth: &[T], depth0: &[T]) -> Result<Vec<T>> {
+        Ok(kernels::forward(self.0, guide, depth, depth0))
     }
 }
 
-/// [`guide_grad_kernel`] for [`run3`].
+/// [`kernels::guide_grad`] for [`run3`].
 struct GuideGradKernel(Dims);
 
 impl Kernel3 for GuideGradKernel {
-    fn run<T: Real>(&self, grad: &[T], depth: &[T], depth0: &[T]) -> Result<Vec<T>> {
-        Ok(guide_grad_kernel(self.0, grad, depth, depth0))
+    fn run<T: Float>(&self, grad: &[T], depth: &[T], depth0: &[T]) -> Result<Vec<T>> {
+        Ok(kernels::guide_grad(self.0, grad, depth, depth0))
     }
 }
 
@@ -259,9 +180,9 @@ impl CustomOp2 for DepthGrad {
     ) -> Result<(CpuStorage, Shape)> {
         let d = dims_from(l2, l1, self.kernel)?;
         let shape = Shape::from((d.b, 1, d.h, d.w));
-        fn run<T: Real>(d: Dims, g: (&[T], &Layout), a: (&[T], &Layout)) -> Result<CpuStorage> {
+        fn run<T: Float>(d: Dims, g: (&[T], &Layout), a: (&[T], &Layout)) -> Result<CpuStorage> {
             let (g, a) = (contiguous(g.0, g.1)?, contiguous(a.0, a.1)?);
-            Ok(T::to_cpu_storage_owned(depth_grad_kernel(d, &g, &a)))
+            Ok(T::to_cpu_storage_owned(kernels::depth_grad(d, &g, &a)))
         }
         let out = match (s1, s2) {
             (CpuStorage::F32(g), CpuStorage::F32(a)) => run(d, (g, l1), (a, l2))?,

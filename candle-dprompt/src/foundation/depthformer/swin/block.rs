@@ -6,10 +6,10 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::drop_path::DropPath;
-use super::fused_ops::{add, gelu_erf};
 use super::layer_norm::{layer_norm, LayerNorm};
-use super::linear::{linear_layer, Linear};
 use super::window_attention::ShiftWindowMsa;
+use crate::nn::linear::{linear_layer, Linear};
+use crate::ops::elementwise::{add, gelu_erf};
 
 /// mmcv `FFN` with `num_fcs = 2`: `layers.0.0` (C -> hidden, bias), exact GELU, `layers.1`
 /// (hidden -> C, bias). The odd names are mmcv's `Sequential(Sequential(fc, act, drop), fc,

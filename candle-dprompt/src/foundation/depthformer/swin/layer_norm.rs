@@ -1,10 +1,10 @@
 //! `nn.LayerNorm(C)` (eps 1e-5) as a module over the fused, differentiable kernel of
-//! [`super::fused_ops::layer_norm`]; parameters `weight` and `bias` as in PyTorch.
+//! [`crate::ops::layer_norm::layer_norm`]; parameters `weight` and `bias` as in PyTorch.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::fused_ops;
+use crate::ops::layer_norm as op;
 
 /// LayerNorm over the last dim: `(..., C) -> (..., C)`.
 #[derive(Debug, Clone)]
@@ -33,6 +33,6 @@ pub fn layer_norm(c: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        fused_ops::layer_norm(x, &self.weight, &self.bias, self.eps)
+        op::layer_norm(x, &self.weight, &self.bias, self.eps)
     }
 }

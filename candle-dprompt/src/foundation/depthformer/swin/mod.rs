@@ -7,27 +7,22 @@
 //!   the parts, one reference class each; [`drop_path`]: stochastic depth (train mode).
 //! - [`window`]: relative position index, shift mask, window partition and the token
 //!   gathers (computed in Rust; unit-tested against the reference constructions).
-//! - [`attention_op`]: the fused window attention (all windows and heads in one op) with its
-//!   backward pass and tensor-op reference.
-//! - [`linear`]: `nn.Linear` as one gemm call with the bias fused in, orientation chosen by
-//!   the token count.
-//! - [`layer_norm`], [`fused_ops`]: LayerNorm, softmax, GELU and residual-add kernels with
-//!   backward passes (candle-nn's fused ones have none); `math`: f32 `exp`/`erf` and the AVX2
-//!   dispatch.
+//! - [`layer_norm`]: `nn.LayerNorm` as a module over `ops::layer_norm`.
+//!
+//! The blocks call the crate's ops for their hot path: `ops::attention` (the fused window
+//! attention over all windows and heads), `nn::linear` (`nn.Linear` as one gemm with the
+//! bias fused in), `ops::layer_norm`, `ops::softmax` and `ops::elementwise` (GELU, residual
+//! add), whose loops are in `kernels`.
 //!
 //! Every op on the path from any `*bias*` variable (bias tuning's trainable set, the
 //! `relative_position_bias_table` included) to the outputs has a backward pass; the parity
 //! tests in `tests/tests/parity_swin.rs` check gradients against finite differences.
 
-pub mod attention_op;
 pub mod backbone;
 pub mod block;
 pub mod config;
 pub mod drop_path;
-pub mod fused_ops;
 pub mod layer_norm;
-pub mod linear;
-mod math;
 pub mod patch_embed;
 pub mod patch_merging;
 pub mod stage;

@@ -10,7 +10,7 @@ use candle_core::{bail, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::layer_norm::{layer_norm, LayerNorm};
-use super::linear::{linear_layer_no_bias, Linear};
+use crate::nn::linear::{linear_layer_no_bias, Linear};
 
 #[derive(Debug, Clone)]
 pub struct PatchMerging {

@@ -8,19 +8,19 @@
 //! `index_select` does pad, roll and window partition; another does window reverse, roll back
 //! and crop, before `proj` (a per-token linear map commutes with the crop, so padded tokens
 //! never go through `proj`). The attention itself is one fused op over all windows and heads
-//! ([`super::attention_op`]). [`ShiftWindowMsa::forward_reference`] is the literal port (pad,
+//! ([`crate::ops::attention`]). [`ShiftWindowMsa::forward_reference`] is the literal port (pad,
 //! roll, partition, attention per window from tensor ops, reverse, roll, crop), kept for
 //! tests.
 
 use candle_core::{bail, DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use super::linear::{linear_layer, Linear};
+use crate::nn::linear::{linear_layer, Linear};
 
-use super::attention_op::{window_attention, window_attention_reference};
 use super::window::{
     padded, relative_position_index, shift_mask, window_partition, window_reverse, WindowLayout,
 };
+use crate::ops::attention::{window_attention, window_attention_reference};
 
 /// `WindowMSA`: `qkv` (C -> 3C, bias), `proj` (C -> C, bias), the relative position bias
 /// table `((2w-1)^2, heads)`; the index buffer is computed here, not loaded.

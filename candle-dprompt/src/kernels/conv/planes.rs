@@ -4,7 +4,7 @@
 
 /// `channels` planes of `ph x pw` floats, contiguous; the conv reads their top-left `h x w`.
 #[derive(Clone, Copy)]
-pub(super) struct Part<'a> {
+pub(crate) struct Part<'a> {
     pub data: &'a [f32],
     pub channels: usize,
     pub ph: usize,
@@ -12,7 +12,7 @@ pub(super) struct Part<'a> {
 }
 
 /// The channel concatenation of [`Part`]s, each cropped to `h x w`.
-pub(super) struct Planes<'a> {
+pub(crate) struct Planes<'a> {
     parts: Vec<Part<'a>>,
     pub c: usize,
     pub h: usize,

@@ -1,28 +1,10 @@
-//! Arithmetic kernels of the deformable sampling op that autovectorisation does not give
-//! reliably: the four-way corner dot products of the backward (AVX2+FMA intrinsics) and an
-//! inlinable f32 exponential for the fused softmax.
+//! The four-way corner dot products of the deformable sampling backward as AVX2+FMA
+//! intrinsics: autovectorisation of this loop proved fragile once inlined into the fused
+//! backward. Each row sums in two 8-lane (f32) or 4-lane (f64) accumulators, then
+//! horizontally, then the tail one fused multiply-add at a time.
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
-
-/// `e^x` in f32 for `x <= 0` within about 2 ulp (Cephes `expf`: `x = n ln 2 + r` with
-/// `|r| <= ln 2 / 2`, a degree-5 polynomial for `e^r`, `2^n` built in the exponent bits);
-/// inputs below -87 give `e^-87` (about 1.6e-38, nothing next to the softmax maximum's 1).
-#[inline(always)]
-pub(super) fn exp_f32(x: f32) -> f32 {
-    let x = x.clamp(-87.0, 0.0);
-    let n = (x * std::f32::consts::LOG2_E + 0.5).floor();
-    // ln 2 split in two (0.693_359_4 is 355/512 exactly) so that n * C1 is exact.
-    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
-    let p = 1.987_569_1e-4_f32;
-    let p = p * r + 1.398_199_9e-3;
-    let p = p * r + 8.333_452e-3;
-    let p = p * r + 4.166_579_6e-2;
-    let p = p * r + 1.666_666_5e-1;
-    let p = p * r + 0.5;
-    let e = p * (r * r) + r + 1.0;
-    e * f32::from_bits((((n as i32) + 127) as u32) << 23)
-}
 
 /// Four f32 dot products, two 8-lane accumulators per row; `rows[c].len() >= g.len()`.
 #[cfg(target_arch = "x86_64")]
@@ -111,7 +93,8 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn dot4_matches_scalar_dots() {
-        if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
+        use crate::kernels::simd::{detected, SimdLevel};
+        if detected() < SimdLevel::Avx2 {
             return;
         }
         for n in [1usize, 3, 4, 7, 8, 15, 16, 17, 64, 75] {
@@ -136,18 +119,5 @@ mod tests {
             let got = unsafe { dot4_f32(&g32, [&r32[0], &r32[1], &r32[2], &r32[3]]) };
             assert_eq!(got.map(f64::from), want, "f32, n = {n}");
         }
-    }
-
-    #[test]
-    fn exp_f32_is_within_a_few_ulp() {
-        let mut worst = 0f64;
-        for i in 0..=200_000 {
-            let x = -87.0 * i as f64 / 200_000.0;
-            let (got, want) = (exp_f32(x as f32) as f64, (x as f32 as f64).exp());
-            worst = worst.max((got - want).abs() / want);
-        }
-        assert!(worst < 3e-7, "max relative error {worst:e}");
-        assert_eq!(exp_f32(0.0), 1.0);
-        assert!(exp_f32(-1000.0) < 1e-37 && exp_f32(f32::NEG_INFINITY) >= 0.0);
     }
 }

@@ -15,7 +15,7 @@ thread_local! {
 
 /// Runs `f` on a buffer of `n` floats taken from this thread's pool (nested calls get
 /// distinct buffers), then returns it to the pool.
-pub(super) fn with_buffer<R>(n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
+pub(crate) fn with_buffer<R>(n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     let mut buf = POOL
         .with(|p| {
             let mut p = p.borrow_mut();

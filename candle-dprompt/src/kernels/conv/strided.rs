@@ -19,15 +19,15 @@
 
 use std::mem::MaybeUninit;
 
-use super::kernels::{Epilogue, OutPtr};
 use super::planes::Planes;
-use super::simd::{multiversion, multiversion_unsafe};
+use super::tile_gemms::{load_rows, v_slice, TileGemms, Tiling};
 use super::transposed::{g2, phase_weight, COMPS};
-use super::winograd::{load_rows, v_slice, TileGemms, Tiling};
+use super::{Epilogue, OutPtr};
+use crate::kernels::simd::multiversion;
 
 /// The transformed weight (25, cout, cin) from the conv's OHWI weight (cout, 3, 3, cin), in
 /// f64.
-pub(super) fn transform_weight(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+pub(crate) fn transform_weight(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
     phase_weight(w, cout, cin, "strided winograd", |g| {
         let mut vals = [0f64; COMPS];
         // Rows transformed: taps ky = 0, 2 of column kx.
@@ -63,6 +63,7 @@ fn sub(a: &[f32], b: &[f32], out: &mut [f32]) {
 }
 
 multiversion! {
+    #[simd(avx512, avx2)]
     /// The components of one transformed-or-raw row of a tile row: `c` holds the row split by
     /// padded column modulo 4 (`c[k * seg + j]` = padded column `4 j + k`), tile j reading
     /// columns `4j .. 4j + 4`. Writes `t3` = the three column-transformed values (phase b =
@@ -81,13 +82,15 @@ multiversion! {
 }
 
 multiversion! {
+    #[simd(avx512, avx2)]
     /// `a - b` over whole split rows.
     fn sub_rows(a: &[f32], b: &[f32], out: &mut [f32]) {
         sub(a, b, out)
     }
 }
 
-multiversion_unsafe! {
+multiversion! {
+    #[simd(avx512, avx2)]
     /// V for channel `ci`, tile rows `range`: writes `v[(xi * cin + ci) * nt + t]`.
     ///
     /// # Safety
@@ -127,6 +130,7 @@ multiversion_unsafe! {
 }
 
 multiversion! {
+    #[simd(avx512, avx2)]
     /// The 2x2 output tiles of one tile row of one channel as planes `y[p * 2 + q][j]`
     /// (output row `2 ti + p`, column `2 j + q`) from the 25 components `m`: each output sums
     /// the phases' `A^T` rows / columns.
@@ -148,6 +152,7 @@ multiversion! {
 }
 
 multiversion! {
+    #[simd(avx512, avx2)]
     /// `line[2 j + q] = planes[q][j]`.
     fn interleave2(planes: [&[f32]; 2], line: &mut [f32], n: usize) {
         let [q0, q1] = planes.map(|s| &s[..n]);
@@ -158,7 +163,8 @@ multiversion! {
     }
 }
 
-multiversion_unsafe! {
+multiversion! {
+    #[simd(avx512, avx2)]
     /// Output rows of channel `co` for tile rows `range`, with the epilogue.
     ///
     /// # Safety
@@ -203,7 +209,7 @@ multiversion_unsafe! {
 
 /// Conv2d(3, stride 2, padding 1). x: (cin, h, w); u: [`transform_weight`] (25, cout, cin);
 /// out: (cout, (h - 1) / 2 + 1, (w - 1) / 2 + 1), every element written.
-pub(super) fn conv3x3_s2(
+pub(crate) fn conv3x3_s2(
     x: &Planes,
     u: &[f32],
     cout: usize,

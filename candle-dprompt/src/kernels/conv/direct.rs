@@ -1,7 +1,6 @@
-//! The f32 CPU kernels behind [`super`]: every convolution is a set of gemm calls (the `gemm`
-//! crate candle uses, with its AVX-512 kernels) on cache-sized blocks of output rows, the
-//! blocks spread over rayon's threads, with the bias and activation applied as each block is
-//! written. Each kernel works on one sample: `x` is (C, H, W) contiguous.
+//! The direct convs: every one a few gemm calls (the `gemm` crate) on cache-sized blocks of
+//! output rows, the blocks spread over rayon's threads, with the epilogue applied as each
+//! block is written.
 //!
 //! - [`conv`]: "shift-gemm". With the input zero-padded to `Hp x Wp`, output pixel
 //!   `q = oy * Wp + ox` of a width-`Wp` ("wide") output reads tap `(ky, kx)` at flat index
@@ -12,7 +11,6 @@
 //!   four output phases (even/odd row x even/odd column), each an ordinary conv with 1, 2, 2 or
 //!   4 taps on the input padded by one row/column at the bottom/right: the same 9 taps per
 //!   input pixel as the direct definition, none of them on inserted zeros.
-//! - [`weight_grad`]: the conv weight gradient, im2col blocks times the output gradient.
 
 use std::mem::MaybeUninit;
 
@@ -21,177 +19,8 @@ use rayon::prelude::*;
 
 use super::planes::Planes;
 use super::scratch::with_buffer;
-use super::simd::multiversion;
-use crate::nn::activation::Activation;
-
-/// Floats of an im2col block (weight gradient).
-const COL_FLOATS: usize = 256 * 1024;
-
-/// `dst (m x n) [+]= lhs (m x k) . rhs (k x n)`, strides in elements (row stride, column
-/// stride).
-///
-/// # Safety
-/// Every pointer must be valid for the elements its strides and sizes reach; `dst` must not
-/// alias `lhs` or `rhs` and must not be written concurrently elsewhere.
-#[allow(clippy::too_many_arguments)]
-pub(super) unsafe fn sgemm(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: *mut f32,
-    dst_rs: isize,
-    dst_cs: isize,
-    accumulate: bool,
-    lhs: *const f32,
-    lhs_rs: isize,
-    lhs_cs: isize,
-    rhs: *const f32,
-    rhs_rs: isize,
-    rhs_cs: isize,
-    par: Parallelism,
-) {
-    gemm::gemm(
-        m, n, k, dst, dst_cs, dst_rs, accumulate, lhs, lhs_cs, lhs_rs, rhs, rhs_cs, rhs_rs, 1.0,
-        1.0, false, false, false, par,
-    )
-}
-
-/// A raw output pointer shared by blocks that write disjoint elements.
-#[derive(Clone, Copy)]
-pub(super) struct OutPtr(pub(super) *mut f32);
-
-impl OutPtr {
-    /// The pointer. (Closures call this rather than reading `.0`, so that they capture the
-    /// whole `Send + Sync` wrapper and not the bare pointer field.)
-    #[inline(always)]
-    pub(super) fn get(self) -> *mut f32 {
-        self.0
-    }
-}
-// SAFETY: every user writes a disjoint set of elements of one live allocation.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
-
-/// What is applied to each output value: `act(v + bias[c] + residual)`.
-#[derive(Clone, Copy)]
-pub(super) struct Epilogue<'a> {
-    pub bias: Option<&'a [f32]>,
-    pub act: Option<Activation>,
-    /// A map of the output's shape (this sample's) added before the activation: the
-    /// residual of a ResNet block, fused into the conv's output pass.
-    pub residual: Option<&'a [f32]>,
-}
-
-impl Epilogue<'_> {
-    /// The epilogue of output elements `offset..offset + src.len()` (in the sample's output,
-    /// row-major) from their values `src` before bias, written to `out` at `offset`.
-    ///
-    /// # Safety
-    /// As [`out_slice`]`(out, offset, src.len())`.
-    #[inline]
-    pub(super) unsafe fn write(&self, c: usize, src: &[f32], out: OutPtr, offset: usize) {
-        // SAFETY: the caller's contract.
-        let dst = unsafe { out_slice(out, offset, src.len()) };
-        let res = self.residual.map(|r| &r[offset..offset + src.len()]);
-        epilogue_row(self.bias.map_or(0.0, |b| b[c]), self.act, src, res, dst)
-    }
-
-    /// The epilogue of channel `c` into an initialised buffer, with `res` (aligned with
-    /// `src`) as the residual where [`Self::residual`] is set.
-    #[inline]
-    pub(super) fn row_init(&self, c: usize, src: &[f32], res: Option<&[f32]>, dst: &mut [f32]) {
-        // SAFETY: same layout; `epilogue_row` only writes initialised values, so `dst` stays
-        // initialised.
-        let dst = unsafe { &mut *(dst as *mut [f32] as *mut [MaybeUninit<f32>]) };
-        epilogue_row(self.bias.map_or(0.0, |b| b[c]), self.act, src, res, dst)
-    }
-}
-
-/// `len` output floats from `out + offset` as a slice to write.
-///
-/// # Safety
-/// The range must lie in the output allocation `out` points into, and no other thread may
-/// access it while the slice lives.
-#[inline(always)]
-pub(super) unsafe fn out_slice<'a>(
-    out: OutPtr,
-    offset: usize,
-    len: usize,
-) -> &'a mut [MaybeUninit<f32>] {
-    // SAFETY: see the function's contract; MaybeUninit<f32> has f32's layout.
-    unsafe { std::slice::from_raw_parts_mut(out.get().add(offset).cast(), len) }
-}
-
-#[inline(always)]
-fn activation(act: Option<Activation>, v: f32) -> f32 {
-    match act {
-        None => v,
-        Some(Activation::Relu) => v.max(0.0),
-        Some(Activation::LeakyRelu(slope)) => {
-            if v > 0.0 {
-                v
-            } else {
-                v * slope as f32
-            }
-        }
-        Some(Activation::Sigmoid) => 1.0 / (1.0 + (-v).exp()),
-    }
-}
-
-/// `dst = act(src + b)`, or `act((src + b) + res)`, for one activation (a constant, so that
-/// each instance is a plain vectorisable loop).
-#[inline(always)]
-fn epilogue_with(
-    act: Option<Activation>,
-    b: f32,
-    src: &[f32],
-    res: Option<&[f32]>,
-    dst: &mut [MaybeUninit<f32>],
-) {
-    match res {
-        None => dst.iter_mut().zip(src).for_each(|(d, &s)| {
-            d.write(activation(act, s + b));
-        }),
-        Some(r) => dst.iter_mut().zip(src).zip(r).for_each(|((d, &s), &r)| {
-            d.write(activation(act, (s + b) + r));
-        }),
-    }
-}
-
-multiversion! {
-    /// `dst = act(src + b [+ res])`, every element of `dst` written.
-    fn epilogue_row(
-        b: f32,
-        act: Option<Activation>,
-        src: &[f32],
-        res: Option<&[f32]>,
-        dst: &mut [MaybeUninit<f32>],
-    ) {
-        assert!(
-            src.len() == dst.len() && res.is_none_or(|r| r.len() == dst.len()),
-            "epilogue: row lengths"
-        );
-        match act {
-            None => epilogue_with(None, b, src, res, dst),
-            Some(Activation::Relu) => epilogue_with(Some(Activation::Relu), b, src, res, dst),
-            Some(Activation::LeakyRelu(s)) => {
-                epilogue_with(Some(Activation::LeakyRelu(s)), b, src, res, dst)
-            }
-            Some(Activation::Sigmoid) => {
-                epilogue_with(Some(Activation::Sigmoid), b, src, res, dst)
-            }
-        }
-    }
-}
-
-multiversion! {
-    /// `d = max(d + s, 0)`.
-    pub(super) fn add_relu_slices(d: &mut [f32], s: &[f32]) {
-        for (d, &s) in d.iter_mut().zip(s) {
-            *d = (*d + s).max(0.0);
-        }
-    }
-}
+use super::{conv_out, sgemm, Epilogue, OutPtr};
+use crate::kernels::simd::multiversion;
 
 /// Pixels per gemm call at least, when the image has them: the weight operand is repacked
 /// by every call, so short calls spend their time packing.
@@ -246,6 +75,7 @@ fn polyphase(
 }
 
 multiversion! {
+    #[simd(avx512, avx2)]
     /// One plane of [`polyphase`] (hq x wq) from the source plane (h x w, rows `stride` apart),
     /// every element written.
     fn polyphase_plane(
@@ -412,7 +242,7 @@ impl ShiftGemm<'_> {
 /// `(ky % s, kx % s)` shifted by `(ky / s, kx / s)`): no im2col copy.
 /// x: (cin, h, w); weight: (cout, k, k, cin); out: (cout, ho, wo).
 #[allow(clippy::too_many_arguments)]
-pub(super) fn conv(
+pub(crate) fn conv(
     x: &Planes,
     weight: &[f32],
     cout: usize,
@@ -525,6 +355,7 @@ fn conv3x3_narrow(
 }
 
 multiversion! {
+    #[simd(avx512, avx2)]
     /// `acc[j] += sum_{ky, kx} taps[ky * 3 + kx] * rows[ky][j + kx]` (rows of `w + 2`), the
     /// nine products of a pixel summed in registers (one load and store of `acc` per pixel
     /// instead of nine).
@@ -549,7 +380,7 @@ multiversion! {
 /// x: (cin, h, w); weight: the (cin, cout, 3, 3) weight laid out as (cout, 3, 3, cin);
 /// out: (cout, 2h - 1 + op, 2w - 1 + op).
 #[allow(clippy::too_many_arguments)]
-pub(super) fn conv_transpose_s2k3(
+pub(crate) fn conv_transpose_s2k3(
     x: &Planes,
     weight: &[f32],
     cout: usize,
@@ -613,105 +444,4 @@ pub(super) fn conv_transpose_s2k3(
             }
         }
     });
-}
-
-multiversion! {
-/// Fills `col` ((k*k*c) x (rn*wo), row-major, rows ordered (ky, kx, ci)) with the im2col of
-/// output rows `r0..r0+rn`.
-fn im2col_rows(
-    x: &[f32],
-    chw: (usize, usize, usize),
-    k: usize,
-    s: usize,
-    p: usize,
-    wo: usize,
-    rows: (usize, usize),
-    col: &mut [f32],
-) {
-    let ((c, h, w), (r0, rn)) = (chw, rows);
-    let n = rn * wo;
-    for ky in 0..k {
-        for kx in 0..k {
-            for ci in 0..c {
-                let xc = &x[ci * h * w..(ci + 1) * h * w];
-                let row = &mut col[((ky * k + kx) * c + ci) * n..][..n];
-                for oy in 0..rn {
-                    let dst = &mut row[oy * wo..(oy + 1) * wo];
-                    let iy = ((r0 + oy) * s + ky) as isize - p as isize;
-                    if iy < 0 || iy >= h as isize {
-                        dst.fill(0.0);
-                        continue;
-                    }
-                    let src = &xc[iy as usize * w..(iy as usize + 1) * w];
-                    for (ox, d) in dst.iter_mut().enumerate() {
-                        let ix = (ox * s + kx) as isize - p as isize;
-                        *d = if ix >= 0 && ix < w as isize {
-                            src[ix as usize]
-                        } else {
-                            0.0
-                        };
-                    }
-                }
-            }
-        }
-    }
-}
-}
-
-/// Output size of a conv along one axis.
-pub(super) fn conv_out(n: usize, k: usize, s: usize, p: usize) -> usize {
-    (n + 2 * p - k) / s + 1
-}
-
-/// The weight gradient of a conv (stride `s`, padding `p`, kernel `k`) for one sample,
-/// accumulated into `gw` (cout, k, k, cin): `gw[o, ky, kx, c] += sum_q g[o, q] *
-/// im2col(x)[ky, kx, c, q]`. x: (cin, h, w); g: (cout, ho, wo).
-#[allow(clippy::too_many_arguments)]
-pub(super) fn weight_grad(
-    x: &[f32],
-    (cin, h, w): (usize, usize, usize),
-    g: &[f32],
-    cout: usize,
-    k: usize,
-    s: usize,
-    p: usize,
-    gw: &mut [f32],
-) {
-    let (ho, wo) = (conv_out(h, k, s, p), conv_out(w, k, s, p));
-    assert_eq!(g.len(), cout * ho * wo, "weight_grad: gradient size");
-    assert_eq!(gw.len(), cout * cin * k * k, "weight_grad: weight size");
-    let kk = cin * k * k;
-    let rows = (COL_FLOATS / (kk * wo).max(1)).clamp(1, ho.max(1));
-    let threads = rayon::current_num_threads();
-    let par = if threads > 1 {
-        Parallelism::Rayon(threads)
-    } else {
-        Parallelism::None
-    };
-    let mut col = vec![0f32; kk * rows * wo];
-    for r0 in (0..ho).step_by(rows) {
-        let rn = rows.min(ho - r0);
-        let n = rn * wo;
-        im2col_rows(x, (cin, h, w), k, s, p, wo, (r0, rn), &mut col[..kk * n]);
-        // SAFETY: gw is (cout x kk) row-major; lhs (o, q) = g[o*ho*wo + r0*wo + q]; rhs
-        // (q, j) = col[j*n + q] (the transpose of the im2col block).
-        unsafe {
-            sgemm(
-                cout,
-                kk,
-                n,
-                gw.as_mut_ptr(),
-                kk as isize,
-                1,
-                true,
-                g.as_ptr().add(r0 * wo),
-                (ho * wo) as isize,
-                1,
-                col.as_ptr(),
-                1,
-                n as isize,
-                par,
-            );
-        }
-    }
 }

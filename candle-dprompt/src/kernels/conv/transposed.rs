@@ -16,23 +16,23 @@ use rayon::prelude::*;
 
 use std::mem::MaybeUninit;
 
-use super::kernels::{Epilogue, OutPtr};
 use super::planes::Planes;
-use super::simd::{multiversion, multiversion_unsafe};
-use super::winograd::TileGemms;
+use super::tile_gemms::TileGemms;
+use super::{Epilogue, OutPtr};
+use crate::kernels::simd::multiversion;
 
 /// Components per tile (here and in `strided`).
-pub(super) const COMPS: usize = 25;
+pub(crate) const COMPS: usize = 25;
 
 /// `G k` of F(2, 2): `[k0, k0 + k1, k1]`.
-pub(super) fn g2(k0: f64, k1: f64) -> [f64; 3] {
+pub(crate) fn g2(k0: f64, k1: f64) -> [f64; 3] {
     [k0, k0 + k1, k1]
 }
 
 /// The transformed weight (25, cout, cin) of an F(2, 2)-on-four-phases conv (this one or
 /// `strided`'s) from its weight laid out (cout, 3, 3, cin), in f64: `components(g)` gives the
 /// 25 values of one (cout, cin) pair from its taps `g(ky, kx)`.
-pub(super) fn phase_weight(
+pub(crate) fn phase_weight(
     w: &[f32],
     cout: usize,
     cin: usize,
@@ -57,7 +57,7 @@ pub(super) fn phase_weight(
 
 /// The transformed weight (25, cout, cin) from the transposed conv's weight laid out
 /// (cout, 3, 3, cin), in f64.
-pub(super) fn transform_weight(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
+pub(crate) fn transform_weight(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
     phase_weight(w, cout, cin, "transposed winograd", |g| {
         let mut vals = [0f64; COMPS];
         vals[..4].fill(g(1, 1));
@@ -96,6 +96,7 @@ struct Tiling {
 }
 
 multiversion! {
+    #[simd(avx512, avx2)]
     /// Splits input row `src` (or a zero row) into its even (`e[j] = x[2j]`) and odd
     /// (`o[j] = x[2j + 1]`) columns, zero beyond the row.
     fn split(src: Option<&[f32]>, e: &mut [f32], o: &mut [f32]) {
@@ -143,6 +144,7 @@ fn add4(a: &[f32], b: &[f32], c: &[f32], d: &[f32], out: &mut [f32]) {
 }
 
 multiversion! {
+    #[simd(avx512, avx2)]
     /// The 25 components of one tile row of one channel from its three input rows (split):
     /// `rows[r] = (even, odd)` of input row `2 ti + r`. `scratch`: 9 n floats.
     fn input_row(rows: [(&[f32], &[f32]); 3], v: [&mut [f32]; COMPS], n: usize, scratch: &mut [f32]) {
@@ -188,6 +190,7 @@ multiversion! {
 }
 
 multiversion! {
+    #[simd(avx512, avx2)]
     /// The 4x4 output blocks of one tile row of one channel as 16 planes `p[r * 4 + q][j]`
     /// (output row `4 ti + r`, column `4 j + q`) from the 25 components `m`.
     fn output_row(m: [&[f32]; COMPS], p: [&mut [f32]; 16], n: usize) {
@@ -212,6 +215,7 @@ multiversion! {
 }
 
 multiversion! {
+    #[simd(avx512, avx2)]
     /// `line[4 j + q] = planes[q][j]`.
     fn interleave4(planes: [&[f32]; 4], line: &mut [f32], n: usize) {
         let [q0, q1, q2, q3] = planes.map(|s| &s[..n]);
@@ -224,7 +228,8 @@ multiversion! {
     }
 }
 
-multiversion_unsafe! {
+multiversion! {
+    #[simd(avx512, avx2)]
     /// V for channel `ci`, tile rows `range`.
     ///
     /// # Safety
@@ -257,7 +262,8 @@ multiversion_unsafe! {
     }
 }
 
-multiversion_unsafe! {
+multiversion! {
+    #[simd(avx512, avx2)]
     /// Output rows of channel `co` for tile rows `range`, with bias and activation.
     ///
     /// # Safety
@@ -303,7 +309,7 @@ multiversion_unsafe! {
 /// ConvTranspose2d(3, stride 2, padding 1, output_padding `op` in {0, 1}).
 /// x: (cin, h, w); u: [`transform_weight`] (25, cout, cin); out: (cout, 2h - 1 + op,
 /// 2w - 1 + op).
-pub(super) fn conv_transpose(
+pub(crate) fn conv_transpose(
     x: &Planes,
     u: &[f32],
     cout: usize,

@@ -1,64 +1,39 @@
-//! CPU kernels of the deformable sampling op: the forward and one fused backward pass.
+//! CPU kernels of the deformable sampling op (`ops::deform_sampling`): the forward and one
+//! fused backward pass.
 //!
 //! The forward turns the `levels * points` samples of one (query, head) into a short list of
 //! taps `(row offset, weight)`, one per in-bounds bilinear corner, then gathers the rows over
 //! `head_dim` in register tiles (64 f32 / 32 f64 values: 8 AVX2 registers of accumulators).
 //! The backward visits the same corners once per sample: four dot products with the output
 //! gradient (location and weight gradients) and four scaled row updates (value gradient).
-//! The default x86-64 target has only SSE2, so the per-query bodies dispatch at run time to
-//! copies compiled with AVX2 and FMA when the CPU has them (the binary runs on any x86-64).
+//! The per-query bodies have a baseline and an AVX2+FMA build (`kernels::simd`); the AVX2
+//! build takes fused multiply-adds (`kernels::float::madd`), `vroundps` floors instead of libm
+//! calls, and the intrinsics dot products of [`dot4`].
 
-use super::simd::{self, exp_f32};
-use super::Dims;
-use candle_core::WithDType;
+mod dot4;
+
+use crate::kernels::float::{madd, Float};
+use crate::kernels::simd::multiversion;
 use rayon::prelude::*;
 
-/// The element types the kernels run on (f32 and f64).
-pub(super) trait Float: WithDType {
-    fn floor(self) -> Self;
-    /// `e^self` for `self <= 0` (softmax terms): f32 uses [`exp_f32`], which inlines and
-    /// vectorises (libm's `expf` is a call per value); f64 uses the standard library.
-    fn exp_nonpositive(self) -> Self;
-    /// `self * a + b`, rounded once (one instruction inside the `fma` kernels).
-    fn mul_add(self, a: Self, b: Self) -> Self;
-}
-
-impl Float for f32 {
-    #[inline(always)]
-    fn floor(self) -> Self {
-        f32::floor(self)
-    }
-    #[inline(always)]
-    fn exp_nonpositive(self) -> Self {
-        exp_f32(self)
-    }
-    #[inline(always)]
-    fn mul_add(self, a: Self, b: Self) -> Self {
-        f32::mul_add(self, a, b)
-    }
-}
-
-impl Float for f64 {
-    #[inline(always)]
-    fn floor(self) -> Self {
-        f64::floor(self)
-    }
-    #[inline(always)]
-    fn exp_nonpositive(self) -> Self {
-        f64::exp(self)
-    }
-    #[inline(always)]
-    fn mul_add(self, a: Self, b: Self) -> Self {
-        f64::mul_add(self, a, b)
-    }
+/// Problem size of one call.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Dims {
+    pub(crate) bs: usize,
+    pub(crate) keys: usize,
+    pub(crate) heads: usize,
+    pub(crate) head_dim: usize,
+    pub(crate) queries: usize,
+    pub(crate) levels: usize,
+    pub(crate) points: usize,
 }
 
 /// One level of the value: (H, W) and its first key.
 #[derive(Debug, Clone, Copy)]
-pub(super) struct Level {
-    pub(super) h: usize,
-    pub(super) w: usize,
-    pub(super) start: usize,
+pub(crate) struct Level {
+    pub(crate) h: usize,
+    pub(crate) w: usize,
+    pub(crate) start: usize,
 }
 
 /// A sample's cell: the top-left corner `(x0, y0)` and the fractions `(fx, fy)` within it.
@@ -115,7 +90,7 @@ impl<T: Float> Cell<T> {
 /// What the third input holds per (query, head): the attention weights themselves, or logits
 /// that the kernels turn into weights with a softmax over the `levels * points` samples.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(super) enum Weights {
+pub(crate) enum Weights {
     Probabilities,
     Logits,
 }
@@ -172,49 +147,10 @@ fn collect_taps<T: Float>(
     }
 }
 
-/// Whether the AVX2+FMA copies of the per-query bodies can run on this CPU.
-fn has_avx2_fma() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-/// Defines `$avx2`, a copy of the generic `$impl::<T, true>` compiled with AVX2 and FMA
-/// (fused multiply-adds, `vroundps` floors instead of libm calls), and `$plain`, which runs it
-/// when `fast` (the caller checked [`has_avx2_fma`]) and `$impl::<T, false>` otherwise.
-macro_rules! dispatched {
-    ($plain:ident, $avx2:ident, $impl:ident, ($($arg:ident: $ty:ty),*)) => {
-        #[cfg(target_arch = "x86_64")]
-        #[target_feature(enable = "avx2,fma")]
-        #[allow(clippy::too_many_arguments)]
-        unsafe fn $avx2<T: Float>($($arg: $ty),*) {
-            $impl::<T, true>($($arg),*)
-        }
-
-        #[inline(always)]
-        #[allow(clippy::too_many_arguments)]
-        fn $plain<T: Float>(fast: bool, $($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            if fast {
-                // SAFETY: `fast` is only true when the CPU supports AVX2 and FMA
-                // (has_avx2_fma); the body is safe Rust.
-                return unsafe { $avx2::<T>($($arg),*) };
-            }
-            let _ = fast;
-            $impl::<T, false>($($arg),*)
-        }
-    };
-}
-
 /// Forward: `out[b, q, h*D..(h+1)*D] = sum_taps w * value[b, key, h, :]`, one query (all
 /// heads) per task. (Heads as the outer loop over chunks of queries, which shrinks the value
-/// rows in use by the number of heads, measured no faster at 228x304.)
-pub(super) fn forward<T: Float>(
+/// rows in use by the number of heads, is no faster.)
+pub(crate) fn forward<T: Float>(
     d: Dims,
     levels: &[Level],
     kind: Weights,
@@ -227,21 +163,34 @@ pub(super) fn forward<T: Float>(
     if out.is_empty() {
         return out;
     }
-    let fast = has_avx2_fma();
     out.par_chunks_mut(row).enumerate().for_each_init(
         || (Vec::new(), Vec::new()),
         |(taps, probs), (bq, out_q)| {
             let inputs = (value, loc, attn);
-            forward_query(fast, d, levels, kind, inputs, bq, out_q, taps, probs)
+            forward_query(d, levels, kind, inputs, bq, out_q, taps, probs)
         },
     );
     out
 }
 
-dispatched!(forward_query, forward_query_avx2, forward_query_impl, (
-    d: Dims, levels: &[Level], kind: Weights, inputs: (&[T], &[T], &[T]), bq: usize,
-    out_q: &mut [T], taps: &mut Vec<(usize, T)>, probs: &mut Vec<T>
-));
+multiversion! {
+    #[simd(avx2; per_level)]
+    /// [`forward_query_impl`] for one query, fused multiply-adds in the AVX2 build.
+    fn forward_query<T: Float>(
+        d: Dims,
+        levels: &[Level],
+        kind: Weights,
+        inputs: (&[T], &[T], &[T]),
+        bq: usize,
+        out_q: &mut [T],
+        taps: &mut Vec<(usize, T)>,
+        probs: &mut Vec<T>,
+    ) {
+        forward_query_impl::<T, { LEVEL.has_fma() }>(
+            d, levels, kind, inputs, bq, out_q, taps, probs,
+        )
+    }
+}
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -269,13 +218,13 @@ fn forward_query_impl<T: Float, const FUSED: bool>(
 }
 
 /// The three gradients of one backward pass.
-pub(super) struct Grads<T> {
+pub(crate) struct Grads<T> {
     /// (bs, keys, heads, head_dim), like `value`.
-    pub(super) value: Vec<T>,
+    pub(crate) value: Vec<T>,
     /// (bs, queries, heads, levels, points, 2), like the locations.
-    pub(super) loc: Vec<T>,
+    pub(crate) loc: Vec<T>,
     /// (bs, queries, heads, levels, points), like the attention weights.
-    pub(super) attn: Vec<T>,
+    pub(crate) attn: Vec<T>,
 }
 
 /// At most this many bytes of private value-gradient buffers, whatever the thread count.
@@ -285,7 +234,7 @@ const PARTIAL_BYTES: usize = 1 << 30;
 /// sample (the location and weight gradients, written in place) and scatters `a * w_c * g`
 /// into the value gradient. Queries are split into contiguous ranges, about two per thread,
 /// each scattering into its own value-sized buffer; the buffers are summed at the end.
-pub(super) fn backward<T: Float>(
+pub(crate) fn backward<T: Float>(
     d: Dims,
     levels: &[Level],
     kind: Weights,
@@ -313,7 +262,6 @@ pub(super) fn backward<T: Float>(
         .into_par_iter()
         .map(|_| vec![T::zero(); value_len])
         .collect();
-    let fast = has_avx2_fma();
     out.loc
         .par_chunks_mut(chunk * samples * 2)
         .zip(out.attn.par_chunks_mut(chunk * samples))
@@ -325,7 +273,7 @@ pub(super) fn backward<T: Float>(
                 let gl = &mut gl[i * samples * 2..][..samples * 2];
                 let ga = &mut ga[i * samples..][..samples];
                 let inputs = (grad, value, loc, attn);
-                backward_query(fast, d, levels, kind, inputs, bq, gl, ga, gv, &mut probs);
+                backward_query(d, levels, kind, inputs, bq, gl, ga, gv, &mut probs);
             }
         });
     let Some((first, rest)) = partial.split_first_mut() else {
@@ -350,10 +298,25 @@ pub(super) fn backward<T: Float>(
 /// (grad, value, locations, weights) in C order.
 type Inputs<'a, T> = (&'a [T], &'a [T], &'a [T], &'a [T]);
 
-dispatched!(backward_query, backward_query_avx2, backward_query_impl, (
-    d: Dims, levels: &[Level], kind: Weights, inputs: Inputs<T>, bq: usize, gl: &mut [T],
-    ga: &mut [T], gv: &mut [T], probs: &mut Vec<T>
-));
+multiversion! {
+    #[simd(avx2; per_level)]
+    /// [`backward_query_impl`] for one query, fused multiply-adds in the AVX2 build.
+    fn backward_query<T: Float>(
+        d: Dims,
+        levels: &[Level],
+        kind: Weights,
+        inputs: Inputs<T>,
+        bq: usize,
+        gl: &mut [T],
+        ga: &mut [T],
+        gv: &mut [T],
+        probs: &mut Vec<T>,
+    ) {
+        backward_query_impl::<T, { LEVEL.has_fma() }>(
+            d, levels, kind, inputs, bq, gl, ga, gv, probs,
+        )
+    }
+}
 
 #[inline(always)]
 #[allow(clippy::too_many_arguments)]
@@ -437,15 +400,6 @@ const TILE_F32: usize = 64;
 const TILE_F64: usize = 32;
 const SMALL_TILE: usize = 8;
 
-#[inline(always)]
-fn madd<T: Float, const FUSED: bool>(w: T, x: T, acc: T) -> T {
-    if FUSED {
-        w.mul_add(x, acc)
-    } else {
-        acc + w * x
-    }
-}
-
 /// `out[d] = sum_taps w * src[off + d]`.
 #[inline(always)]
 fn gather<T: Float, const FUSED: bool>(out: &mut [T], src: &[T], taps: &[(usize, T)]) {
@@ -513,7 +467,7 @@ fn scatter_tiles<T: Float, const TILE: usize, const FUSED: bool>(
 }
 
 /// `[<g, rows[c]>; 4]`: four dot products sharing the loads of `g`. With `FUSED` (only
-/// inside the AVX2+FMA copies) an intrinsics kernel: autovectorisation of this loop proved
+/// inside the AVX2+FMA build) an intrinsics kernel: autovectorisation of this loop proved
 /// fragile once inlined into the fused backward (scalar code with spilled accumulators).
 #[inline(always)]
 fn dot4<T: Float, const FUSED: bool>(g: &[T], rows: [&[T]; 4]) -> [T; 4] {
@@ -522,18 +476,18 @@ fn dot4<T: Float, const FUSED: bool>(g: &[T], rows: [&[T]; 4]) -> [T; 4] {
     #[cfg(target_arch = "x86_64")]
     if FUSED {
         use std::any::TypeId;
-        // SAFETY: FUSED is only instantiated by the AVX2+FMA copies of `dispatched!`, so the
-        // CPU has both features; the casts are between `T` and the very type `TypeId` says it is;
+        // SAFETY: FUSED is only instantiated by the builds with FMA (`LEVEL.has_fma()`), which
+        // run where the CPU has AVX2 and FMA; the casts are between `T` and the very type `TypeId` says it is;
         // every row holds `n` values (sliced above).
         unsafe {
             if TypeId::of::<T>() == TypeId::of::<f32>() {
                 let cast = |x: &[T]| &*(x as *const [T] as *const [f32]);
-                let d = simd::dot4_f32(cast(g), rows.map(cast));
+                let d = dot4::dot4_f32(cast(g), rows.map(cast));
                 return d.map(|x| T::from_f64(x as f64));
             }
             if TypeId::of::<T>() == TypeId::of::<f64>() {
                 let cast = |x: &[T]| &*(x as *const [T] as *const [f64]);
-                let d = simd::dot4_f64(cast(g), rows.map(cast));
+                let d = dot4::dot4_f64(cast(g), rows.map(cast));
                 return d.map(T::from_f64);
             }
         }

@@ -1,0 +1,49 @@
+//! Elementwise kernels of the Swin blocks (`ops::elementwise`): exact GELU and the residual
+//! add, one rayon task per block of elements; and the task sizing that the row kernels of
+//! `kernels::norms` and `kernels::attention::softmax` share.
+
+use crate::kernels::float::Float;
+use crate::kernels::simd::multiversion;
+use rayon::prelude::*;
+
+/// Elements per rayon task (rows are grouped until a task has about this many).
+pub(crate) const TASK_ELEMS: usize = 1 << 14;
+
+/// Rows per rayon task for rows of `n` elements.
+pub(crate) fn rows_per_task(n: usize) -> usize {
+    (TASK_ELEMS / n.max(1)).max(1)
+}
+
+/// `a + b` elementwise.
+pub(crate) fn add<T: Float>(a: &[T], b: &[T]) -> Vec<T> {
+    let mut out = vec![T::zero(); a.len()];
+    out.par_chunks_mut(TASK_ELEMS)
+        .zip(a.par_chunks(TASK_ELEMS).zip(b.par_chunks(TASK_ELEMS)))
+        .for_each(|(o, (a, b))| {
+            for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
+                *o = a + b;
+            }
+        });
+    out
+}
+
+multiversion! {
+    #[simd(avx2)]
+    /// `out = gelu(x)` elementwise.
+    fn gelu_slice<T: Float>(out: &mut [T], x: &[T]) {
+        let half = T::from_f64(0.5);
+        let inv_sqrt2 = T::from_f64(std::f64::consts::FRAC_1_SQRT_2);
+        for (o, &x) in out.iter_mut().zip(x) {
+            *o = (T::one() + (x * inv_sqrt2).erf()) * half * x;
+        }
+    }
+}
+
+/// Exact (erf) GELU, `x * (1 + erf(x / sqrt 2)) / 2`, elementwise.
+pub(crate) fn gelu<T: Float>(x: &[T]) -> Vec<T> {
+    let mut out = vec![T::zero(); x.len()];
+    out.par_chunks_mut(TASK_ELEMS)
+        .zip(x.par_chunks(TASK_ELEMS))
+        .for_each(|(o, x)| gelu_slice(o, x));
+    out
+}

@@ -1,0 +1,177 @@
+//! `y = x @ w^T + bias` on the CPU (`ops::linear`), gemm called directly:
+//! - the bias is written into the output before gemm accumulates the product onto it (or
+//!   added in the transpose below), which saves candle's broadcast-add pass and its trip
+//!   through candle's elementwise thread pool;
+//! - for few tokens (up to 320 rows: Swin stages 2 and 3 at NYU size, against weights of up to
+//!   1536 x 6144) it computes `y^T = W @ x^T` into a scratch buffer and transposes that,
+//!   because gemm runs that orientation about twice as fast there (it streams the big weight
+//!   as the left operand instead of repacking it as the right one); for many tokens it runs
+//!   `x @ W^T`.
+//!
+//! For few tokens the output features are split into one band per thread, each a
+//! single-threaded gemm call (gemm's own threading left the cores a quarter idle there).
+
+use rayon::prelude::*;
+
+/// Up to this many rows the product runs as `W @ x^T` (see the module doc).
+pub(crate) const TRANSPOSED_MAX_ROWS: usize = 320;
+
+/// `dst (m x n) = bias + x (m x k) @ w^T`, `w` `(n x k)`, all row-major.
+pub(crate) fn linear<T: candle_core::WithDType>(
+    x: &[T],
+    w: &[T],
+    bias: &[T],
+    m: usize,
+    k: usize,
+) -> Vec<T> {
+    let n = bias.len();
+    let (mi, ni, ki) = (m as isize, n as isize, k as isize);
+    if m == 0 || n == 0 || k == 0 {
+        // An empty product: every row is the bias.
+        return (0..m).flat_map(|_| bias.iter().copied()).collect();
+    }
+    let threads = candle_core::utils::get_num_threads().max(1);
+    if m > TRANSPOSED_MAX_ROWS {
+        // y = bias + x @ w^T: the bias prefilled in parallel, then gemm's own threading (per
+        // band of rows, each thread would repack the whole weight).
+        let mut dst = vec![T::zero(); m * n];
+        dst.par_chunks_mut(n * 64).for_each(|rows| {
+            for row in rows.chunks_exact_mut(n) {
+                row.copy_from_slice(bias);
+            }
+        });
+        let parallelism = if threads > 1 {
+            gemm::Parallelism::Rayon(threads)
+        } else {
+            gemm::Parallelism::None
+        };
+        // SAFETY: dst is m x n (row stride n), x is m x k (row stride k), w is n x k read as
+        // w^T (k x n: row stride 1, column stride k); every access stays inside them.
+        unsafe {
+            gemm::gemm(
+                m,
+                n,
+                k,
+                dst.as_mut_ptr(),
+                1,
+                ni,
+                true,
+                x.as_ptr(),
+                1,
+                ki,
+                w.as_ptr(),
+                ki,
+                1,
+                T::one(),
+                T::one(),
+                false,
+                false,
+                false,
+                parallelism,
+            )
+        };
+        return dst;
+    }
+    // y^T (n x m) = w (n x k) @ x^T (k x m); the bias is added in the transpose. The output
+    // features are split into one band per thread, each a single-threaded gemm: with so few
+    // tokens gemm's own threading leaves the cores partly idle.
+    let band = n.div_ceil(threads).next_multiple_of(16);
+    let mut yt: Vec<T> = Vec::with_capacity(n * m);
+    yt.spare_capacity_mut()[..n * m]
+        .par_chunks_mut(band * m)
+        .zip(w.par_chunks(band * k))
+        .for_each(|(yt, w)| {
+            let rows = yt.len() / m;
+            // SAFETY: yt is rows x m (row stride m), w is rows x k (row stride k), x is m x k
+            // read as x^T (k x m: row stride 1, column stride k); every access stays inside
+            // them. With `read_dst = false` gemm never reads dst and writes each of its
+            // elements, so the uninitialised memory is never read.
+            unsafe {
+                gemm::gemm(
+                    rows,
+                    m,
+                    k,
+                    yt.as_mut_ptr().cast::<T>(),
+                    1,
+                    mi,
+                    false,
+                    w.as_ptr(),
+                    1,
+                    ki,
+                    x.as_ptr(),
+                    ki,
+                    1,
+                    T::zero(),
+                    T::one(),
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                )
+            }
+        });
+    // SAFETY: every one of the n x m elements was written by the gemm calls above.
+    unsafe { yt.set_len(n * m) };
+    transpose_add_rows(&yt, n, m, bias)
+}
+
+/// `dst[c][r] = src[r][c] + add[r]`: the `(cols, rows)` transpose of a row-major
+/// `(rows, cols)` matrix plus a per-source-row constant. Rayon over bands of 16 output rows;
+/// each band goes through 16 x 16 tiles staged on the stack, so that both the reads and the
+/// writes are runs of 16 (a direct strided scatter was 4-8x slower).
+fn transpose_add_rows<T: candle_core::WithDType>(
+    src: &[T],
+    rows: usize,
+    cols: usize,
+    add: &[T],
+) -> Vec<T> {
+    const B: usize = 16;
+    let mut dst = vec![T::zero(); rows * cols];
+    dst.par_chunks_mut(B * rows)
+        .enumerate()
+        .for_each(|(band, out)| {
+            let c0 = band * B;
+            let nc = out.len() / rows;
+            let mut tile = [[T::zero(); B]; B];
+            for (rb, block) in src.chunks(B * cols).enumerate() {
+                let nr = block.len() / cols;
+                for (t, row) in tile.iter_mut().zip(block.chunks_exact(cols)) {
+                    if nc == B {
+                        // A constant length: inlined moves instead of a memcpy call.
+                        for (d, &v) in t.iter_mut().zip(&row[c0..c0 + B]) {
+                            *d = v;
+                        }
+                    } else {
+                        t[..nc].copy_from_slice(&row[c0..c0 + nc]);
+                    }
+                }
+                let add = &add[rb * B..][..nr];
+                for dc in 0..nc {
+                    let o = &mut out[dc * rows + rb * B..][..nr];
+                    for ((v, t), &a) in o.iter_mut().zip(&tile).zip(add) {
+                        *v = t[dc] + a;
+                    }
+                }
+            }
+        });
+    dst
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blocked_transpose() {
+        for (r, c) in [(1, 1), (3, 40), (33, 17), (16, 32)] {
+            let src: Vec<f32> = (0..r * c).map(|i| i as f32).collect();
+            let add: Vec<f32> = (0..r).map(|i| 1000.0 * i as f32).collect();
+            let t = transpose_add_rows(&src, r, c, &add);
+            for i in 0..r {
+                for j in 0..c {
+                    assert_eq!(t[j * r + i], src[i * c + j] + add[i]);
+                }
+            }
+        }
+    }
+}

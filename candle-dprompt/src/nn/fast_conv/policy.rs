@@ -1,0 +1,58 @@
+//! The preparation policy of `PreparedConv`: which convs take the Winograd and phase paths
+//! ([`Winograd`] and the thresholds below), chosen from channel counts and, when an input
+//! arrives, its number of tiles.
+
+use super::WinogradVariant;
+
+/// Smallest `Cin * Cout` that takes the Winograd path (narrow convs gain nothing from it).
+pub(super) const WINOGRAD_MIN_CHANNELS: usize = 256;
+/// Widest input that [`Winograd::Auto`] runs as F(4x4, 3x3): its error grows with the sum's
+/// length; relative to the output's range, the largest seen over 40 random draws was 8.8e-6
+/// at 64 input channels, 1.1e-5 at 128, 1.2e-5 at 256 and 2.6e-5 at 512, against under 1e-6
+/// for F(2x2, 3x3) and the direct sum (`winograd_matches_candle_and_the_direct_path`).
+pub const F4_MAX_CIN: usize = 256;
+/// Fewest output tiles for which a 3x3 conv runs as Winograd under the default policy (an
+/// explicit [`PreparedConv::with_winograd`] always does): below, streaming the larger
+/// transformed weight costs more than the gemms save. The official model's smallest maps
+/// (1/32 of 228x304: 20 tiles of 2x2 in `neck.trans_fusion.3`) still gain from it
+/// (docs/benchmarks.md, "Tuning decisions").
+pub(super) const WINOGRAD_MIN_TILES: usize = 16;
+/// Fewest 2x2 input tiles for which a stride-2 transposed conv runs as F(2, 2): below, the 25
+/// transformed weights cost more to stream than the gemms save. The prompt decoder's dec5 and
+/// dec6 at 228x304 (80 and 20 tiles, 1792 and 2048 channels in) gain from it, at the cost of
+/// 0.2 GB more memory for their transformed weights (docs/benchmarks.md, "Tuning decisions").
+pub(super) const TRANSPOSED_MIN_TILES: usize = 16;
+/// Fewest 2x2 output tiles for which a 3x3 stride-2 conv runs as F(2, 2) (as above; conv7 at
+/// 228x304, 20 tiles, is slower with it).
+pub(super) const STRIDED_MIN_TILES: usize = 128;
+
+/// Which 3x3 / stride 1 / padding 1 convs run as Winograd, and as which variant. Narrow
+/// convs (Cin * Cout < 256) always run direct.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Winograd {
+    /// Direct shift-gemm everywhere.
+    Off,
+    /// F(2x2, 3x3).
+    F2,
+    /// F(4x4, 3x3).
+    F4,
+    /// F(4x4, 3x3) up to [`F4_MAX_CIN`] input channels, F(2x2, 3x3) above.
+    #[default]
+    Auto,
+}
+
+impl Winograd {
+    /// The variant for a conv with these channel counts.
+    pub fn variant(self, cin: usize, cout: usize) -> Option<WinogradVariant> {
+        if cin * cout < WINOGRAD_MIN_CHANNELS {
+            return None;
+        }
+        match self {
+            Winograd::Off => None,
+            Winograd::F2 => Some(WinogradVariant::F2),
+            Winograd::F4 => Some(WinogradVariant::F4),
+            Winograd::Auto if cin <= F4_MAX_CIN => Some(WinogradVariant::F4),
+            Winograd::Auto => Some(WinogradVariant::F2),
+        }
+    }
+}
