@@ -23,7 +23,9 @@ fn forward_timed_equals_forward_bit_for_bit() {
     let dev = Device::Cpu;
     let cfg = DepthPromptConfig::tiny();
     let vb = ProceduralWeights::fixtures(1001).into_var_builder(DType::F32, &dev);
-    let model = DepthPrompting::new(&cfg, vb).expect("tiny model");
+    let model = DepthPrompting::new(&cfg, vb)
+        .and_then(DepthPrompting::prepare_for_inference)
+        .expect("tiny model");
     let (h, w) = (64usize, 96usize);
     let rgb = Tensor::randn(0f32, 1.0, (1, 3, h, w), &dev).expect("rgb");
     let dense: Vec<f32> = (0..h * w).map(|i| 1.0 + (i % 97) as f32 / 20.0).collect();

@@ -175,7 +175,9 @@ fn official_model_through_a_safetensors_file_matches_the_in_memory_build() {
         };
         let (_, file, kept) = &files[i];
         let mem_vb = VarBuilder::from_tensors(kept.clone(), DType::F32, &Device::Cpu);
-        let mem = DepthPrompting::new(&cfg, mem_vb).expect("in-memory build");
+        let mem = DepthPrompting::new(&cfg, mem_vb)
+            .and_then(DepthPrompting::prepare_for_inference)
+            .expect("in-memory build");
         let preset = match fx.meta_str("data_name").as_str() {
             "KITTIDC" => Preset::Kitti,
             _ => Preset::Nyu,

@@ -49,7 +49,8 @@ fn full_depthformer_over_procedural_weights_matches_fixtures() -> candle_core::R
         let weights = f.procedural_weights();
         let start = Instant::now();
         let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
-        let model = DepthFormer::new(&fixture_config(&f), vb)?;
+        let mut model = DepthFormer::new(&fixture_config(&f), vb)?;
+        model.prepare_for_inference()?;
         let built = start.elapsed();
         let rgb = f.get("rgb", DType::F32);
         let out = model.forward_all(&rgb, false)?;

@@ -46,15 +46,23 @@ fn head_small_matches_fixtures() -> candle_core::Result<()> {
         let name = f.name();
         let cfg = fixture_config(&f);
         let vb = VarBuilder::from_tensors(f.tensors.clone(), DType::F32, &Device::Cpu);
-        let head = DenseDepthHead::new(&cfg, vb.pp("decode_head"))?;
+        let plain = DenseDepthHead::new(&cfg, vb.pp("decode_head"))?;
+        let mut prepared = plain.clone();
+        prepared.prepare_for_inference()?;
         let ins: Vec<Tensor> = (0..5)
             .map(|i| f.get(&format!("in{i}"), DType::F32))
             .collect();
         let want = f.get("out", DType::F32);
-        for train in [false, true] {
+        // The head has no BatchNorm: train mode (on the plain layers) gives the same output.
+        let runs = [
+            (&prepared, "prepared", false),
+            (&plain, "plain", false),
+            (&plain, "plain", true),
+        ];
+        for (head, form, train) in runs {
             let out = head.forward_t(&ins, train)?;
             report_close(
-                &format!("{name}: out (train {train})"),
+                &format!("{name}: out ({form}, train {train})"),
                 &out,
                 &want,
                 Tolerance::SINGLE_OP_F32,
@@ -90,7 +98,8 @@ fn official_head_over_procedural_weights_matches_full_fixtures() -> candle_core:
         let weights = f.procedural_weights();
         let start = Instant::now();
         let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
-        let head = DenseDepthHead::new(&HeadConfig::official(), vb.pp("decode_head"))?;
+        let mut head = DenseDepthHead::new(&HeadConfig::official(), vb.pp("decode_head"))?;
+        head.prepare_for_inference()?;
         let built = start.elapsed();
         let ins: Vec<Tensor> = (0..5)
             .map(|i| f.get(&format!("neck.out{i}"), DType::F32))

@@ -88,6 +88,7 @@ fn build(fx: &Fixture, cfg: &DepthPromptConfig) -> DepthPrompting {
     let weights = fx.procedural_weights();
     let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
     DepthPrompting::with_foundation(Box::new(fixture_foundation(fx, 1)), cfg, vb)
+        .and_then(DepthPrompting::prepare_for_inference)
         .unwrap_or_else(|e| panic!("{}: build: {e}", fx.name()))
 }
 
@@ -520,7 +521,9 @@ fn official_model_from_rgb_matches_every_full_fixture() {
         let cfg = full_model::config(&fx);
         let weights = fx.procedural_weights();
         let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
-        let model = DepthPrompting::new(&cfg, vb).unwrap_or_else(|e| panic!("{n}: build: {e}"));
+        let model = DepthPrompting::new(&cfg, vb)
+            .and_then(DepthPrompting::prepare_for_inference)
+            .unwrap_or_else(|e| panic!("{n}: build: {e}"));
         let rgb = fx.get("rgb", DType::F32);
         let dep = fx.get("dep", DType::F32);
         let out = model.forward(&rgb, &dep).expect("forward");

@@ -57,7 +57,8 @@ fn neck_small_matches_fixtures() -> candle_core::Result<()> {
         let name = f.name();
         let cfg = fixture_config(&f);
         let vb = VarBuilder::from_tensors(f.tensors.clone(), DType::F32, &Device::Cpu);
-        let neck = HahiNeck::new(&cfg, vb.pp("neck"))?;
+        let mut neck = HahiNeck::new(&cfg, vb.pp("neck"))?;
+        neck.prepare_for_inference()?;
         let ins: Vec<Tensor> = (0..5)
             .map(|i| f.get(&format!("in{i}"), DType::F32))
             .collect();
@@ -78,7 +79,8 @@ fn neck_small_matches_fixtures() -> candle_core::Result<()> {
         // The same weights in f64 land on the f32 reference too (a check that nothing in
         // the f32 path, e.g. the fast conv, hides an error behind its rounding).
         let vb64 = VarBuilder::from_tensors(f.tensors.clone(), DType::F64, &Device::Cpu);
-        let neck64 = HahiNeck::new(&cfg, vb64.pp("neck"))?;
+        let mut neck64 = HahiNeck::new(&cfg, vb64.pp("neck"))?;
+        neck64.prepare_for_inference()?;
         let ins64: Vec<Tensor> = (0..5)
             .map(|i| f.get(&format!("in{i}"), DType::F64))
             .collect();
@@ -98,7 +100,8 @@ fn full_neck_over_procedural_weights_matches_fixtures() -> candle_core::Result<(
         let weights = f.procedural_weights();
         let start = Instant::now();
         let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
-        let neck = HahiNeck::new(&NeckConfig::official(), vb.pp("neck"))?;
+        let mut neck = HahiNeck::new(&NeckConfig::official(), vb.pp("neck"))?;
+        neck.prepare_for_inference()?;
         let built = start.elapsed();
         let ins: Vec<Tensor> = (0..5)
             .map(|i| f.get(&format!("backbone.out{i}"), DType::F32))

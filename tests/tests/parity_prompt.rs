@@ -44,7 +44,7 @@ fn fixture_branch(fx: &Fixture) -> DepthPrompt {
 /// Runs `branch` on `fx` with `imp` and returns `(fixture key, ours)` for every compared
 /// tensor.
 fn run_fixture(fx: &Fixture, branch: &mut DepthPrompt, imp: ConvImpl) -> Vec<(String, Tensor)> {
-    branch.set_impl(imp);
+    branch.set_impl(imp).expect("set_impl");
     let dep = fx.get("dep", DType::F32);
     let image: Vec<Tensor> = (0..5)
         .map(|i| fx.get(&format!("neck.out{i}"), DType::F32))
@@ -86,26 +86,36 @@ fn run_fixture(fx: &Fixture, branch: &mut DepthPrompt, imp: ConvImpl) -> Vec<(St
 fn prompt_branch_matches_every_full_fixture() {
     for path in fixture_files("full_") {
         let fx = Fixture::load(&path);
+        let mut plain = fixture_branch(&fx);
         let mut branch = fixture_branch(&fx);
-        for imp in [
-            // The default (F(4x4,3x3) up to 256 input channels, F(2x2,3x3) above, transposed
-            // convs as F(2,2)), F(2x2,3x3) everywhere, the direct gemms, candle's ops.
-            ConvImpl::Fast(Winograd::Auto),
-            ConvImpl::Fast(Winograd::F2),
-            ConvImpl::Fast(Winograd::Off),
-            ConvImpl::Candle,
-        ] {
-            for (key, ours) in run_fixture(&fx, &mut branch, imp) {
+        branch.prepare_for_inference().expect("prepare");
+        let runs = [
+            // Prepared for inference: the default (F(4x4,3x3) up to 256 input channels,
+            // F(2x2,3x3) above, transposed convs as F(2,2)), F(2x2,3x3) everywhere, the direct
+            // gemms, candle's ops; then the plain branch (BN folded per call) on the default.
+            (ConvImpl::Fast(Winograd::Auto), "prepared"),
+            (ConvImpl::Fast(Winograd::F2), "prepared"),
+            (ConvImpl::Fast(Winograd::Off), "prepared"),
+            (ConvImpl::Candle, "prepared"),
+            (ConvImpl::Fast(Winograd::Auto), "plain"),
+        ];
+        for (imp, form) in runs {
+            let branch = match form {
+                "plain" => &mut plain,
+                _ => &mut branch,
+            };
+            for (key, ours) in run_fixture(&fx, branch, imp) {
                 let want = fx.get(&key, DType::F32);
                 let (abs, rel) = max_errors(&ours, &want);
                 let peak = to_vec_f64(&want).iter().fold(0f64, |m, v| m.max(v.abs()));
                 println!(
-                    "{} [{imp:?}] {key:<14} {:?}: max abs err {abs:.2e}, max err/(1+|ref|) \
-                     {rel:.2e}, max |ref| {peak:.3e}",
+                    "{} [{imp:?} {form}] {key:<14} {:?}: max abs err {abs:.2e}, max \
+                     err/(1+|ref|) {rel:.2e}, max |ref| {peak:.3e}",
                     fx.name(),
                     want.dims()
                 );
-                assert_close(&format!("{} [{imp:?}] {key}", fx.name()), &ours, &want, TOL);
+                let what = format!("{} [{imp:?} {form}] {key}", fx.name());
+                assert_close(&what, &ours, &want, TOL);
             }
         }
     }
@@ -134,7 +144,9 @@ fn sizes_that_are_not_multiples_of_32_give_the_reference_crops() {
     let dev = Device::Cpu;
     let cfg = DepthPromptConfig::tiny();
     let vb = ProceduralWeights::bare(5).into_var_builder(DType::F32, &dev);
-    let branch = DepthPrompt::new(&cfg, vb).expect("build");
+    let mut branch = DepthPrompt::new(&cfg, vb).expect("build");
+    // Prepared: the decoder's convs read the cropped parts in place.
+    branch.prepare_for_inference().expect("prepare");
     // The hand-written table of the encoder/decoder shapes at 228x304 (docs/semantics.md).
     let e = expected(228, 304);
     assert_eq!(

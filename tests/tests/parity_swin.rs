@@ -141,7 +141,8 @@ fn backbone_small_matches_fixtures() -> candle_core::Result<()> {
         let f = Fixture::load(&path);
         let name = f.name();
         let cfg = fixture_config(&f);
-        let model = DepthFormerSwin::new(&cfg, stored_var_builder(&f).pp("backbone"))?;
+        let mut model = DepthFormerSwin::new(&cfg, stored_var_builder(&f).pp("backbone"))?;
+        model.prepare_for_inference()?;
         let rgb = f.get("rgb", DType::F32);
         let outs = model.forward(&rgb)?;
         assert_eq!(outs.len(), 5);
@@ -166,7 +167,8 @@ fn full_swin_large_over_procedural_weights_matches_fixtures() -> candle_core::Re
         let weights = f.procedural_weights();
         let start = Instant::now();
         let vb = weights.into_var_builder(DType::F32, &Device::Cpu);
-        let model = DepthFormerSwin::new(&SwinConfig::large_w7(), vb.pp("backbone"))?;
+        let mut model = DepthFormerSwin::new(&SwinConfig::large_w7(), vb.pp("backbone"))?;
+        model.prepare_for_inference()?;
         let built = start.elapsed();
         let rgb = f.get("rgb", DType::F32);
         let outs = model.forward(&rgb)?;

@@ -95,7 +95,7 @@ fn every_trainable_var_gets_the_candle_gradient_in_train_and_eval_mode() {
         // enough to exceed the tolerance in CI (8.7e-2 once); the Winograd paths' gradients
         // are checked op by op in nn::fast_conv's tests.
         for imp in [ConvImpl::Fast(Winograd::Off), ConvImpl::Candle] {
-            branch.set_impl(imp);
+            branch.set_impl(imp).expect("set_impl");
             let grads = loss(&branch, &dep, &image, train)
                 .backward()
                 .expect("backward");
@@ -171,7 +171,7 @@ fn an_optimizer_step_changes_eval_outputs_and_running_stats_move_in_train_mode()
     );
     // Eval mode is deterministic and equals the candle path after the update.
     let mut candle = branch.clone();
-    candle.set_impl(ConvImpl::Candle);
+    candle.set_impl(ConvImpl::Candle).expect("set_impl");
     let d = rel_diff(&eval(&branch), &eval(&candle));
     assert!(d < 1e-4, "fast vs candle after the step: {d:e}");
 }

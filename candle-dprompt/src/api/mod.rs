@@ -163,7 +163,9 @@ impl DepthCompleter {
         Self::from_model(model, preset.input_spec(), device, dtype)
     }
 
-    /// Wraps a built model; `device` and `dtype` are those its weights live in.
+    /// Wraps a built model, in its inference form
+    /// ([`DepthPrompting::prepare_for_inference`]); `device` and `dtype` are those its
+    /// weights live in.
     pub fn from_model(
         model: DepthPrompting,
         spec: InputSpec,
@@ -172,6 +174,7 @@ impl DepthCompleter {
     ) -> Result<Self, ApiError> {
         check_dtype(dtype)?;
         spec.validate()?;
+        let model = model.prepare_for_inference()?;
         Ok(Self {
             model,
             spec,

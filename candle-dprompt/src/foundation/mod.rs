@@ -25,6 +25,13 @@ pub trait Foundation: Send + Sync {
     /// statistics for BatchNorm (and dropout where the reference has it).
     fn forward_t(&self, rgb: &Tensor, train: bool) -> Result<FoundationOutput>;
 
+    /// Builds the inference form of its layers (BatchNorm folded, fast-kernel weight layouts:
+    /// [`crate::nn::conv_bn::ConvBn::prepare_for_inference`]); eval mode only from then on.
+    /// Foundations without such layers have nothing to do.
+    fn prepare_for_inference(&mut self) -> Result<()> {
+        Ok(())
+    }
+
     /// Channels of the five feature maps, finest first.
     fn feature_channels(&self) -> [usize; 5];
 

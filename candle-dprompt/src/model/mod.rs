@@ -184,6 +184,18 @@ impl DepthPrompting {
         &self.cfg.propagation
     }
 
+    /// The model in its inference form: every conv layer with its BatchNorm folded and its
+    /// weights laid out for the fast kernels once, the decoder's two heads merged into one
+    /// conv ([`crate::nn::conv_bn::ConvBn::prepare_for_inference`]). Call it once after
+    /// loading (the library's [`crate::DepthCompleter`] does) and before timing anything;
+    /// the plain model gives the same outputs, folding per call. The result runs eval mode
+    /// only: train mode is an error. It is a snapshot of the current weights.
+    pub fn prepare_for_inference(mut self) -> Result<Self> {
+        self.foundation.prepare_for_inference()?;
+        self.prompt.prepare_for_inference()?;
+        Ok(self)
+    }
+
     /// Inference: [`Self::forward_t`] with `train = false`.
     pub fn forward(&self, rgb: &Tensor, dep: &Tensor) -> Result<DepthPromptingOutput> {
         self.forward_t(rgb, dep, false)

@@ -8,14 +8,12 @@
 //! convs exactly double the size while the encoder rounds up, so at 228x304 `dec6`, `dec5`,
 //! `dec4` come out one row/column larger than the encoder map they meet and are cropped.
 
-use std::sync::{Arc, RwLock};
-
-use candle_core::{bail, Result, Tensor, TensorId};
+use candle_core::{bail, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::DepthPromptConfig;
 use crate::nn::activation::Activation;
-use crate::nn::conv_bn::{BnConfig, ConvBn, ConvBnConfig, ConvImpl};
+use crate::nn::conv_bn::{BnConfig, ConvBn, ConvBnConfig, ConvImpl, ConvKind};
 use crate::nn::fast_conv::{self, PreparedConv};
 use crate::prompt::encoder::EncoderFeatures;
 
@@ -69,19 +67,8 @@ pub struct PromptDecoder {
     pub gd_dec0: ConvBn,
     /// Present iff `cfg.propagation.confidence` (`--conf_prop`).
     pub confidence: Option<ConfidenceHead>,
-    /// `gd_dec1` and `cf_dec1` as one conv for eval mode (see [`MergedHeads`]).
-    heads: MergedHeads,
-}
-
-/// `gd_dec1` and `cf_dec1` read the same map: in eval mode with fixed parameters they run as
-/// one conv with both layers' folded weights stacked on the output axis (one pass over the
-/// full-resolution input, one wider gemm). Built on first use and rebuilt when either layer's
-/// folded weights change (train mode refreshes them) or the implementation does.
-#[derive(Debug, Clone, Default)]
-struct MergedHeads {
-    imp: ConvImpl,
-    /// The merged conv, keyed by the folded weights it was built from.
-    cache: Arc<RwLock<Option<([TensorId; 2], PreparedConv)>>>,
+    /// `gd_dec1` and `cf_dec1` as one conv, built by [`Self::prepare_for_inference`].
+    heads: Option<PreparedConv>,
 }
 
 impl PromptDecoder {
@@ -143,58 +130,63 @@ impl PromptDecoder {
                 "gd_dec0",
             )?,
             confidence,
-            heads: MergedHeads::default(),
+            heads: None,
         })
     }
 
-    /// `(gd_fd1, cf_fd1)` from one merged conv on `parts` (eval mode), or `None` where that
-    /// does not apply (trainable parameters, other geometries, candle's convs, no in-place
-    /// input); the caller then runs the layers one by one.
+    /// `(gd_fd1, cf_fd1)` from the merged conv of a prepared decoder on `parts`, read in
+    /// place; `None` where there is none (not prepared, no confidence head, candle's convs,
+    /// layers that do not merge) or the parts cannot be read in place: the caller then runs
+    /// the layers one by one.
     pub fn merged_heads(&self, parts: &[&Tensor]) -> Result<Option<(Tensor, Tensor)>> {
-        let (Some(head), ConvImpl::Fast(wg)) = (&self.confidence, self.heads.imp) else {
+        let (Some(merged), Some(head)) = (&self.heads, &self.confidence) else {
+            return Ok(None);
+        };
+        let (gc, cc) = (self.gd_dec1.config(), head.cf_dec1.config());
+        let Some(y) = merged.forward_cat(parts, gc.activation)? else {
+            return Ok(None);
+        };
+        let n = gc.out_channels;
+        Ok(Some((y.narrow(1, 0, n)?, y.narrow(1, n, cc.out_channels)?)))
+    }
+
+    /// `gd_dec1` and `cf_dec1` read the same map: prepared, they run as one conv with both
+    /// layers' folded weights stacked on the output axis (one pass over the full-resolution
+    /// input, one wider gemm). `None` where that does not apply.
+    fn build_merged_heads(&self) -> Result<Option<PreparedConv>> {
+        let Some(head) = &self.confidence else {
             return Ok(None);
         };
         let (g, c) = (&self.gd_dec1, &head.cf_dec1);
         let (gc, cc) = (g.config(), c.config());
+        let ConvImpl::Fast(wg) = g.conv_impl() else {
+            return Ok(None);
+        };
         let same = gc.kind == cc.kind
             && (gc.in_channels, gc.kernel, gc.stride, gc.padding)
                 == (cc.in_channels, cc.kernel, cc.stride, cc.padding)
-            && gc.activation == cc.activation;
-        if !same || !g.trainable().is_empty() || !c.trainable().is_empty() {
+            && gc.activation == cc.activation
+            && c.conv_impl() == g.conv_impl();
+        if !same || gc.kind != ConvKind::Conv {
             return Ok(None);
         }
         let ((gw, gb), (cw, cb)) = (g.eval_params()?, c.eval_params()?);
         let (Some(gb), Some(cb)) = (gb, cb) else {
             return Ok(None);
         };
-        let key = [gw.id(), cw.id()];
-        let cached = match self.heads.cache.read() {
-            Ok(m) => m
-                .as_ref()
-                .filter(|(k, _)| *k == key)
-                .map(|(_, p)| p.clone()),
-            Err(_) => None,
-        };
-        let merged = match cached {
-            Some(p) => p,
-            None => {
-                let w = Tensor::cat(&[&gw, &cw], 0)?;
-                let b = Tensor::cat(&[&gb, &cb], 0)?;
-                let Some(p) = PreparedConv::conv2d_with(&w, Some(&b), gc.stride, gc.padding, wg)?
-                else {
-                    return Ok(None);
-                };
-                if let Ok(mut m) = self.heads.cache.write() {
-                    *m = Some((key, p.clone()));
-                }
-                p
-            }
-        };
-        let Some(y) = merged.forward_cat(parts, gc.activation)? else {
-            return Ok(None);
-        };
-        let n = gc.out_channels;
-        Ok(Some((y.narrow(1, 0, n)?, y.narrow(1, n, cc.out_channels)?)))
+        let w = Tensor::cat(&[&gw, &cw], 0)?.detach();
+        let b = Tensor::cat(&[&gb, &cb], 0)?.detach();
+        PreparedConv::conv2d_with(&w, Some(&b), gc.stride, gc.padding, wg)
+    }
+
+    /// The inference form of every layer ([`ConvBn::prepare_for_inference`]) and the merged
+    /// `gd_dec1` + `cf_dec1` conv. Eval mode only from then on.
+    pub fn prepare_for_inference(&mut self) -> Result<()> {
+        for layer in self.layers_mut() {
+            layer.prepare_for_inference()?;
+        }
+        self.heads = self.build_merged_heads()?;
+        Ok(())
     }
 
     /// - `image`: the five image feature maps (neck outputs), finest first:
@@ -265,9 +257,9 @@ impl PromptDecoder {
         out
     }
 
-    /// Chooses the conv implementation of every layer.
-    pub fn set_impl(&mut self, imp: ConvImpl) {
-        let mut layers = vec![
+    /// Every conv layer, in forward order (`cf_dec*` last), to change.
+    pub fn layers_mut(&mut self) -> Vec<&mut ConvBn> {
+        let mut out = vec![
             &mut self.dec6,
             &mut self.dec5,
             &mut self.dec4,
@@ -277,13 +269,20 @@ impl PromptDecoder {
             &mut self.gd_dec0,
         ];
         if let Some(h) = &mut self.confidence {
-            layers.extend([&mut h.cf_dec1, &mut h.cf_dec0]);
+            out.extend([&mut h.cf_dec1, &mut h.cf_dec0]);
         }
-        layers.into_iter().for_each(|l| l.set_impl(imp));
-        self.heads = MergedHeads {
-            imp,
-            ..MergedHeads::default()
-        };
+        out
+    }
+
+    /// Chooses the conv implementation of every layer (a prepared decoder is prepared again).
+    pub fn set_impl(&mut self, imp: ConvImpl) -> Result<()> {
+        for layer in self.layers_mut() {
+            layer.set_impl(imp)?;
+        }
+        if self.heads.is_some() || self.layers().iter().any(|l| l.is_prepared()) {
+            self.heads = self.build_merged_heads()?;
+        }
+        Ok(())
     }
 }
 
@@ -319,8 +318,12 @@ mod tests {
         let cat = fast_conv::cat_cropped(&[&fd2, &fe2])?;
         let want_g = dec.gd_dec1.forward_t(&cat, false)?;
         let want_c = head.cf_dec1.forward_t(&cat, false)?;
+        assert!(
+            dec.merged_heads(&[&fd2, &fe2])?.is_none(),
+            "a plain decoder has no merged heads"
+        );
+        dec.prepare_for_inference()?;
         for _ in 0..2 {
-            // The second call runs the cached merged conv.
             let (g, c) = dec
                 .merged_heads(&[&fd2, &fe2])?
                 .ok_or_else(|| candle_core::Error::Msg("not merged".into()))?;
@@ -329,7 +332,7 @@ mod tests {
             assert!(max_abs_diff(&g, &want_g)? < 1e-5);
             assert!(max_abs_diff(&c, &want_c)? < 1e-5);
         }
-        dec.set_impl(ConvImpl::Candle);
+        dec.set_impl(ConvImpl::Candle)?;
         assert!(dec.merged_heads(&[&fd2, &fe2])?.is_none());
         Ok(())
     }

@@ -11,7 +11,7 @@ use candle_nn::{ModuleT, VarBuilder};
 
 use crate::config::PromptConfig;
 use crate::nn::activation::Activation;
-use crate::nn::conv_bn::{BnConfig, ConvBn, ConvBnConfig, ConvImpl};
+use crate::nn::conv_bn::{BnConfig, ConvBn, ConvBnConfig};
 
 /// torchvision's `BasicBlock` (expansion 1): `relu(bn2(conv2(relu(bn1(conv1(x))))) + identity)`,
 /// with `identity = downsample(x)` (1x1 conv with the block's stride, then BN) where the block
@@ -214,18 +214,18 @@ impl PromptEncoder {
         out
     }
 
-    /// Chooses the conv implementation of every layer.
-    pub fn set_impl(&mut self, imp: ConvImpl) {
-        self.conv1_dep.set_impl(imp);
+    /// Every conv layer, in forward order, to change.
+    pub fn layers_mut(&mut self) -> Vec<&mut ConvBn> {
+        let mut out = vec![&mut self.conv1_dep];
         for l in [
             &mut self.conv2,
             &mut self.conv3,
             &mut self.conv4,
             &mut self.conv5,
         ] {
-            l.layers_mut().into_iter().for_each(|c| c.set_impl(imp));
+            out.extend(l.layers_mut());
         }
-        self.conv6.set_impl(imp);
-        self.conv7.set_impl(imp);
+        out.extend([&mut self.conv6, &mut self.conv7]);
+        out
     }
 }

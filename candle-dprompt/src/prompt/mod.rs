@@ -72,9 +72,20 @@ impl DepthPrompt {
             .collect()
     }
 
-    /// Chooses the conv implementation of every layer.
-    pub fn set_impl(&mut self, imp: ConvImpl) {
-        self.encoder.set_impl(imp);
-        self.decoder.set_impl(imp);
+    /// Chooses the conv implementation of every layer (a prepared branch is prepared again).
+    pub fn set_impl(&mut self, imp: ConvImpl) -> Result<()> {
+        for layer in self.encoder.layers_mut() {
+            layer.set_impl(imp)?;
+        }
+        self.decoder.set_impl(imp)
+    }
+
+    /// The inference form of every layer ([`ConvBn::prepare_for_inference`]) and the
+    /// decoder's merged heads ([`PromptDecoder::prepare_for_inference`]).
+    pub fn prepare_for_inference(&mut self) -> Result<()> {
+        for layer in self.encoder.layers_mut() {
+            layer.prepare_for_inference()?;
+        }
+        self.decoder.prepare_for_inference()
     }
 }

@@ -13,6 +13,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_dprompt::foundation::depthformer::msda::MsdaInput;
 use candle_dprompt::foundation::depthformer::neck::reference_points;
 use candle_dprompt::foundation::depthformer::{DepthFormer, DepthFormerConfig};
+use candle_dprompt::foundation::Foundation;
 use candle_dprompt::ops::deform_sampling::SpatialShapes;
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use std::time::Instant;
@@ -49,8 +50,9 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
     let t0 = Instant::now();
     starting("building the procedural DepthFormer weights");
     let vb = ProceduralWeights::fixtures(1001).into_var_builder(DType::F32, &dev);
-    let model =
+    let mut model =
         DepthFormer::new(&DepthFormerConfig::official_nyu(), vb).context("building DepthFormer")?;
+    model.prepare_for_inference()?;
     let build_s = t0.elapsed().as_secs_f64();
     let e = model.neck.config().embedding_dim;
     for size in &args.sizes {

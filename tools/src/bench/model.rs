@@ -190,7 +190,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
                     "{h}x{w}: building the {preset:?} model on procedural weights"
                 ));
                 let vb = ProceduralWeights::fixtures(SEED).into_var_builder(dtype, &dev);
-                built = DepthPrompting::new(&preset.config(), vb)?;
+                built = DepthPrompting::new(&preset.config(), vb)?.prepare_for_inference()?;
                 &built
             }
         };

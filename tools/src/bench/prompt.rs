@@ -74,6 +74,7 @@ pub(super) fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
     let cfg = DepthPromptConfig::nyu();
     let vb = ProceduralWeights::fixtures(1001).into_var_builder(DType::F32, &dev);
     let mut branch = DepthPrompt::new(&cfg, vb).context("building the prompt branch")?;
+    branch.prepare_for_inference()?;
     println!(
         "prompt branch: official widths, f32, batch 1, eval (BN folded), {} threads, median of \
          {} runs (candle convs: at most 3)",
@@ -108,7 +109,7 @@ pub(super) fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
                 ConvChoice::Direct => (ConvImpl::Fast(Winograd::Off), args.reps, "direct"),
                 ConvChoice::Candle => (ConvImpl::Candle, args.reps.min(3), "candle"),
             };
-            branch.set_impl(imp);
+            branch.set_impl(imp)?;
             let enc = branch.encoder.forward_t(&dep, false)?;
             let t_enc = timed(reps, || {
                 branch.encoder.forward_t(&dep, false).map(drop)?;

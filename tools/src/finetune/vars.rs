@@ -298,7 +298,7 @@ pub fn save_weights(
     )?)
 }
 
-/// Loads a model of `cfg` for inference from the weights file at `path` (checked: every
+/// Loads a model of `cfg` in its inference form from the weights file at `path` (checked: every
 /// missing, unexpected and mis-shaped key at once), in f32.
 pub fn load_model(
     cfg: &DepthPromptConfig,
@@ -310,7 +310,7 @@ pub fn load_model(
     ) -> candle_dprompt::Result<DepthPrompting>,
 ) -> Result<DepthPrompting> {
     let model = build_checked(path, DType::F32, device, |vb| build(cfg, vb))??;
-    Ok(model)
+    Ok(model.prepare_for_inference()?)
 }
 
 #[cfg(test)]

@@ -163,6 +163,20 @@ pub struct DenseDepthHead {
 }
 
 impl DenseDepthHead {
+    /// The inference form of every conv ([`ConvBn::prepare_for_inference`]).
+    pub fn prepare_for_inference(&mut self) -> Result<()> {
+        for entry in &mut self.conv_list {
+            match entry {
+                ConvListEntry::Conv(c) => c.prepare_for_inference()?,
+                ConvListEntry::UpSample(u) => {
+                    u.convA.prepare_for_inference()?;
+                    u.convB.prepare_for_inference()?;
+                }
+            }
+        }
+        self.conv_depth.prepare_for_inference()
+    }
+
     /// Loads (or, from a `VarMap`, creates with PyTorch's default init) the head from `vb`
     /// (already at `decode_head`).
     pub fn new(cfg: &HeadConfig, vb: VarBuilder) -> Result<Self> {

@@ -192,6 +192,12 @@ impl Foundation for DepthFormer {
         })
     }
 
+    fn prepare_for_inference(&mut self) -> Result<()> {
+        self.backbone.prepare_for_inference()?;
+        self.neck.prepare_for_inference()?;
+        self.decode_head.prepare_for_inference()
+    }
+
     fn feature_channels(&self) -> [usize; 5] {
         self.cfg.feature_channels()
     }

@@ -13,7 +13,7 @@
 //!   residual ([`PreparedConv::forward_add_relu`]) are applied as the output is written, into
 //!   an output that is not zeroed first;
 //! - weights are relaid out (and Winograd-transformed) once per [`PreparedConv`], which
-//!   [`crate::nn::conv_bn::ConvBn`] caches in eval mode.
+//!   [`crate::nn::conv_bn::ConvBn::prepare_for_inference`] builds for inference.
 //!
 //! This module is the layer-facing API: the functions below, [`PreparedConv`] (`prepared`; its
 //! inference-only paths that read their inputs in place in `in_place`), its preparation
@@ -74,7 +74,22 @@ pub fn conv2d_act(
     padding: usize,
     act: Option<Activation>,
 ) -> Result<Tensor> {
-    match PreparedConv::conv2d(w, b, stride, padding)? {
+    conv2d_act_with(x, w, b, stride, padding, act, Winograd::default())
+}
+
+/// [`conv2d_act`] with the given Winograd policy: the fast kernels (their weight layout built
+/// for this call) where they apply, else [`conv2d_reference`]. The one place that choice is
+/// made for weights without a [`PreparedConv`].
+pub fn conv2d_act_with(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+    act: Option<Activation>,
+    winograd: Winograd,
+) -> Result<Tensor> {
+    match PreparedConv::conv2d_with(w, b, stride, padding, winograd)? {
         Some(p) if p.accepts(x) => p.forward(x, act),
         _ => activate(conv2d_reference(x, w, b, stride, padding)?, act),
     }
@@ -103,7 +118,33 @@ pub fn conv_transpose2d_act(
     output_padding: usize,
     act: Option<Activation>,
 ) -> Result<Tensor> {
-    match PreparedConv::conv_transpose2d(w, b, stride, padding, output_padding)? {
+    conv_transpose2d_act_with(
+        x,
+        w,
+        b,
+        stride,
+        padding,
+        output_padding,
+        act,
+        Winograd::default(),
+    )
+}
+
+/// [`conv_transpose2d_act`] with the given Winograd policy (see [`conv2d_act_with`]).
+#[allow(clippy::too_many_arguments)]
+pub fn conv_transpose2d_act_with(
+    x: &Tensor,
+    w: &Tensor,
+    b: Option<&Tensor>,
+    stride: usize,
+    padding: usize,
+    output_padding: usize,
+    act: Option<Activation>,
+    winograd: Winograd,
+) -> Result<Tensor> {
+    let prepared =
+        PreparedConv::conv_transpose2d_with(w, b, stride, padding, output_padding, winograd)?;
+    match prepared {
         Some(p) if p.accepts(x) => p.forward(x, act),
         _ => activate(
             conv_transpose2d_reference(x, w, b, stride, padding, output_padding)?,

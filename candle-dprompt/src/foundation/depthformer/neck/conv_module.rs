@@ -36,8 +36,13 @@ impl ConvModule {
         })
     }
 
-    /// The module on `Tensor::cat(parts, 1)` (parts of one batch and size): in eval mode
-    /// with frozen parameters the fast kernels read the parts in place instead of a copy.
+    /// Its inference form ([`ConvBn::prepare_for_inference`]).
+    pub fn prepare_for_inference(&mut self) -> Result<()> {
+        self.inner.prepare_for_inference()
+    }
+
+    /// The module on `Tensor::cat(parts, 1)` (parts of one batch and size): once prepared
+    /// for inference the fast kernels read the parts in place instead of a copy.
     pub fn forward_cat_t(&self, parts: &[&Tensor], train: bool) -> Result<Tensor> {
         let Some(first) = parts.first() else {
             bail!("ConvModule: no input parts")

@@ -156,6 +156,20 @@ pub struct HahiNeck {
 }
 
 impl HahiNeck {
+    /// The inference form of every conv module ([`ConvModule::prepare_for_inference`]).
+    pub fn prepare_for_inference(&mut self) -> Result<()> {
+        let modules = self
+            .lateral_convs
+            .iter_mut()
+            .chain(self.trans_proj.iter_mut())
+            .chain(self.trans_fusion.iter_mut())
+            .chain([&mut self.conv_proj, &mut self.conv_fusion]);
+        for m in modules {
+            m.prepare_for_inference()?;
+        }
+        Ok(())
+    }
+
     /// Builds the neck from `vb` (already at the `neck` prefix).
     pub fn new(cfg: &NeckConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate()?;

@@ -31,6 +31,11 @@ pub struct DepthFormerSwin {
 }
 
 impl DepthFormerSwin {
+    /// The inference form of its conv stem (the only layer with one).
+    pub fn prepare_for_inference(&mut self) -> Result<()> {
+        self.stem.prepare_for_inference()
+    }
+
     pub fn new(cfg: &SwinConfig, vb: VarBuilder) -> Result<Self> {
         if let Err(e) = cfg.validate() {
             bail!("DepthFormerSwin: {e}");

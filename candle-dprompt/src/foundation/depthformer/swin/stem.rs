@@ -3,9 +3,9 @@
 //! statistics), ReLU; no max-pool and no res layers. Output: 64 channels at `ceil(H / 2)`.
 //!
 //! One [`ConvBn`] (`crate::nn::conv_bn`) holds `conv1` and `bn1`: in eval mode the BN is
-//! folded into the conv (cached while nothing trains; recomputed per call when a parameter is
-//! a `Var`, so a trained `bn1.bias` is seen and gets its gradient) and the conv runs on the
-//! fast CPU kernels (gemm, ReLU fused) for f32, on candle's `conv2d` otherwise.
+//! folded into the conv (per call in the plain layer, so a trained `bn1.bias` is seen and gets
+//! its gradient; once by [`ConvStem::prepare_for_inference`]) and the conv runs on the fast
+//! CPU kernels (gemm, ReLU fused) for f32, on candle's `conv2d` otherwise.
 
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
@@ -37,6 +37,11 @@ impl ConvStem {
         Ok(Self {
             conv1_bn1: ConvBn::new(cfg, vb.pp("conv1"), vb.pp("bn1"))?,
         })
+    }
+
+    /// Its inference form ([`ConvBn::prepare_for_inference`]).
+    pub fn prepare_for_inference(&mut self) -> Result<()> {
+        self.conv1_bn1.prepare_for_inference()
     }
 
     /// The BN folded into the conv: `(weight * s, beta - mean * s)`, `s = gamma / sqrt(var +
