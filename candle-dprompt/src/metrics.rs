@@ -23,27 +23,46 @@ pub const EVAL_MIN_DEPTH: f64 = 1e-3;
 const EPS: f64 = 1e-8;
 
 /// The eight values of `evaluate_all_metric`, plus the pixel count they pool.
+///
+/// The field names are the column names of `dprompt eval`'s `eval.json` / `eval.csv`
+/// ([`Metrics::NAMES`]); the reference's names for the deltas are `del_1`, `del_2`, `del_3`
+/// ([`Metrics::REFERENCE_NAMES`]).
 #[derive(Debug, Clone, Copy, PartialEq, Default, serde::Serialize, serde::Deserialize)]
 pub struct Metrics {
+    /// Metres.
     pub rmse: f64,
+    /// Metres.
     pub mae: f64,
+    /// 1/m.
     pub irmse: f64,
+    /// 1/m.
     pub imae: f64,
+    /// Mean of `|pred - gt| / gt`.
     pub rel: f64,
+    /// Share of pixels with ratio below 1.25: the reference's `del_1`.
     pub delta1: f64,
+    /// Below 1.25^2: `del_2`.
     pub delta2: f64,
+    /// Below 1.25^3: `del_3`.
     pub delta3: f64,
-    /// Pixels with `gt > t_valid`.
+    /// Pixels with `gt > t_valid` (of a mean: the images averaged).
     pub num_valid: usize,
 }
 
 impl Metrics {
-    /// Names in the reference's result order.
+    /// The names of the values, in the order of [`Metrics::to_array`] (the reference's result
+    /// order); the column names of `eval.json` and `eval.csv`.
     pub const NAMES: [&'static str; 8] = [
+        "rmse", "mae", "irmse", "imae", "rel", "delta1", "delta2", "delta3",
+    ];
+
+    /// What utils/metric_func.py calls each value of [`Metrics::NAMES`] (the `metric_name`
+    /// of `evaluate_all_metric`, the fixtures' `evaluate_all_metric_order`).
+    pub const REFERENCE_NAMES: [&'static str; 8] = [
         "rmse", "mae", "irmse", "imae", "rel", "del_1", "del_2", "del_3",
     ];
 
-    /// The values in the reference's order `[rmse, mae, irmse, imae, rel, del_1, del_2, del_3]`.
+    /// The values in the order of [`Metrics::NAMES`].
     pub fn to_array(&self) -> [f64; 8] {
         [
             self.rmse,
@@ -55,6 +74,22 @@ impl Metrics {
             self.delta2,
             self.delta3,
         ]
+    }
+
+    /// The inverse of [`Metrics::to_array`].
+    pub fn from_array(v: [f64; 8], num_valid: usize) -> Self {
+        let [rmse, mae, irmse, imae, rel, delta1, delta2, delta3] = v;
+        Self {
+            rmse,
+            mae,
+            irmse,
+            imae,
+            rel,
+            delta1,
+            delta2,
+            delta3,
+            num_valid,
+        }
     }
 }
 
@@ -173,9 +208,34 @@ impl EvalConfig {
 pub struct EvalMetric2 {
     pub rmse: f64,
     pub mae: f64,
+    /// The reference's `delta_125_1`.
     pub delta1: f64,
     /// Pixels inside the mask. When 0, `rmse` is NaN (the reference's 0/0) and the others 0.
     pub num_valid: usize,
+}
+
+impl EvalMetric2 {
+    /// The names of the values, in the order of [`EvalMetric2::to_array`]; the same names
+    /// as [`Metrics::NAMES`] for the same values.
+    pub const NAMES: [&'static str; 3] = ["rmse", "mae", "delta1"];
+
+    /// What test_multiDataLoader.py calls each value of [`EvalMetric2::NAMES`].
+    pub const REFERENCE_NAMES: [&'static str; 3] = ["rmse", "mae", "delta_125_1"];
+
+    /// The values in the order of [`EvalMetric2::NAMES`].
+    pub fn to_array(&self) -> [f64; 3] {
+        [self.rmse, self.mae, self.delta1]
+    }
+
+    /// The inverse of [`EvalMetric2::to_array`].
+    pub fn from_array([rmse, mae, delta1]: [f64; 3], num_valid: usize) -> Self {
+        Self {
+            rmse,
+            mae,
+            delta1,
+            num_valid,
+        }
+    }
 }
 
 /// `eval_metric2` on one image's flat values (`h * w` of them, row-major).
@@ -319,7 +379,7 @@ impl MetricAccumulator {
             self.skipped_all += 1;
         }
         if m2.num_valid > 0 {
-            for (s, v) in self.sum_m2.iter_mut().zip([m2.rmse, m2.mae, m2.delta1]) {
+            for (s, v) in self.sum_m2.iter_mut().zip(m2.to_array()) {
                 *s += v;
             }
             self.n_m2 += 1;
@@ -337,29 +397,13 @@ impl MetricAccumulator {
     /// `None` before any image with a valid pixel.
     pub fn mean_eval_metric2(&self) -> Option<EvalMetric2> {
         let n = self.n_m2 as f64;
-        (self.n_m2 > 0).then(|| EvalMetric2 {
-            rmse: self.sum_m2[0] / n,
-            mae: self.sum_m2[1] / n,
-            delta1: self.sum_m2[2] / n,
-            num_valid: self.n_m2,
-        })
+        (self.n_m2 > 0).then(|| EvalMetric2::from_array(self.sum_m2.map(|s| s / n), self.n_m2))
     }
 
     /// Mean of the per-image `evaluate_all_metric` results (`num_valid` = images averaged).
     pub fn mean_metrics(&self) -> Option<Metrics> {
         let n = self.n_all as f64;
-        let m = self.sum_all.map(|s| s / n);
-        (self.n_all > 0).then(|| Metrics {
-            rmse: m[0],
-            mae: m[1],
-            irmse: m[2],
-            imae: m[3],
-            rel: m[4],
-            delta1: m[5],
-            delta2: m[6],
-            delta3: m[7],
-            num_valid: self.n_all,
-        })
+        (self.n_all > 0).then(|| Metrics::from_array(self.sum_all.map(|s| s / n), self.n_all))
     }
 
     /// Images left out of the `evaluate_all_metric` mean.

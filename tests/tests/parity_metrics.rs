@@ -7,7 +7,7 @@
 use candle_core::{DType, Device, Tensor};
 use candle_dprompt::metrics::{
     eval_metric2, eval_metric2_per_image, evaluate_all_metric, mae_eval, rmse_eval, EvalConfig,
-    Metrics, EVAL_MIN_DEPTH, EVAL_VALID_THRESHOLD, TRAIN_EVAL_THRESHOLD,
+    EvalMetric2, Metrics, EVAL_MIN_DEPTH, EVAL_VALID_THRESHOLD, TRAIN_EVAL_THRESHOLD,
 };
 use dprompt_tests::{assert_close, fixture_files, to_vec_f64, Fixture, Tolerance};
 
@@ -53,7 +53,7 @@ fn metrics_match_reference() {
         let all_idx: Vec<usize> = order
             .iter()
             .map(|n| {
-                Metrics::NAMES
+                Metrics::REFERENCE_NAMES
                     .iter()
                     .position(|m| m == n)
                     .unwrap_or_else(|| panic!("{name}: unknown metric name {n}"))
@@ -122,11 +122,12 @@ fn metrics_match_reference() {
             );
             let got2: Vec<f64> = m2_order
                 .iter()
-                .map(|n| match n.as_str() {
-                    "rmse" => e.rmse,
-                    "mae" => e.mae,
-                    "delta_125_1" => e.delta1,
-                    other => panic!("{tag}: unknown eval_metric2 name {other}"),
+                .map(|n| {
+                    let i = EvalMetric2::REFERENCE_NAMES
+                        .iter()
+                        .position(|m| m == n)
+                        .unwrap_or_else(|| panic!("{tag}: unknown eval_metric2 name {n}"));
+                    e.to_array()[i]
                 })
                 .collect();
             let want2 = to_vec_f64(&fx.get(&key("eval_metric2"), DType::F32));

@@ -54,95 +54,17 @@ pub struct MethodRecord {
 
 /// The metrics of one prediction: `eval_metric2` (RMSE, MAE and delta1 of the report) and
 /// `evaluate_all_metric` on the masked pixels (iRMSE, iMAE, REL, delta2, delta3).
+///
+/// Each is written as an object of its values under the library's names
+/// ([`EvalMetric2::NAMES`], [`Metrics::NAMES`]) and `pixels`, its `num_valid`: 0 when no
+/// ground-truth pixel lies inside the mask (the image is then skipped; `eval_metric2.rmse`
+/// is NaN).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ImageScores {
-    pub eval_metric2: Metric2Values,
-    pub all: AllValues,
-}
-
-/// `eval_metric2` of one image. `pixels` is 0 when no ground-truth pixel lies inside the
-/// mask (the image is then skipped; `rmse` is NaN).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct Metric2Values {
-    #[serde(with = "real")]
-    pub rmse: f64,
-    #[serde(with = "real")]
-    pub mae: f64,
-    #[serde(with = "real")]
-    pub delta1: f64,
-    pub pixels: usize,
-}
-
-/// `evaluate_all_metric` of one image.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct AllValues {
-    #[serde(with = "real")]
-    pub rmse: f64,
-    #[serde(with = "real")]
-    pub mae: f64,
-    #[serde(with = "real")]
-    pub irmse: f64,
-    #[serde(with = "real")]
-    pub imae: f64,
-    #[serde(with = "real")]
-    pub rel: f64,
-    #[serde(with = "real")]
-    pub delta1: f64,
-    #[serde(with = "real")]
-    pub delta2: f64,
-    #[serde(with = "real")]
-    pub delta3: f64,
-    pub pixels: usize,
-}
-
-impl ImageScores {
-    /// The library's per-image results, as recorded.
-    pub fn new(all: &Metrics, m2: &EvalMetric2) -> Self {
-        Self {
-            eval_metric2: Metric2Values {
-                rmse: m2.rmse,
-                mae: m2.mae,
-                delta1: m2.delta1,
-                pixels: m2.num_valid,
-            },
-            all: AllValues {
-                rmse: all.rmse,
-                mae: all.mae,
-                irmse: all.irmse,
-                imae: all.imae,
-                rel: all.rel,
-                delta1: all.delta1,
-                delta2: all.delta2,
-                delta3: all.delta3,
-                pixels: all.num_valid,
-            },
-        }
-    }
-
-    /// Back to the library's types, for `MetricAccumulator::add_image`.
-    pub fn to_metrics(&self) -> (Metrics, EvalMetric2) {
-        let a = &self.all;
-        let m = &self.eval_metric2;
-        (
-            Metrics {
-                rmse: a.rmse,
-                mae: a.mae,
-                irmse: a.irmse,
-                imae: a.imae,
-                rel: a.rel,
-                delta1: a.delta1,
-                delta2: a.delta2,
-                delta3: a.delta3,
-                num_valid: a.pixels,
-            },
-            EvalMetric2 {
-                rmse: m.rmse,
-                mae: m.mae,
-                delta1: m.delta1,
-                num_valid: m.pixels,
-            },
-        )
-    }
+    #[serde(with = "named::eval_metric2")]
+    pub eval_metric2: EvalMetric2,
+    #[serde(with = "named::all")]
+    pub all: Metrics,
 }
 
 /// The record file of frame `position` in `frames_dir` (`000012.json`).
@@ -240,6 +162,115 @@ mod real {
     }
 }
 
+/// A metric set as a JSON object: its values under their names, each [`real`], then
+/// `"pixels"`. Reading ignores other keys, as the derived readers of the other records do.
+mod named {
+    use super::real;
+    use serde::de::{self, IgnoredAny, MapAccess, Visitor};
+    use serde::ser::SerializeMap;
+    use serde::{Deserializer, Serializer};
+
+    /// `"pixels"`: the set's `num_valid`.
+    const PIXELS: &str = "pixels";
+
+    fn serialize<S: Serializer>(
+        names: &[&str],
+        values: &[f64],
+        pixels: usize,
+        s: S,
+    ) -> Result<S::Ok, S::Error> {
+        /// One value through [`real`].
+        struct Real(f64);
+        impl serde::Serialize for Real {
+            fn serialize<S: Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+                real::serialize(&self.0, s)
+            }
+        }
+        let mut map = s.serialize_map(Some(names.len() + 1))?;
+        for (name, &v) in names.iter().zip(values) {
+            map.serialize_entry(name, &Real(v))?;
+        }
+        map.serialize_entry(PIXELS, &pixels)?;
+        map.end()
+    }
+
+    fn deserialize<'de, D: Deserializer<'de>, const N: usize>(
+        names: &'static [&'static str; N],
+        d: D,
+    ) -> Result<([f64; N], usize), D::Error> {
+        /// One value through [`real`].
+        struct Real(f64);
+        impl<'de> serde::Deserialize<'de> for Real {
+            fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+                real::deserialize(d).map(Real)
+            }
+        }
+        struct Named<const N: usize>(&'static [&'static str; N]);
+        impl<'de, const N: usize> Visitor<'de> for Named<N> {
+            type Value = ([f64; N], usize);
+
+            fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+                write!(f, "an object with the keys {:?} and {PIXELS:?}", self.0)
+            }
+
+            fn visit_map<A: MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
+                let mut values = [None; N];
+                let mut pixels = None;
+                while let Some(key) = map.next_key::<String>()? {
+                    if key == PIXELS {
+                        if pixels.replace(map.next_value::<usize>()?).is_some() {
+                            return Err(de::Error::duplicate_field(PIXELS));
+                        }
+                    } else if let Some(i) = self.0.iter().position(|n| *n == key) {
+                        if values[i].replace(map.next_value::<Real>()?.0).is_some() {
+                            return Err(de::Error::duplicate_field(self.0[i]));
+                        }
+                    } else {
+                        map.next_value::<IgnoredAny>()?;
+                    }
+                }
+                let mut out = [0.0; N];
+                for (i, v) in values.into_iter().enumerate() {
+                    out[i] = v.ok_or_else(|| de::Error::missing_field(self.0[i]))?;
+                }
+                let pixels = pixels.ok_or_else(|| de::Error::missing_field(PIXELS))?;
+                Ok((out, pixels))
+            }
+        }
+        d.deserialize_map(Named(names))
+    }
+
+    /// [`EvalMetric2`](candle_dprompt::metrics::EvalMetric2) under its names.
+    pub mod eval_metric2 {
+        use candle_dprompt::metrics::EvalMetric2;
+        use serde::{Deserializer, Serializer};
+
+        pub fn serialize<S: Serializer>(m: &EvalMetric2, s: S) -> Result<S::Ok, S::Error> {
+            super::serialize(&EvalMetric2::NAMES, &m.to_array(), m.num_valid, s)
+        }
+
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<EvalMetric2, D::Error> {
+            let (values, pixels) = super::deserialize(&EvalMetric2::NAMES, d)?;
+            Ok(EvalMetric2::from_array(values, pixels))
+        }
+    }
+
+    /// [`Metrics`](candle_dprompt::metrics::Metrics) under its names.
+    pub mod all {
+        use candle_dprompt::metrics::Metrics;
+        use serde::{Deserializer, Serializer};
+
+        pub fn serialize<S: Serializer>(m: &Metrics, s: S) -> Result<S::Ok, S::Error> {
+            super::serialize(&Metrics::NAMES, &m.to_array(), m.num_valid, s)
+        }
+
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Metrics, D::Error> {
+            let (values, pixels) = super::deserialize(&Metrics::NAMES, d)?;
+            Ok(Metrics::from_array(values, pixels))
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -273,7 +304,10 @@ mod tests {
                     MethodRecord {
                         method: "nearest".into(),
                         sparse_points: 500,
-                        scores: Some(ImageScores::new(&all, &m2)),
+                        scores: Some(ImageScores {
+                            eval_metric2: m2,
+                            all,
+                        }),
                     },
                     MethodRecord {
                         method: "model".into(),
@@ -297,23 +331,56 @@ mod tests {
         );
         let back = FrameRecord::read(&path)?;
         let bits = |r: &FrameRecord| {
-            let s = r.settings[0].methods[0].scores.map(|s| s.to_metrics());
-            s.map(|(a, m)| {
-                let mut v: Vec<u64> = a.to_array().iter().map(|x| x.to_bits()).collect();
-                v.extend([m.rmse, m.mae, m.delta1].map(f64::to_bits));
-                v
-            })
+            let s = r.settings[0].methods[0].scores;
+            s.map(
+                |ImageScores {
+                     all: a,
+                     eval_metric2: m,
+                 }| {
+                    let mut v: Vec<u64> = a.to_array().iter().map(|x| x.to_bits()).collect();
+                    v.extend([m.rmse, m.mae, m.delta1].map(f64::to_bits));
+                    v
+                },
+            )
         };
         assert_eq!(bits(&back), bits(&rec));
         assert_eq!(back, rec);
 
         let odd = record([f64::INFINITY, f64::NAN, f64::NEG_INFINITY]);
         let back = FrameRecord::read(&odd.write(dir.path())?)?;
-        let (a, m) = back.settings[0].methods[0]
+        let ImageScores {
+            all: a,
+            eval_metric2: m,
+        } = back.settings[0].methods[0]
             .scores
-            .map(|s| s.to_metrics())
             .ok_or(Error::InvalidArgument("scores".into()))?;
         assert!(a.rmse == f64::INFINITY && m.rmse.is_nan() && m.mae == f64::NEG_INFINITY);
+        Ok(())
+    }
+
+    #[test]
+    fn scores_are_written_under_the_library_names() -> Result<()> {
+        let rec = record([0.5, f64::NAN, 0.25]);
+        let scores = rec.settings[0].methods[0].scores;
+        let json = serde_json::to_string(&scores)
+            .map_err(|e| Error::InvalidArgument(format!("to JSON: {e}")))?;
+        let want = format!(
+            "{{\"eval_metric2\":{{\"rmse\":\"NaN\",\"mae\":0.25,\"delta1\":{},\"pixels\":11}},\
+             \"all\":{{\"rmse\":0.5,\"mae\":{},\"irmse\":{},\"imae\":1e-300,\"rel\":1.23456789e-7,\
+             \"delta1\":0.75,\"delta2\":0.875,\"delta3\":1.0,\"pixels\":12}}}}",
+            std::f64::consts::PI / 4.0,
+            1.0 / 3.0,
+            0.1 + 0.2,
+        );
+        assert_eq!(json, want);
+        // Other keys are ignored; a missing one is named.
+        let extra = want.replace("\"pixels\":11", "\"pixels\":11,\"note\":[1]");
+        let back: Option<ImageScores> = serde_json::from_str(&extra)
+            .map_err(|e| Error::InvalidArgument(format!("from JSON: {e}")))?;
+        assert_eq!(back.map(|s| s.all), scores.map(|s| s.all));
+        let missing = want.replace("\"delta2\":0.875,", "");
+        let e = serde_json::from_str::<Option<ImageScores>>(&missing).expect_err("missing");
+        assert!(e.to_string().contains("delta2"), "{e}");
         Ok(())
     }
 

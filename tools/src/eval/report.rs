@@ -2,41 +2,9 @@
 //! setting with the methods side by side.
 
 use super::settings::Setting;
+use candle_dprompt::metrics::Metrics;
+use serde::ser::{SerializeMap, Serializer};
 use std::fmt::Write as _;
-
-/// Per-image means over the images scored (test_multiDataLoader.py's `AverageMeter`).
-/// Metres for RMSE/MAE, 1/m for iRMSE/iMAE; REL and the deltas are ratios.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct MetricValues {
-    pub rmse: f64,
-    pub mae: f64,
-    pub irmse: f64,
-    pub imae: f64,
-    pub rel: f64,
-    pub delta1: f64,
-    pub delta2: f64,
-    pub delta3: f64,
-}
-
-impl MetricValues {
-    /// Column names, in the order of [`MetricValues::to_array`].
-    pub const NAMES: [&'static str; 8] = [
-        "rmse", "mae", "irmse", "imae", "rel", "delta1", "delta2", "delta3",
-    ];
-
-    pub fn to_array(&self) -> [f64; 8] {
-        [
-            self.rmse,
-            self.mae,
-            self.irmse,
-            self.imae,
-            self.rel,
-            self.delta1,
-            self.delta2,
-            self.delta3,
-        ]
-    }
-}
 
 /// One method under one setting.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -49,8 +17,25 @@ pub struct MethodResult {
     pub skipped: usize,
     /// Mean number of valid sparse pixels given to the method per image.
     pub mean_sparse_points: f64,
-    /// `None` when no image was scored.
-    pub metrics: Option<MetricValues>,
+    /// Per-image means over the images scored (test_multiDataLoader.py's `AverageMeter`):
+    /// RMSE, MAE and delta1 of `eval_metric2` (what the reference reports), the others of
+    /// `evaluate_all_metric` on the same pixels; `num_valid` is `images`. Metres for
+    /// RMSE/MAE, 1/m for iRMSE/iMAE; REL and the deltas are ratios. Written as the columns
+    /// of [`Metrics::NAMES`]. `None` when no image was scored.
+    #[serde(serialize_with = "metric_columns")]
+    pub metrics: Option<Metrics>,
+}
+
+/// `metrics` as an object of [`Metrics::NAMES`] (no `num_valid`: that is `images`), or null.
+fn metric_columns<S: Serializer>(m: &Option<Metrics>, s: S) -> Result<S::Ok, S::Error> {
+    let Some(m) = m else {
+        return s.serialize_none();
+    };
+    let mut map = s.serialize_map(Some(Metrics::NAMES.len()))?;
+    for (name, v) in Metrics::NAMES.iter().zip(m.to_array()) {
+        map.serialize_entry(name, &v)?;
+    }
+    map.end()
 }
 
 /// One setting with every method.

@@ -14,9 +14,7 @@
 use super::prefetch::{read_ahead, Throughput, READ_AHEAD};
 use super::protocol::EvalDataset;
 use super::record::{FrameRecord, ImageScores, MethodRecord, SettingRecord, RECORD_FORMAT};
-use super::report::{
-    EvalReport, MethodResult, MetricValues, ReportHeader, SettingReport, ShardReport,
-};
+use super::report::{EvalReport, MethodResult, ReportHeader, SettingReport, ShardReport};
 use super::run_dir::{RunDir, RunDirError, RunManifest};
 use super::settings::Setting;
 use crate::datasets::Dataset;
@@ -26,7 +24,7 @@ use crate::progress::frames_bar;
 use candle_dprompt::frame::DepthMap;
 use candle_dprompt::metrics::{
     eval_metric2_values, evaluate_all_metric_values, EvalConfig, EvalCrop, MetricAccumulator,
-    EVAL_MIN_DEPTH,
+    Metrics, EVAL_MIN_DEPTH,
 };
 use indicatif::ProgressBar;
 use std::path::Path;
@@ -118,7 +116,10 @@ pub fn score_image(pred: &DepthMap, gt: &DepthMap, cfg: &EvalConfig) -> Result<I
         })
         .collect();
     let all = evaluate_all_metric_values(&p, &masked, cfg.min_depth)?;
-    Ok(ImageScores::new(&all, &m2))
+    Ok(ImageScores {
+        eval_metric2: m2,
+        all,
+    })
 }
 
 /// A dataset the reader thread can load from while the predictors run.
@@ -512,9 +513,8 @@ impl Cell {
         self.calls += 1;
         match &m.scores {
             Some(scores) => {
-                let (all, m2) = scores.to_metrics();
-                self.acc.add_image(&all, &m2);
-                if m2.num_valid == 0 {
+                self.acc.add_image(&scores.all, &scores.eval_metric2);
+                if scores.eval_metric2.num_valid == 0 {
                     self.skipped += 1;
                 }
             }
@@ -526,15 +526,12 @@ impl Cell {
 fn method_result(name: &str, cell: &Cell) -> MethodResult {
     let m2 = cell.acc.mean_eval_metric2();
     let all = cell.acc.mean_metrics();
-    let metrics = m2.zip(all).map(|(m2, all)| MetricValues {
+    let metrics = m2.zip(all).map(|(m2, all)| Metrics {
         rmse: m2.rmse,
         mae: m2.mae,
-        irmse: all.irmse,
-        imae: all.imae,
-        rel: all.rel,
         delta1: m2.delta1,
-        delta2: all.delta2,
-        delta3: all.delta3,
+        num_valid: m2.num_valid,
+        ..all
     });
     MethodResult {
         method: name.to_string(),
@@ -560,10 +557,9 @@ mod tests {
         let gt = DepthMap::new(5, 1, vec![0.0, 1e-3, 2.0, 10.0, 4.0])?;
         let pred = DepthMap::new(5, 1, vec![9.0, 9.0, 3.0, 1.0, 4.0])?;
         let scores = score_image(&pred, &gt, &cfg)?;
-        assert_eq!(scores.eval_metric2.pixels, 2);
+        assert_eq!(scores.eval_metric2.num_valid, 2);
         let mut acc = MetricAccumulator::new(cfg);
-        let (a, b) = scores.to_metrics();
-        acc.add_image(&a, &b);
+        acc.add_image(&scores.all, &scores.eval_metric2);
         let m2 = acc
             .mean_eval_metric2()
             .ok_or(Error::InvalidArgument("m2".into()))?;
