@@ -12,8 +12,9 @@
 //!   [`config`] its settings and presets.
 //! - The stages: [`foundation`] (the `Foundation` trait and DepthFormer), [`align`] (the
 //!   least-squares fit), [`prompt`] (the depth prompt encoder/decoder), [`propagation`] (the
-//!   propagation loop); [`nn`] and [`ops`] the layers and custom ops they are made of (the
-//!   hand-written CPU loops under the ops are in the crate-private `kernels`).
+//!   propagation loop with its custom ops); [`nn`] and [`ops`] the layers and the other
+//!   custom ops they are made of (the hand-written CPU loops under the ops are in the
+//!   crate-private `kernels`).
 //! - Training and evaluation: [`tuning`], [`loss`], [`metrics`], [`sampling`] (sparse
 //!   patterns), [`synthetic`] (rendered scenes), [`baseline`] (nearest-neighbour fill).
 //! - [`weights`]: weight sources, including the procedural generator of the parity fixtures.

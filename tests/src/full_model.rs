@@ -7,7 +7,7 @@ use crate::{reference_dir, to_vec_f64, Fixture};
 use candle_core::{DType, Tensor};
 use candle_dprompt::config::{DepthPromptConfig, FoundationConfig};
 use candle_dprompt::foundation::depthformer::DepthFormerConfig;
-use candle_dprompt::ops::propagation::PropagationOrder;
+use candle_dprompt::propagation::PropagationOrder;
 
 /// A boolean of the metadata, stored as a JSON bool or a string.
 pub fn meta_bool(fx: &Fixture, key: &str) -> bool {

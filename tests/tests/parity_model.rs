@@ -11,7 +11,7 @@ use candle_dprompt::align::FitRule;
 use candle_dprompt::config::DepthPromptConfig;
 use candle_dprompt::foundation::{Foundation, FoundationOutput};
 use candle_dprompt::model::DepthPrompting;
-use candle_dprompt::ops::propagation::{step_reference, PropagationOrder};
+use candle_dprompt::propagation::{step_reference, PropagationOrder};
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::Error;
 use dprompt_tests::full_model::{

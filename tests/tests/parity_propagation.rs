@@ -4,8 +4,7 @@
 //! the fixture file.
 
 use candle_core::{DType, Tensor, Var};
-use candle_dprompt::ops::propagation::{step, step_reference};
-use candle_dprompt::propagation::{Propagation, PropagationOrder, StepFn};
+use candle_dprompt::propagation::{step, step_reference, Propagation, PropagationOrder, StepFn};
 use dprompt_tests::{assert_close, fixture_files, Fixture, Tolerance};
 
 #[test]

@@ -2,8 +2,7 @@
 //! against its tensor-op reference in f32, on random inputs of several shapes.
 
 use candle_core::{DType, Device, Tensor, Var};
-use candle_dprompt::ops::propagation::{step, step_reference};
-use candle_dprompt::propagation::{Propagation, PropagationOrder};
+use candle_dprompt::propagation::{step, step_reference, Propagation, PropagationOrder};
 use dprompt_tests::{assert_close, to_vec_f64, Tolerance};
 
 /// Deterministic values in [lo, hi) (splitmix64), so failures reproduce.

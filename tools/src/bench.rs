@@ -138,11 +138,11 @@ enum ConvChoice {
 
 #[derive(Clone, Copy, PartialEq, Eq, ValueEnum)]
 enum Impl {
-    /// `ops::propagation::step` applied T times.
+    /// `propagation::step` applied T times.
     Step,
-    /// `ops::propagation::propagate`, the fused T-step loop with re-imposition.
+    /// `propagation::propagate`, the fused T-step loop with re-imposition.
     Fused,
-    /// `ops::propagation::step_reference` applied T times.
+    /// `propagation::step_reference` applied T times.
     Reference,
 }
 

@@ -7,10 +7,8 @@ pub mod bilinear;
 pub(crate) mod conv;
 pub mod deform_sampling;
 pub mod elementwise;
-pub mod l1_normalise;
 pub mod layer_norm;
 pub mod linear;
-pub mod propagation;
 pub mod softmax;
 
 use candle_core::{bail, Layout, Result};

@@ -3,10 +3,9 @@
 
 use anyhow::Result;
 use candle_core::{DType, Device, Tensor, Var};
-use candle_dprompt::ops::propagation::{
-    propagate, propagate_backward, step, step_reference, PropagationOrder,
+use candle_dprompt::propagation::{
+    propagate, propagate_backward, step, step_reference, PropagationOrder, StepFn,
 };
-use candle_dprompt::propagation::StepFn;
 use std::time::Duration;
 
 use super::baseline::{Key, Report};

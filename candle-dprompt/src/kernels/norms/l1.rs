@@ -1,4 +1,4 @@
-//! The passes of the L1 channel normalisation (`ops::l1_normalise`): per-pixel sums over the
+//! The passes of the L1 channel normalisation (`propagation::l1_normalise`): per-pixel sums over the
 //! channel planes in chunks of pixels (the 81 channel slices of a chunk stay in L2), then a
 //! per-element pass; plain multiplies and adds, no SIMD builds.
 

@@ -1,6 +1,6 @@
 //! Normalisation kernels: LayerNorm over the last dim (`layer_norm`, for `ops::layer_norm`)
 //! and the L1 normalisation over channels of the propagation guide (`l1`, for
-//! `ops::l1_normalise`).
+//! `propagation::l1_normalise`).
 
 pub(crate) mod l1;
 pub(crate) mod layer_norm;

@@ -1,4 +1,4 @@
-//! The forward of the fused T-step propagation loop (`ops::propagation::propagate`): one pass
+//! The forward of the fused T-step propagation loop (`propagation::propagate`): one pass
 //! over the guide per two or three steps (temporal blocking, see
 //! [`StepContext::multi_steps`]), each band reading zero-padded copies of its input rows so
 //! that every column takes the tiled kernel, with the re-imposition `d <- imposed + keep * d`

@@ -1,4 +1,4 @@
-//! The CPU kernels of the CSPN propagation ops (`ops::propagation`): the k x k stencil rows
+//! The CPU kernels of the CSPN propagation ops (`propagation::ops`): the k x k stencil rows
 //! (`stencil`), the elementwise row primitives (`rows`), the single step and its gradients
 //! (`step`), and the fused T-step loop (`forward`, `backward`).
 //!

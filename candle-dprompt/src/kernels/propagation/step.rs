@@ -1,4 +1,4 @@
-//! The row kernels of one propagation step (`ops::propagation::step`) and of its backward:
+//! The row kernels of one propagation step (`propagation::step`) and of its backward:
 //! one output row per rayon task, the k*k shifted rows of `d` walked in place.
 
 use super::{rows, stencil, Dims};

@@ -1,18 +1,20 @@
-//! The propagation loop of `depthprompting.forward` (model/ours/depth_prompt_main.py:177-198):
-//! normalise the affinity, weight the sparse depth by the confidence, then run `steps`
-//! CSPN steps from the initial depth D0, re-imposing the sparse points around each step.
+//! The propagation stage of `depthprompting.forward` (model/ours/depth_prompt_main.py:177-198):
+//! its settings ([`Propagation`]) and the loop: normalise the affinity, weight the sparse
+//! depth by the confidence, then run `steps` CSPN steps from the initial depth D0, re-imposing
+//! the sparse points around each step.
 //!
 //! Semantics kept from the reference (see docs/semantics.md, propagation):
 //! - `guide <- guide / sum_t |guide_t|` over all k*k taps, centre included, no epsilon: the
 //!   affinities may be negative.
 //! - the re-imposed value is `confidence * sparse`, never the raw measurement;
-//! - every step anchors on D0 through the centre tap ([`crate::ops::propagation::step`]);
+//! - every step anchors on D0 through the centre tap ([`step`]);
 //! - only the final depth is clamped at 0; the intermediates are returned unclamped.
 
-use crate::ops::propagation::propagate;
+use super::l1_normalise::l1_normalise;
+use super::ops::propagate;
 #[cfg(doc)]
-use crate::ops::propagation::step;
-pub use crate::ops::propagation::PropagationOrder;
+use super::ops::{step, step_reference};
+use super::order::PropagationOrder;
 use crate::{Error, Result};
 use candle_core::{DType, Tensor};
 
@@ -110,7 +112,7 @@ impl Propagation {
     }
 
     /// The same loop written step by step: `step_fn` (the [`step`] op or
-    /// [`crate::ops::propagation::step_reference`]) plus tensor ops for the re-imposition.
+    /// [`step_reference`]) plus tensor ops for the re-imposition.
     /// Slower than [`Propagation::forward`]; kept as its check.
     pub fn forward_stepwise(
         &self,
@@ -237,7 +239,7 @@ pub(crate) fn check_sparse_depth(sparse: &Tensor) -> Result<()> {
 /// `guide / sum_t |guide_t|` over the channel dim, as a free function for callers that need
 /// the normalised guide without running the loop. guide: (B, k*k, H, W).
 pub fn normalise_guide(guide_raw: &Tensor) -> candle_core::Result<Tensor> {
-    crate::ops::l1_normalise::l1_normalise(guide_raw)
+    l1_normalise(guide_raw)
 }
 
 #[cfg(test)]

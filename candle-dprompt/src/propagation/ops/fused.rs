@@ -2,9 +2,10 @@
 //! ([`propagate`], with [`propagate_backward`]). The kernels, and how they block the steps,
 //! are in `kernels::propagation::{forward, backward}`.
 
-use super::{check_inputs, run3, Kernel3, PropagationOrder};
+use super::{check_inputs, run3, Kernel3};
 use crate::kernels::float::Float;
 use crate::kernels::propagation::{backward, forward, Dims};
+use crate::propagation::PropagationOrder;
 use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor};
 
 /// Runs `steps` propagation steps from `depth0`, each followed (or preceded, per `order`) by
@@ -241,12 +242,12 @@ impl CustomOp3 for FusedPropagation {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ops::propagation::step_reference;
+    use crate::propagation::step_reference;
     use candle_core::{DType, Device, Var};
 
     use crate::ops::test_tensor as random;
 
-    use crate::ops::propagation::max_diff;
+    use crate::ops::max_diff;
 
     const ORDERS: [PropagationOrder; 2] = [
         PropagationOrder::PropagateThenReimpose,
@@ -440,7 +441,7 @@ mod tests {
     #[test]
     fn every_simd_level_gives_the_same_values() {
         use crate::kernels::simd::{forced_level, level as simd_level, SimdLevel};
-        use crate::ops::propagation::step;
+        use crate::propagation::step;
         // Widths that take every tile width of both vector builds and their edges (W = 300:
         // 2 x 128 + 32 + 8 + 4 in f32 under AVX-512), k = 3 and 9, f32 and f64, both orders;
         // the single step op too. The AVX2 and AVX-512 builds must agree bit for bit (same

@@ -217,7 +217,7 @@ mod tests {
             .expect("test tensor")
     }
 
-    use crate::ops::propagation::max_diff;
+    use crate::ops::max_diff;
 
     #[test]
     fn matches_reference_for_many_sizes() {

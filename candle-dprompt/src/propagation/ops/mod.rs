@@ -1,5 +1,5 @@
-//! The CSPN propagation of the reference (model/ours/depth_prompt_main.py), as Candle custom
-//! ops with forward and backward passes:
+//! The CSPN propagation steps of the reference (model/ours/depth_prompt_main.py), as Candle
+//! custom ops with forward and backward passes:
 //! - [`step`]: one step (`CSPNAccelerate`), with [`step_reference`] built from tensor ops
 //!   beside it;
 //! - [`propagate`]: the whole T-step loop with sparse re-imposition fused into one op,
@@ -14,20 +14,15 @@
 //! `kernels::propagation`; here are the ops, their checks and the tensor-op reference.
 
 mod fused;
-mod order;
 mod step;
 
 pub use fused::{propagate, propagate_backward};
-pub use order::PropagationOrder;
 pub use step::{step, step_reference};
 
 use crate::kernels::float::Float;
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, DType, Layout, Result, Tensor};
 use std::borrow::Cow;
-
-#[cfg(test)]
-pub(super) use super::max_diff;
 
 /// A kernel generic over the element type, run on three CPU storages by [`run3`].
 pub(super) trait Kernel3 {
