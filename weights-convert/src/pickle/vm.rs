@@ -1,3 +1,6 @@
+//! One cohesive algorithm, kept in one file past 600 lines: the pickle virtual machine, whose
+//! stream reads, opcode loop and allowlisted calls all act on one `Vm` (stack, memo, marks).
+//!
 //! The pickle opcodes (protocols 2 to 5; text opcodes only where torch or a hostile file
 //! uses them): one loop over the stream, every read bounds-checked, every global looked up in
 //! the allowlist, every allowlisted callable interpreted in Rust.
