@@ -372,7 +372,7 @@ fn no_propagation_and_no_alignment(fx: &Fixture) {
     // steps = 0 (the reference for VOID / SUN RGB-D / nuScenes): clamp(D0, 0).
     let mut cfg = fixture_config(fx);
     cfg.propagation.steps = 0;
-    let model = build(&fx, &cfg);
+    let model = build(fx, &cfg);
     let out = model.forward(&rgb, &dep).expect("forward");
     assert_eq!(out.pred_inter.len(), 1);
     let want = inter.get(0).expect("d0").relu().expect("relu");
@@ -382,7 +382,7 @@ fn no_propagation_and_no_alignment(fx: &Fixture) {
     // No init_scailing: D0 = out, no fit; the propagation still runs from it.
     let mut cfg = fixture_config(fx);
     cfg.align = None;
-    let model = build(&fx, &cfg);
+    let model = build(fx, &cfg);
     let out = model.forward(&rgb, &dep).expect("forward");
     assert!(out.fits.is_none());
     check(
@@ -416,8 +416,8 @@ fn bad_inputs_are_typed_errors() {
 }
 
 fn bad_inputs(fx: &Fixture) {
-    let cfg = fixture_config(&fx);
-    let model = build(&fx, &cfg);
+    let cfg = fixture_config(fx);
+    let model = build(fx, &cfg);
     let rgb = fx.get("rgb", DType::F32);
     let dep = fx.get("dep", DType::F32);
     let (_, _, h, w) = dep.dims4().expect("dims");
@@ -454,7 +454,7 @@ fn bad_inputs(fx: &Fixture) {
     let mut cfg2 = cfg.clone();
     cfg2.foundation.feature_channels[4] += 1;
     let vb = ProceduralWeights::bare(1).into_var_builder(DType::F32, &Device::Cpu);
-    let r = DepthPrompting::with_foundation(Box::new(fixture_foundation(&fx, 1)), &cfg2, vb);
+    let r = DepthPrompting::with_foundation(Box::new(fixture_foundation(fx, 1)), &cfg2, vb);
     assert!(matches!(r, Err(Error::InvalidConfig(_))));
 }
 

@@ -144,6 +144,8 @@ impl UpSample {
 }
 
 /// One entry of `conv_list`: a 1x1 `ConvModule` first, `UpSample`s after it.
+// Five entries per model: the size difference of the variants costs nothing worth a Box.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone)]
 pub enum ConvListEntry {
     /// `conv_list[0]`: 1x1 conv with bias, no activation, on the deepest level.
