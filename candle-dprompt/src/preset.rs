@@ -7,7 +7,7 @@
 use std::fmt;
 use std::str::FromStr;
 
-use crate::api::{Fit, InputSpec};
+use crate::api::input::{Fit, InputSpec};
 use crate::config::DepthPromptConfig;
 use crate::tuning::{AugmentConfig, Crop, ResizeBase};
 

@@ -47,7 +47,7 @@
 //! Without the official weights, [`DepthCompleter::from_model`] wraps any
 //! [`DepthPrompting`] (any [`crate::foundation::Foundation`]).
 
-mod input;
+pub(crate) mod input;
 mod load;
 mod sparse;
 

@@ -47,26 +47,27 @@ impl InferenceConv {
     ) -> Result<Tensor> {
         match self {
             Self::Fast(p) => p.forward(x, act),
-            Self::Folded { weight, bias } => {
-                let (s, p) = (cfg.stride, cfg.padding);
-                let y = match cfg.kind {
-                    ConvKind::Conv => fast_conv::conv2d_reference(x, weight, bias.as_ref(), s, p)?,
-                    ConvKind::Transposed { output_padding } => {
-                        fast_conv::conv_transpose2d_reference(
-                            x,
-                            weight,
-                            bias.as_ref(),
-                            s,
-                            p,
-                            output_padding,
-                        )?
-                    }
-                };
-                match act {
-                    Some(a) => candle_core::Module::forward(&a, &y),
-                    None => Ok(y),
-                }
-            }
+            Self::Folded { weight, bias } => reference_conv(cfg, x, (weight, bias.as_ref()), act),
         }
+    }
+}
+
+/// `act(conv(x))` with candle's convs (the references) for `cfg`'s geometry.
+pub(super) fn reference_conv(
+    cfg: &ConvBnConfig,
+    x: &Tensor,
+    (w, b): (&Tensor, Option<&Tensor>),
+    act: Option<Activation>,
+) -> Result<Tensor> {
+    let (s, p) = (cfg.stride, cfg.padding);
+    let y = match cfg.kind {
+        ConvKind::Conv => fast_conv::conv2d_reference(x, w, b, s, p)?,
+        ConvKind::Transposed { output_padding } => {
+            fast_conv::conv_transpose2d_reference(x, w, b, s, p, output_padding)?
+        }
+    };
+    match act {
+        Some(a) => candle_core::Module::forward(&a, &y),
+        None => Ok(y),
     }
 }

@@ -305,18 +305,7 @@ impl ConvBn {
             (ConvImpl::Fast(wg), ConvKind::Transposed { output_padding }) => {
                 fast_conv::conv_transpose2d_act_with(x, w, b, s, p, output_padding, act, wg)
             }
-            (ConvImpl::Candle, kind) => {
-                let y = match kind {
-                    ConvKind::Conv => fast_conv::conv2d_reference(x, w, b, s, p)?,
-                    ConvKind::Transposed { output_padding } => {
-                        fast_conv::conv_transpose2d_reference(x, w, b, s, p, output_padding)?
-                    }
-                };
-                match act {
-                    Some(a) => a.forward(&y),
-                    None => Ok(y),
-                }
-            }
+            (ConvImpl::Candle, _) => inference::reference_conv(c, x, (w, b), act),
         }
     }
 

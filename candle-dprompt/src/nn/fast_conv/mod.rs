@@ -28,134 +28,19 @@
 //! reference. Accuracy against candle's ops (max error / (1 + max |ref|)): under 1e-6 for the
 //! direct, F(2x2,3x3) and both F(2,2) phase paths; F(4x4,3x3) about 1e-5 (see [`F4_MAX_CIN`]).
 
-mod cat;
-mod in_place;
-mod policy;
-mod prepared;
 #[cfg(test)]
 mod tests;
 
 pub use crate::kernels::conv::winograd::Variant as WinogradVariant;
-pub use crate::ops::conv::{conv2d_reference, conv_transpose2d_reference};
-pub use cat::cat_cropped;
-pub use policy::{Winograd, F4_MAX_CIN};
-pub use prepared::PreparedConv;
+pub use crate::ops::conv::{
+    cat_cropped, conv2d, conv2d_act, conv2d_act_with, conv2d_reference, conv_transpose2d,
+    conv_transpose2d_act, conv_transpose2d_act_with, conv_transpose2d_reference, PreparedConv,
+    Winograd, F4_MAX_CIN,
+};
 
-use candle_core::{DType, Result, Tensor};
+use candle_core::{Result, Tensor};
 
-use crate::nn::activation::Activation;
-
-fn activate(y: Tensor, act: Option<Activation>) -> Result<Tensor> {
-    use candle_core::Module;
-    match act {
-        Some(a) => a.forward(&y),
-        None => Ok(y),
-    }
-}
-
-/// `nn.Conv2d`, fast path: x (B, Cin, H, W), w (Cout, Cin, k, k), b (Cout,) ->
-/// (B, Cout, (H + 2p - k) / s + 1, (W + 2p - k) / s + 1).
-pub fn conv2d(
-    x: &Tensor,
-    w: &Tensor,
-    b: Option<&Tensor>,
-    stride: usize,
-    padding: usize,
-) -> Result<Tensor> {
-    conv2d_act(x, w, b, stride, padding, None)
-}
-
-/// [`conv2d`] followed by `act`, fused into the same pass where possible.
-pub fn conv2d_act(
-    x: &Tensor,
-    w: &Tensor,
-    b: Option<&Tensor>,
-    stride: usize,
-    padding: usize,
-    act: Option<Activation>,
-) -> Result<Tensor> {
-    conv2d_act_with(x, w, b, stride, padding, act, Winograd::default())
-}
-
-/// [`conv2d_act`] with the given Winograd policy: the fast kernels (their weight layout built
-/// for this call) where they apply, else [`conv2d_reference`]. The one place that choice is
-/// made for weights without a [`PreparedConv`].
-pub fn conv2d_act_with(
-    x: &Tensor,
-    w: &Tensor,
-    b: Option<&Tensor>,
-    stride: usize,
-    padding: usize,
-    act: Option<Activation>,
-    winograd: Winograd,
-) -> Result<Tensor> {
-    match PreparedConv::conv2d_with(w, b, stride, padding, winograd)? {
-        Some(p) if p.accepts(x) => p.forward(x, act),
-        _ => activate(conv2d_reference(x, w, b, stride, padding)?, act),
-    }
-}
-
-/// `nn.ConvTranspose2d`, fast path: x (B, Cin, H, W), w (Cin, Cout, k, k), b (Cout,) ->
-/// (B, Cout, (H - 1) s - 2p + k + op, (W - 1) s - 2p + k + op).
-pub fn conv_transpose2d(
-    x: &Tensor,
-    w: &Tensor,
-    b: Option<&Tensor>,
-    stride: usize,
-    padding: usize,
-    output_padding: usize,
-) -> Result<Tensor> {
-    conv_transpose2d_act(x, w, b, stride, padding, output_padding, None)
-}
-
-/// [`conv_transpose2d`] followed by `act`, fused into the same pass where possible.
-pub fn conv_transpose2d_act(
-    x: &Tensor,
-    w: &Tensor,
-    b: Option<&Tensor>,
-    stride: usize,
-    padding: usize,
-    output_padding: usize,
-    act: Option<Activation>,
-) -> Result<Tensor> {
-    conv_transpose2d_act_with(
-        x,
-        w,
-        b,
-        stride,
-        padding,
-        output_padding,
-        act,
-        Winograd::default(),
-    )
-}
-
-/// [`conv_transpose2d_act`] with the given Winograd policy (see [`conv2d_act_with`]).
-#[allow(clippy::too_many_arguments)]
-pub fn conv_transpose2d_act_with(
-    x: &Tensor,
-    w: &Tensor,
-    b: Option<&Tensor>,
-    stride: usize,
-    padding: usize,
-    output_padding: usize,
-    act: Option<Activation>,
-    winograd: Winograd,
-) -> Result<Tensor> {
-    let prepared =
-        PreparedConv::conv_transpose2d_with(w, b, stride, padding, output_padding, winograd)?;
-    match prepared {
-        Some(p) if p.accepts(x) => p.forward(x, act),
-        _ => activate(
-            conv_transpose2d_reference(x, w, b, stride, padding, output_padding)?,
-            act,
-        ),
-    }
-}
-
-fn is_cpu_f32(t: &Tensor) -> bool {
-    t.device().is_cpu() && t.dtype() == DType::F32
-}
+use crate::ops::conv::is_cpu_f32;
 
 /// `relu(y + r)` (y, r: same shape), as torchvision's BasicBlock ends. When no gradient is
 /// tracked through either (inference) and both are contiguous f32 CPU tensors, `y`'s storage

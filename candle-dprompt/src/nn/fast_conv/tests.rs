@@ -2,6 +2,9 @@
 //! against candle's autodiff of the reference.
 
 use super::*;
+use crate::nn::activation::Activation;
+use crate::ops::conv::activate;
+use candle_core::DType;
 use candle_core::{bail, Device, Shape, Var, D};
 use rand::{Rng, SeedableRng};
 use std::cell::RefCell;

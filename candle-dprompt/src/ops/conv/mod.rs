@@ -8,9 +8,23 @@
 //! kernels are in `kernels::conv`.
 
 pub(crate) mod add_relu;
+mod cat;
+mod dispatch;
 pub(crate) mod in_place;
 pub(crate) mod layout;
+mod policy;
+mod prepared;
+mod prepared_in_place;
 mod weight_grad;
+
+pub use cat::cat_cropped;
+pub(crate) use dispatch::{activate, is_cpu_f32};
+pub use dispatch::{
+    conv2d, conv2d_act, conv2d_act_with, conv_transpose2d, conv_transpose2d_act,
+    conv_transpose2d_act_with,
+};
+pub use policy::{Winograd, F4_MAX_CIN};
+pub use prepared::PreparedConv;
 
 use std::mem::MaybeUninit;
 use std::sync::Arc;
@@ -23,7 +37,6 @@ use crate::kernels::conv::planes::Planes;
 use crate::kernels::conv::winograd::Variant as WinogradVariant;
 use crate::kernels::conv::{self as kernels, new_output, strided, transposed, winograd, Epilogue};
 use crate::nn::activation::Activation;
-use crate::nn::fast_conv::{conv2d, conv_transpose2d};
 use weight_grad::WeightGrad;
 
 /// Adds a per-channel bias `b: (C,)` to `y: (B, C, H, W)`.

@@ -57,7 +57,7 @@ impl PreparedConv {
 
     /// `relu(conv(x) + b + residual)` for inference, as a ResNet BasicBlock ends: the
     /// residual is added and the ReLU applied as the conv's output is written, instead of in
-    /// a second pass over the map ([`super::add_relu`]). There is no backward: `None` (the caller
+    /// a second pass over the map ([`crate::nn::fast_conv::add_relu`]). There is no backward: `None` (the caller
     /// then adds) where `x`, `residual` or the weight tracks gradients, `x` or `residual` is
     /// not a contiguous f32 CPU tensor, `residual` does not have the output's shape, or the
     /// input does not fit.
