@@ -42,6 +42,7 @@ pub mod tuning;
 pub mod weights;
 
 pub use error::{Error, Result};
-/// The x86 vector level the kernels detected ([`simd::detected_name`]).
+/// The x86 vector level the kernels run at ([`simd::level_name`]), capped by `DPROMPT_SIMD`
+/// ([`simd::setting`] checks its value).
 pub use kernels::simd;
 pub use preset::Preset;

@@ -175,6 +175,17 @@ enum Stage {
     Train,
 }
 
+/// "SIMD: <the level the kernels run at and why>", with a note on gemm when that is below the
+/// CPU's level (gemm has no switch: it keeps its own dispatch).
+fn simd_line() -> String {
+    use candle_dprompt::simd;
+    let mut line = format!("SIMD: {}", simd::describe());
+    if simd::level_name() != simd::cpu_level_name() {
+        line.push_str("; gemm (convs, linears, matmuls) has no switch and still uses the CPU's");
+    }
+    line
+}
+
 pub fn run(args: &BenchArgs) -> Result<()> {
     if let Some(n) = args.threads {
         anyhow::ensure!(n > 0, "--threads must be at least 1");
@@ -205,6 +216,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         )),
         None => None,
     };
+    if !child {
+        println!("{}", simd_line());
+    }
     if let (Some(c), false) = (&compare, child) {
         for line in c.banner(&host) {
             println!("{line}");

@@ -61,6 +61,9 @@ fn keep_freed_memory() {
 fn main() -> anyhow::Result<()> {
     keep_freed_memory();
     let cli = Cli::parse();
+    // The library runs past a DPROMPT_SIMD value it does not know (at the CPU's level); the
+    // CLI refuses it, so that a typo does not time or run the wrong kernels.
+    candle_dprompt::simd::setting()?;
     match cli.command {
         Command::Bench(args) => bench::run(&args),
         Command::Infer(args) => {

@@ -34,8 +34,8 @@
 //!
 //! # Layout
 //!
-//! - [`simd`]: the one CPU detection ([`simd::detected`], cached), the level the kernels run
-//!   at ([`simd::level`], cappable per thread in tests) and [`simd::multiversion!`], which
+//! - [`simd`]: the one CPU detection ([`simd::detected`], cached) and `DPROMPT_SIMD` read, the
+//!   level the kernels run at ([`simd::level`], cappable per thread in tests) and [`simd::multiversion!`], which
 //!   every SIMD kernel is built with.
 //! - [`float`]: [`float::Float`], the element types (f32, f64) and their scalar math.
 //! - One folder or file per family: [`conv`], [`propagation`], [`deform_sampling`],

@@ -1,11 +1,106 @@
-//! The x86 vector level of this CPU, detected once, and [`multiversion!`], which compiles a
-//! kernel once per level and picks the build at run time. The crate is built for baseline
-//! x86-64 (SSE2), so that the binary runs on any x86-64 CPU; a kernel under `multiversion!`
-//! also gets AVX2+FMA (and, where it asks for one, AVX-512) builds of the same Rust.
+//! The x86 vector level of this CPU, detected once, the `DPROMPT_SIMD` override that caps
+//! it, and [`multiversion!`], which compiles a kernel once per level and picks the build at
+//! run time. The crate is built for baseline x86-64 (SSE2), so that the binary runs on any
+//! x86-64 CPU; a kernel under `multiversion!` also gets AVX2+FMA (and, where it asks for one,
+//! AVX-512) builds of the same Rust.
 //!
-//! This is the only place that asks the CPU what it has (`is_x86_feature_detected!`): every
-//! kernel dispatches on [`level`], so that a test can cap the level on one thread
-//! ([`forced_level`]) and check every build on one machine.
+//! This is the only place that asks the CPU what it has (`is_x86_feature_detected!`) or reads
+//! `DPROMPT_SIMD`: every kernel dispatches on [`level`], so that a test can cap the level on
+//! one thread ([`forced_level`]) and check every build on one machine.
+//!
+//! # `DPROMPT_SIMD`
+//!
+//! `auto` (the default; also an unset or empty variable), `portable` (alias `baseline`: the
+//! builds without x86 SIMD, what a non-x86 CPU such as ARM runs), `avx2` or `avx512`, in any
+//! case. The level the kernels run at is the lower of the one asked for and the CPU's: `avx512`
+//! on an AVX2-only CPU runs `avx2` ([`describe`] says so). Read once, with the CPU detection,
+//! the first time a kernel runs (or one of the functions here is called); changing the
+//! variable afterwards has no effect.
+//!
+//! A value that is none of these does not stop the library: the kernels run at the CPU's level,
+//! as under `auto`, and [`setting`] returns [`SimdSettingError`] naming the value (the
+//! `dprompt` CLI calls it at start-up and refuses to run). [`describe`] mentions it too.
+//!
+//! The switch covers this crate's kernels only. The `gemm` crate (the fast convs, `linear`,
+//! candle's matmuls) picks its micro-kernels with its own `is_x86_feature_detected!("fma")`
+//! (and `"avx512f"` with its `x86-v4` feature) and has no setting or API to force its scalar
+//! path; candle's own AVX code (`candle_core::cpu`'s f32 dot products and sums, the quantized
+//! kernels) detects on its own too, though the model's f32 path does not reach it. So
+//! `DPROMPT_SIMD=portable` on an x86 CPU runs our portable kernels with gemm's SIMD kernels.
+
+use std::ffi::OsString;
+use std::sync::OnceLock;
+
+/// The environment variable read once by this module: `auto`, `portable` (or `baseline`),
+/// `avx2` or `avx512`.
+pub const SIMD_ENV: &str = "DPROMPT_SIMD";
+
+/// The values [`SIMD_ENV`] accepts, as the errors list them.
+pub const SIMD_SETTINGS: &str = "auto, portable (or baseline), avx2, avx512";
+
+/// What [`SIMD_ENV`] asks for: the highest level the kernels may use.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SimdSetting {
+    /// The CPU's level (the default).
+    Auto,
+    /// The builds without x86 SIMD (`portable` or `baseline`).
+    Portable,
+    /// At most AVX2 with FMA.
+    Avx2,
+    /// At most AVX-512 (the CPU's level on every x86 CPU we build for).
+    Avx512,
+}
+
+impl SimdSetting {
+    /// Parses a value of [`SIMD_ENV`]: case and surrounding spaces ignored, empty is `auto`.
+    pub fn parse(value: &str) -> Result<SimdSetting, SimdSettingError> {
+        match value.trim().to_ascii_lowercase().as_str() {
+            "" | "auto" => Ok(SimdSetting::Auto),
+            "portable" | "baseline" => Ok(SimdSetting::Portable),
+            "avx2" => Ok(SimdSetting::Avx2),
+            "avx512" => Ok(SimdSetting::Avx512),
+            _ => Err(SimdSettingError::Unknown {
+                value: value.to_string(),
+            }),
+        }
+    }
+
+    /// The setting's canonical name (`auto`, `portable`, `avx2`, `avx512`).
+    pub const fn name(self) -> &'static str {
+        match self {
+            SimdSetting::Auto => "auto",
+            SimdSetting::Portable => "portable",
+            SimdSetting::Avx2 => "avx2",
+            SimdSetting::Avx512 => "avx512",
+        }
+    }
+
+    /// The highest level the setting allows.
+    const fn cap(self) -> SimdLevel {
+        match self {
+            SimdSetting::Auto | SimdSetting::Avx512 => SimdLevel::Avx512,
+            SimdSetting::Avx2 => SimdLevel::Avx2,
+            SimdSetting::Portable => SimdLevel::Baseline,
+        }
+    }
+}
+
+/// A [`SIMD_ENV`] value that is not a setting (the kernels then run at the CPU's level).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum SimdSettingError {
+    /// The value is none of [`SIMD_SETTINGS`].
+    #[error("{SIMD_ENV}={value:?} is not a SIMD setting; accepted: {SIMD_SETTINGS}")]
+    Unknown {
+        /// The value as set.
+        value: String,
+    },
+    /// The value is not valid Unicode.
+    #[error("{SIMD_ENV}={value:?} is not valid Unicode; accepted: {SIMD_SETTINGS}")]
+    NotUnicode {
+        /// The value, invalid sequences replaced.
+        value: String,
+    },
+}
 
 /// The widest x86 vector extension the kernels may use (ordered: a level may run wherever
 /// a higher one was detected).
@@ -25,38 +120,117 @@ impl SimdLevel {
     pub(crate) const fn has_fma(self) -> bool {
         !matches!(self, SimdLevel::Baseline)
     }
-}
 
-/// The name of this CPU's level as the kernels see it ([`detected`]): `"avx512"` (AVX-512F
-/// and VL with AVX2 and FMA), `"avx2"` (AVX2 with FMA) or `"baseline"` (the portable builds;
-/// every non-x86-64 target). `dprompt bench` records it with its figures.
-pub fn detected_name() -> &'static str {
-    match detected() {
-        SimdLevel::Avx512 => "avx512",
-        SimdLevel::Avx2 => "avx2",
-        SimdLevel::Baseline => "baseline",
+    /// `"avx512"`, `"avx2"` or `"baseline"`.
+    const fn name(self) -> &'static str {
+        match self {
+            SimdLevel::Avx512 => "avx512",
+            SimdLevel::Avx2 => "avx2",
+            SimdLevel::Baseline => "baseline",
+        }
     }
 }
 
-/// This CPU's [`SimdLevel`], detected once.
+/// The level the kernels run at: `"avx512"` (AVX-512F and VL with AVX2 and FMA), `"avx2"`
+/// (AVX2 with FMA) or `"baseline"` (the portable builds; every non-x86-64 target): the CPU's
+/// level capped by [`SIMD_ENV`]. `dprompt bench` records it with its figures.
+pub fn level_name() -> &'static str {
+    dispatch().level.name()
+}
+
+/// The CPU's own level, before [`SIMD_ENV`] (names as [`level_name`]).
+pub fn cpu_level_name() -> &'static str {
+    dispatch().cpu.name()
+}
+
+/// The checked [`SIMD_ENV`] setting: what an application calls at start-up to refuse a value
+/// the library would otherwise run past (at the CPU's level, as `auto`).
+pub fn setting() -> Result<SimdSetting, SimdSettingError> {
+    dispatch().setting.clone()
+}
+
+/// The level the kernels run at and why, for reports: `"avx2"` under `auto`;
+/// `"baseline (DPROMPT_SIMD=portable; the CPU has avx2)"`; `"avx2 (DPROMPT_SIMD=avx512, capped
+/// at the CPU's avx2)"`; for a value that is not a setting, the CPU's level and the value.
+pub fn describe() -> String {
+    dispatch().describe()
+}
+
+/// The CPU's level, the setting and the level the kernels run at.
+#[derive(Debug, Clone, PartialEq, Eq)]
+struct Dispatch {
+    cpu: SimdLevel,
+    setting: Result<SimdSetting, SimdSettingError>,
+    level: SimdLevel,
+}
+
+impl Dispatch {
+    /// From a raw [`SIMD_ENV`] value (`None`: unset) on a CPU of level `cpu`.
+    fn new(raw: Option<OsString>, cpu: SimdLevel) -> Dispatch {
+        let setting = match raw {
+            None => Ok(SimdSetting::Auto),
+            Some(v) => match v.into_string() {
+                Ok(v) => SimdSetting::parse(&v),
+                Err(v) => Err(SimdSettingError::NotUnicode {
+                    value: v.to_string_lossy().into_owned(),
+                }),
+            },
+        };
+        let cap = setting.as_ref().map_or(SimdLevel::Avx512, |s| s.cap());
+        Dispatch {
+            cpu,
+            setting,
+            level: cpu.min(cap),
+        }
+    }
+
+    fn describe(&self) -> String {
+        let (level, cpu) = (self.level.name(), self.cpu.name());
+        match &self.setting {
+            Ok(SimdSetting::Auto) => level.to_string(),
+            Ok(s) if s.cap() > self.cpu => {
+                format!(
+                    "{level} ({SIMD_ENV}={}, capped at the CPU's {cpu})",
+                    s.name()
+                )
+            }
+            Ok(s) if self.level < self.cpu => {
+                format!("{level} ({SIMD_ENV}={}; the CPU has {cpu})", s.name())
+            }
+            Ok(s) => format!("{level} ({SIMD_ENV}={})", s.name()),
+            Err(e) => format!("{level} (the CPU's; {e})"),
+        }
+    }
+}
+
+/// Detected and read once.
+fn dispatch() -> &'static Dispatch {
+    static DISPATCH: OnceLock<Dispatch> = OnceLock::new();
+    DISPATCH.get_or_init(|| Dispatch::new(std::env::var_os(SIMD_ENV), detect()))
+}
+
+/// This CPU's [`SimdLevel`], before [`SIMD_ENV`] (detected once): for tests of kernels that
+/// need the CPU's features whatever the setting (`kernels::deform_sampling::dot4`).
+#[cfg(test)]
 pub(crate) fn detected() -> SimdLevel {
+    dispatch().cpu
+}
+
+/// Asks the CPU (called once, by [`dispatch`]).
+fn detect() -> SimdLevel {
     #[cfg(target_arch = "x86_64")]
     {
-        use std::sync::OnceLock;
-        static LEVEL: OnceLock<SimdLevel> = OnceLock::new();
-        *LEVEL.get_or_init(|| {
-            let fma = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
-            if fma
-                && std::is_x86_feature_detected!("avx512f")
-                && std::is_x86_feature_detected!("avx512vl")
-            {
-                SimdLevel::Avx512
-            } else if fma {
-                SimdLevel::Avx2
-            } else {
-                SimdLevel::Baseline
-            }
-        })
+        let fma = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+        if fma
+            && std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512vl")
+        {
+            SimdLevel::Avx512
+        } else if fma {
+            SimdLevel::Avx2
+        } else {
+            SimdLevel::Baseline
+        }
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -64,18 +238,18 @@ pub(crate) fn detected() -> SimdLevel {
     }
 }
 
-/// The [`SimdLevel`] the kernels run at: this CPU's (in tests: at most the level a test
-/// forced on the calling thread).
+/// The [`SimdLevel`] the kernels run at: this CPU's capped by [`SIMD_ENV`] (in tests: also at
+/// most the level a test forced on the calling thread).
 #[inline]
 pub(crate) fn level() -> SimdLevel {
-    let detected = detected();
+    let level = dispatch().level;
     #[cfg(test)]
     {
-        detected.min(forced_level::get())
+        level.min(forced_level::get())
     }
     #[cfg(not(test))]
     {
-        detected
+        level
     }
 }
 
@@ -108,13 +282,97 @@ pub(crate) mod forced_level {
         f()
     }
 
-    /// The levels this machine can run, lowest first (for tests that compare the builds).
+    /// The levels this machine can run under [`super::SIMD_ENV`], lowest first (for tests
+    /// that compare the builds).
     pub(crate) fn available() -> Vec<SimdLevel> {
-        let detected = super::detected();
+        let top = super::dispatch().level;
         [SimdLevel::Baseline, SimdLevel::Avx2, SimdLevel::Avx512]
             .into_iter()
-            .filter(|&l| l <= detected)
+            .filter(|&l| l <= top)
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(raw: Option<&str>, cpu: SimdLevel) -> Dispatch {
+        Dispatch::new(raw.map(OsString::from), cpu)
+    }
+
+    #[test]
+    fn settings_parse_and_cap_the_cpu_level() {
+        use SimdLevel::*;
+        for (raw, cpu, want) in [
+            (None, Avx2, Avx2),
+            (Some(""), Avx512, Avx512),
+            (Some("auto"), Avx2, Avx2),
+            (Some("portable"), Avx512, Baseline),
+            (Some(" Baseline "), Avx2, Baseline),
+            (Some("PORTABLE"), Baseline, Baseline),
+            (Some("avx2"), Avx512, Avx2),
+            (Some("avx2"), Baseline, Baseline),
+            (Some("avx512"), Avx2, Avx2),
+            (Some("avx512"), Avx512, Avx512),
+        ] {
+            let d = run(raw, cpu);
+            assert_eq!(d.level, want, "{raw:?} on {cpu:?}");
+            assert!(d.setting.is_ok(), "{raw:?}");
+        }
+    }
+
+    #[test]
+    fn an_unknown_value_runs_the_cpu_level_and_is_reported() {
+        let d = run(Some("neon"), SimdLevel::Avx2);
+        assert_eq!(d.level, SimdLevel::Avx2);
+        let e = d.setting.clone().expect_err("neon is not a setting");
+        let text = e.to_string();
+        assert!(
+            text.contains("\"neon\"") && text.contains("portable") && text.contains("avx512"),
+            "{text}"
+        );
+        assert!(d.describe().contains("neon"), "{}", d.describe());
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_non_unicode_value_is_reported() {
+        use std::os::unix::ffi::OsStringExt;
+        let d = Dispatch::new(Some(OsString::from_vec(vec![b'a', 0xff])), SimdLevel::Avx2);
+        assert!(matches!(
+            d.setting,
+            Err(SimdSettingError::NotUnicode { .. })
+        ));
+        assert_eq!(d.level, SimdLevel::Avx2);
+    }
+
+    #[test]
+    fn describe_says_when_the_level_is_forced_or_capped() {
+        use SimdLevel::*;
+        assert_eq!(run(None, Avx2).describe(), "avx2");
+        assert_eq!(
+            run(Some("portable"), Avx2).describe(),
+            "baseline (DPROMPT_SIMD=portable; the CPU has avx2)"
+        );
+        assert_eq!(
+            run(Some("avx512"), Avx2).describe(),
+            "avx2 (DPROMPT_SIMD=avx512, capped at the CPU's avx2)"
+        );
+        assert_eq!(
+            run(Some("avx2"), Avx2).describe(),
+            "avx2 (DPROMPT_SIMD=avx2)"
+        );
+        assert_eq!(
+            run(Some("baseline"), Baseline).describe(),
+            "baseline (DPROMPT_SIMD=portable)"
+        );
+    }
+
+    #[test]
+    fn the_process_level_is_at_most_the_cpu_level() {
+        assert!(dispatch().level <= dispatch().cpu);
+        assert_eq!(level_name(), dispatch().level.name());
     }
 }
 

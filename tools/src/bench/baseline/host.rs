@@ -9,7 +9,8 @@ pub struct Host {
     /// `model name` of /proc/cpuinfo ("AMD EPYC", "Intel Xeon Processor ..."); "unknown"
     /// where there is none.
     pub cpu: String,
-    /// The SIMD level the kernels run at: "avx512", "avx2" or "baseline".
+    /// The SIMD level the kernels run at: "avx512", "avx2" or "baseline" (the CPU's, capped
+    /// by `DPROMPT_SIMD`: a portable run is "baseline" on any CPU).
     pub simd: String,
     /// Worker threads of the run.
     pub threads: usize,
@@ -40,7 +41,7 @@ impl Host {
         };
         Host {
             cpu,
-            simd: candle_dprompt::simd::detected_name().to_string(),
+            simd: candle_dprompt::simd::level_name().to_string(),
             threads,
             logical_cores,
         }
