@@ -181,7 +181,10 @@ fn simd_line() -> String {
     use candle_dprompt::simd;
     let mut line = format!("SIMD: {}", simd::describe());
     if simd::level_name() != simd::cpu_level_name() {
-        line.push_str("; gemm (convs, linears, matmuls) has no switch and still uses the CPU's");
+        line.push_str(
+            "; gemm (convs, linears, matmuls) and candle's own CPU kernels have no switch and \
+             still use the CPU's",
+        );
     }
     line
 }

@@ -24,9 +24,10 @@
 //! The switch covers this crate's kernels only. The `gemm` crate (the fast convs, `linear`,
 //! candle's matmuls) picks its micro-kernels with its own `is_x86_feature_detected!("fma")`
 //! (and `"avx512f"` with its `x86-v4` feature) and has no setting or API to force its scalar
-//! path; candle's own AVX code (`candle_core::cpu`'s f32 dot products and sums, the quantized
-//! kernels) detects on its own too, though the model's f32 path does not reach it. So
-//! `DPROMPT_SIMD=portable` on an x86 CPU runs our portable kernels with gemm's SIMD kernels.
+//! path; candle's own AVX2 code (`candle_core::cpu`'s f32 dot products and sums, behind its
+//! sums over a contiguous last dimension and its direct convs, and the quantized kernels)
+//! detects on its own too, with no switch either. So `DPROMPT_SIMD=portable` on an x86 CPU
+//! runs our portable kernels beside gemm's and candle's SIMD kernels.
 
 use std::ffi::OsString;
 use std::sync::OnceLock;
