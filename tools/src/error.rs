@@ -89,6 +89,26 @@ pub enum Error {
         expected: String,
     },
 
+    /// A file the command would write is one of its inputs (after symlinks): nothing was run.
+    #[error(
+        "{output_what} {output} is the input {input_what} {input}: refusing to overwrite an \
+         input (choose another --out)"
+    )]
+    OutputIsInput {
+        output: PathBuf,
+        output_what: String,
+        input: PathBuf,
+        input_what: String,
+    },
+
+    /// An output folder cannot be created or written; found before any work was done.
+    #[error("{what} {path}: cannot write there: {source}")]
+    NotWritable {
+        path: PathBuf,
+        what: String,
+        source: std::io::Error,
+    },
+
     /// An argument is out of its range (zero size, scale <= 0, index past the end, ...).
     #[error("invalid argument: {0}")]
     InvalidArgument(String),

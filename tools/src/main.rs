@@ -58,9 +58,36 @@ fn keep_freed_memory() {
     }
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
     keep_freed_memory();
-    let cli = Cli::parse();
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", error_chain(&e));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+/// The error and its causes on one line, `context: error: cause`, leaving out a cause whose
+/// text the line already holds: an error that prints its source in its own message (as
+/// `{path}: {source}` does) and also returns it as its source would otherwise say it twice.
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if text.is_empty() || out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
     // The library runs past a DPROMPT_SIMD value it does not know (at the CPU's level); the
     // CLI refuses it, so that a typo does not time or run the wrong kernels.
     candle_dprompt::simd::setting()?;

@@ -227,7 +227,9 @@ fn dtype_label(d: Option<DType>) -> &'static str {
     }
 }
 
-/// Converts `input` to a safetensors file at `output` (see the module doc).
+/// Converts `input` to a safetensors file at `output` (see the module doc). An `output` that
+/// is the `input` ([`Error::OutputIsInput`]) or in a folder that cannot be written is refused
+/// before the input is read.
 pub fn convert(input: &Path, output: &Path, opts: &Options) -> Result<Report> {
     convert_observed(input, output, opts, &mut |_, _, _| {})
 }
@@ -247,6 +249,7 @@ pub fn convert_observed(
             });
         }
     }
+    safetensors_out::check_output(input, output)?;
     let file = Input::open(input)?;
     let data = file.bytes();
     let sha256 = sha256_hex_observed(data, progress);

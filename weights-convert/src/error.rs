@@ -22,6 +22,14 @@ pub enum Error {
         source: std::io::Error,
     },
 
+    /// The output is the input (the same file after symlinks, or a hard link of it): nothing
+    /// was read or written.
+    #[error(
+        "OUTPUT {output} is the INPUT {input}: refusing to overwrite the checkpoint (give another \
+         output name, e.g. with a .safetensors extension)"
+    )]
+    OutputIsInput { input: PathBuf, output: PathBuf },
+
     /// The file is neither a zip-format checkpoint nor a legacy (pre-1.6) PyTorch pickle.
     #[error(
         "not a PyTorch checkpoint: expected a zip archive (PK\\x03\\x04) or a legacy pickle \

@@ -243,6 +243,24 @@ fn run_convert(cli: &Cli) -> Result<()> {
     Ok(())
 }
 
+/// The error and its causes on one line, `context: error: cause`, leaving out a cause whose
+/// text the line already holds (an error that prints its source in its own message and also
+/// returns it as its source would otherwise say it twice).
+fn error_chain(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain() {
+        let text = cause.to_string();
+        if text.is_empty() || out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let res = if cli.list {
@@ -253,7 +271,7 @@ fn main() -> ExitCode {
     match res {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", error_chain(&e));
             ExitCode::FAILURE
         }
     }

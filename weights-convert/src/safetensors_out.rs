@@ -117,6 +117,70 @@ fn create_temp(output: &Path) -> Result<(File, TempGuard)> {
     })
 }
 
+/// `path` made absolute and canonical as far as it exists: the nearest existing ancestor is
+/// canonicalised (symlinks resolved) and the missing components below it appended (the CLI's
+/// `dprompt_tools::io::clash` does the same; this crate does not depend on the tools).
+fn canonical_target(path: &Path) -> std::io::Result<PathBuf> {
+    let abs = if path.is_absolute() {
+        path.to_path_buf()
+    } else {
+        std::env::current_dir()?.join(path)
+    };
+    let mut rest = Vec::new();
+    let mut base = abs.as_path();
+    loop {
+        match std::fs::canonicalize(base) {
+            Ok(mut c) => {
+                c.extend(rest.iter().rev());
+                return Ok(c);
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(e),
+        }
+        match (base.parent(), base.file_name()) {
+            (Some(parent), Some(name)) => {
+                rest.push(name.to_os_string());
+                base = parent;
+            }
+            _ => return Ok(abs),
+        }
+    }
+}
+
+/// Whether two existing paths are one file (same device and inode: hard links too).
+#[cfg(unix)]
+fn same_file(a: &Path, b: &Path) -> bool {
+    use std::os::unix::fs::MetadataExt as _;
+    match (std::fs::metadata(a), std::fs::metadata(b)) {
+        (Ok(a), Ok(b)) => a.dev() == b.dev() && a.ino() == b.ino(),
+        _ => false,
+    }
+}
+
+#[cfg(not(unix))]
+fn same_file(_a: &Path, _b: &Path) -> bool {
+    false
+}
+
+/// Before anything is read: refuses an `output` that is the `input` (compared after symlinks,
+/// and by inode), and proves that `output`'s folder can be written by creating (and removing)
+/// a temporary file there, so neither is found only after a gigabyte has been read.
+pub fn check_output(input: &Path, output: &Path) -> Result<()> {
+    let clash = same_file(input, output)
+        || match (canonical_target(input), canonical_target(output)) {
+            (Ok(a), Ok(b)) => a == b,
+            _ => false,
+        };
+    if clash {
+        return Err(Error::OutputIsInput {
+            input: input.to_path_buf(),
+            output: output.to_path_buf(),
+        });
+    }
+    let (_probe, _guard) = create_temp(output)?;
+    Ok(())
+}
+
 /// Writes `tensors` with `metadata` to `output` atomically; returns the file size.
 pub fn write_atomic(
     output: &Path,

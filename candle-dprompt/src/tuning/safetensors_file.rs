@@ -7,7 +7,10 @@
 //! the same length, and the data offsets stay valid.
 
 use std::collections::{BTreeMap, HashMap};
-use std::path::Path;
+use std::fs::OpenOptions;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use candle_core::Tensor;
 
@@ -28,13 +31,43 @@ pub fn write_safetensors(
     let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), Some(meta))
         .map_err(|e| what(format!("writing: {e:?}")))?;
     let bytes = canonical_header(bytes).map_err(what)?;
-    let tmp = path.with_extension("safetensors.tmp");
-    let io = |p: &Path, source| TuningError::Io {
+    write_atomic(path, &bytes).map_err(|(p, source)| TuningError::Io {
         path: p.display().to_string(),
         source,
+    })
+}
+
+/// Distinguishes the temporary files of one process's threads.
+static TEMP_COUNTER: AtomicU64 = AtomicU64::new(0);
+
+/// Writes `bytes` to a temporary file beside `path` (`.<name>.tmp-<pid>-<n>`, created
+/// exclusively, so concurrent writers never share one), syncs it and renames it over `path`;
+/// the same scheme as the CLI's `dprompt_tools::io::atomic`. On error the temporary file is
+/// removed; the error names the file it happened on.
+fn write_atomic(path: &Path, bytes: &[u8]) -> std::result::Result<(), (PathBuf, std::io::Error)> {
+    let name = path
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "checkpoint".to_string());
+    let mut attempt = 0;
+    let (tmp, mut file) = loop {
+        let n = TEMP_COUNTER.fetch_add(1, Ordering::Relaxed);
+        let tmp = path.with_file_name(format!(".{name}.tmp-{}-{n}", std::process::id()));
+        match OpenOptions::new().write(true).create_new(true).open(&tmp) {
+            Ok(f) => break (tmp, f),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && attempt < 64 => attempt += 1,
+            Err(e) => return Err((tmp, e)),
+        }
     };
-    std::fs::write(&tmp, &bytes).map_err(|e| io(&tmp, e))?;
-    std::fs::rename(&tmp, path).map_err(|e| io(path, e))
+    if let Err(e) = file.write_all(bytes).and_then(|()| file.sync_all()) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err((tmp, e));
+    }
+    drop(file);
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        (path.to_path_buf(), e)
+    })
 }
 
 /// The file `bytes` with its JSON header re-serialised in sorted key order (the

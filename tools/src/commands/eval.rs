@@ -24,6 +24,7 @@ use crate::eval::{
     run_eval_in_memory, run_eval_into, EvalOutcome, EvalPlan, EvalReport, PointPattern, RangeBias,
     RunManifest, RunOptions, RunPlaces, RunSettings, Setting, Shard, Sparsity,
 };
+use crate::io::clash::{ensure_writable_dir, InputSet};
 use crate::io::velodyne::PixelRounding;
 use crate::predictor::{make_predictors, Method, Predictor, PredictorOptions, Preset};
 use std::path::{Path, PathBuf};
@@ -254,6 +255,31 @@ fn value_name<T: clap::ValueEnum>(v: &T) -> String {
         .unwrap_or_default()
 }
 
+/// Before any predictor is built or frame read: `--out`'s files (eval.json, eval.csv, the
+/// folder itself) are none of the inputs named on the command line (the root when it is a
+/// file, --split, --weights), and the folder can be written.
+fn check_eval_outputs(dir: &Path, root: &Path, args: &EvalArgs) -> Result<(), Error> {
+    let mut inputs = InputSet::new();
+    inputs.add("--root", root)?;
+    for (what, path) in [
+        ("--raw-root", &args.raw_root),
+        ("--split", &args.split),
+        ("--weights", &args.weights),
+    ] {
+        if let Some(p) = path {
+            inputs.add(what, p)?;
+        }
+    }
+    inputs.check_output("--out", dir)?;
+    inputs.check_outputs(
+        "report",
+        [dir.join("eval.json"), dir.join("eval.csv")]
+            .iter()
+            .map(PathBuf::as_path),
+    )?;
+    ensure_writable_dir("--out", dir)
+}
+
 /// What `dprompt eval` did.
 #[derive(Debug, Clone)]
 pub struct EvalSummary {
@@ -273,6 +299,9 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, CommandError> {
             "--shard {shard} needs --out DIR: the shard's records go there for `dprompt eval merge`"
         ))
         .into());
+    }
+    if let Some(dir) = &args.out {
+        check_eval_outputs(dir, root, args)?;
     }
     let preset = args.preset.unwrap_or(dataset.default_preset());
     // Build the predictors first, so a method that cannot run says so before any data is read.

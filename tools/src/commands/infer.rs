@@ -5,7 +5,7 @@ use crate::error::Error;
 use crate::eval::prefetch::timed;
 use crate::eval::shard::{parse_shard, Shard};
 use crate::infer::inputs::SparseOptions;
-use crate::infer::{run_infer, InferJob, InferRun};
+use crate::infer::{check_outputs, run_infer, InferJob, InferRun};
 use crate::io::calib::KittiCamera;
 use crate::predictor::{make_predictor, Method, PredictorOptions, Preset};
 use candle_dprompt::frame::Intrinsics;
@@ -94,17 +94,6 @@ pub struct InferSummary {
 
 /// Runs `dprompt infer`.
 pub fn run(args: &InferArgs) -> Result<InferSummary, CommandError> {
-    let (predictor, load) = timed(|| {
-        make_predictor(
-            args.method,
-            &PredictorOptions {
-                preset: args.preset,
-                weights: args.weights.clone(),
-                progress: !args.quiet,
-            },
-        )
-    });
-    let predictor = predictor?;
     let depth_scale = args.depth_scale.unwrap_or(args.preset.depth_scale());
     if !(depth_scale.is_finite() && depth_scale > 0.0) {
         return Err(Error::InvalidArgument(format!(
@@ -131,6 +120,20 @@ pub fn run(args: &InferArgs) -> Result<InferSummary, CommandError> {
         save_foundation: args.save_foundation,
         shard: args.shard.unwrap_or_default(),
     };
+    // Before the checkpoint is loaded or any pair read: no output may be an input, and --out
+    // must be writable.
+    check_outputs(&job, args.weights.as_deref())?;
+    let (predictor, load) = timed(|| {
+        make_predictor(
+            args.method,
+            &PredictorOptions {
+                preset: args.preset,
+                weights: args.weights.clone(),
+                progress: !args.quiet,
+            },
+        )
+    });
+    let predictor = predictor?;
     let run = run_infer(&job, predictor.as_ref(), !args.quiet)?;
     Ok(InferSummary { run, load })
 }

@@ -151,6 +151,11 @@ pub fn run_with(
             weights.display()
         )));
     }
+    let picture = args.out.join("demo.png");
+    let mut inputs = crate::io::clash::InputSet::new();
+    inputs.add("--weights", &weights)?;
+    inputs.check_output("picture", &picture)?;
+    crate::io::clash::ensure_writable_dir("--out", &args.out)?;
     let device = Device::Cpu;
     let model = load_model(cfg, &weights, &device, |c, vb| build(c, vb))?;
     let kind: SceneKind = args.scene.kind();
@@ -182,8 +187,6 @@ pub fn run_with(
         score("foundation + lsq", &aligned, &gt)?,
         score("depth prompting", &pred, &gt)?,
     ];
-    std::fs::create_dir_all(&args.out).map_err(|e| FinetuneError::io(&args.out, e))?;
-    let picture = args.out.join("demo.png");
     write_rgb_png(&picture, &picture::demo_picture(&rgb, &sparse, &pred, &gt)?)?;
     Ok(DemoReport {
         weights,

@@ -26,6 +26,7 @@ use super::error::{FinetuneError, Result};
 use super::log::{write_loss_png, RunLog};
 use super::schedule::StepPlan;
 use super::vars::{build_trainable, save_weights, TrainableModel};
+use crate::io::clash::{ensure_writable_dir, parent_dir, InputSet};
 
 /// The `format` metadata of the final weights files.
 pub const WEIGHTS_FORMAT: &str = "candle-dprompt-weights/1";
@@ -73,6 +74,28 @@ fn progress(total: u64, start: u64, quiet: bool) -> ProgressBar {
     bar
 }
 
+/// Before any frame is read or step taken: the final weights, loss.csv and loss.png are none
+/// of the inputs (--init, --resume, compared after symlinks), and their folders can be written.
+fn check_outputs(args: &FinetuneArgs) -> Result<()> {
+    let mut inputs = InputSet::new();
+    for (what, path) in [("--init", &args.init), ("--resume", &args.resume)] {
+        if let Some(p) = path {
+            inputs.add(what, p)?;
+        }
+    }
+    let run_dir = args.run_dir();
+    inputs.check_output("--out", &args.out)?;
+    inputs.check_output("--run-dir", &run_dir)?;
+    inputs.check_outputs(
+        "run log",
+        [run_dir.join("loss.csv"), run_dir.join("loss.png")]
+            .iter()
+            .map(PathBuf::as_path),
+    )?;
+    ensure_writable_dir("--out's folder", &parent_dir(&args.out))?;
+    Ok(ensure_writable_dir("--run-dir", &run_dir)?)
+}
+
 /// Runs `dprompt finetune` with the DepthFormer model builder ([`DepthPrompting::new`]) and the
 /// preset's network config.
 pub fn run(args: &FinetuneArgs) -> Result<FinetuneReport> {
@@ -92,6 +115,7 @@ pub fn run_with(
     ) -> candle_dprompt::Result<DepthPrompting>,
 ) -> Result<FinetuneReport> {
     let t0 = Instant::now();
+    check_outputs(args)?;
     let device = Device::Cpu;
     let size = args.train_size()?;
     let source = args.source()?;

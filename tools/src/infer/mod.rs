@@ -12,15 +12,17 @@
 pub mod inputs;
 pub mod outputs;
 
+use crate::datasets::files::stem;
 use crate::error::{Error, Result};
 use crate::eval::prefetch::{read_ahead, Throughput, READ_AHEAD};
 use crate::eval::shard::Shard;
+use crate::io::clash::{ensure_writable_dir, InputSet};
 use crate::predictor::{Prediction, Predictor};
 use crate::progress::{frames_bar, steps_spinner};
 use candle_dprompt::frame::Intrinsics;
 use indicatif::ProgressBar;
 use inputs::{pair_folders, read_input, InferInput, SparseOptions};
-use outputs::{write_outputs, OutputOptions};
+use outputs::{planned_outputs, write_outputs, OutputOptions};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -69,6 +71,37 @@ pub fn job_pairs(job: &InferJob) -> Result<Vec<(PathBuf, PathBuf)>> {
     } else {
         Ok(vec![(job.rgb.clone(), job.sparse.clone())])
     }
+}
+
+/// Refuses a job whose outputs would overwrite one of its inputs (the images, the sparse
+/// files, the calibration, the weights, compared after symlinks: [`crate::io::clash`]), and
+/// makes sure `--out` can be written, before any pair is read or predicted.
+pub fn check_outputs(job: &InferJob, weights: Option<&Path>) -> Result<()> {
+    let pairs = job_pairs(job)?;
+    let mut inputs = InputSet::new();
+    for (rgb, sparse) in &pairs {
+        inputs.add("--rgb", rgb)?;
+        inputs.add("--sparse", sparse)?;
+    }
+    if let Some(calib) = &job.sparse_options.calib {
+        if calib.is_dir() {
+            inputs.add_dir_files("--calib", calib)?;
+        }
+    }
+    if let Some(w) = weights {
+        inputs.add("--weights", w)?;
+    }
+    for (rgb, _) in &pairs {
+        let planned = planned_outputs(
+            &job.out,
+            &stem(rgb),
+            job.ply,
+            job.save_confidence,
+            job.save_foundation,
+        );
+        inputs.check_outputs("output", planned.iter().map(PathBuf::as_path))?;
+    }
+    ensure_writable_dir("--out", &job.out)
 }
 
 /// What [`run_infer`] did.

@@ -24,7 +24,35 @@ pub struct OutputOptions {
     pub save_foundation: bool,
 }
 
-/// Writes the outputs of `stem` into `dir` (created); returns the paths written.
+/// The files [`write_outputs`] writes for `stem` into `dir`, in its order, before anything
+/// runs: what `dprompt infer` compares with its inputs.
+pub fn planned_outputs(
+    dir: &Path,
+    stem: &str,
+    ply: bool,
+    save_confidence: bool,
+    save_foundation: bool,
+) -> Vec<PathBuf> {
+    let p = |suffix: &str| dir.join(format!("{stem}{suffix}"));
+    let mut out = vec![p("_depth.png"), p("_depth.npy"), p("_depth_color.png")];
+    if ply {
+        out.push(p(".ply"));
+    }
+    if save_foundation {
+        out.extend([
+            p("_foundation.png"),
+            p("_foundation.npy"),
+            p("_foundation_color.png"),
+        ]);
+    }
+    if save_confidence {
+        out.extend([p("_confidence.npy"), p("_confidence_color.png")]);
+    }
+    out
+}
+
+/// Writes the outputs of `stem` into `dir` (created); returns the paths written
+/// ([`planned_outputs`]), each written atomically.
 pub fn write_outputs(
     dir: &Path,
     stem: &str,

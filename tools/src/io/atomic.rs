@@ -6,7 +6,8 @@
 //! [`is_temp_file`] recognises and [`remove_stale_temps`] deletes.
 
 use crate::error::{Error, Result};
-use std::io::Write as _;
+use std::fs::{File, OpenOptions};
+use std::io::{BufWriter, Write as _};
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -31,20 +32,53 @@ fn temp_path(path: &Path) -> Result<PathBuf> {
 /// Writes `bytes` to `path` atomically (temporary file in the same folder, flushed, renamed).
 /// The folder must exist. On error the temporary file is removed.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let tmp = temp_path(path)?;
-    let written = (|| -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()
-    })();
+    write_atomic_with(path, |w| w.write_all(bytes).map_err(|e| Error::io(path, e)))
+}
+
+/// Writes `path` atomically through `write`, which streams the content into a buffered
+/// temporary file in the same folder (created exclusively, so concurrent writers never share
+/// one); the file is flushed and synced, then renamed over `path`. Every writer of the CLI goes
+/// through here, so two runs writing the same output leave one of the two whole files, and a
+/// run stopped part-way leaves no partial file under the final name. On error (of `write` or
+/// of the file system) the temporary file is removed and `path` is untouched.
+pub fn write_atomic_with<F>(path: &Path, write: F) -> Result<()>
+where
+    F: FnOnce(&mut BufWriter<File>) -> Result<()>,
+{
+    let (tmp, file) = create_temp(path)?;
+    let mut w = BufWriter::with_capacity(1 << 20, file);
+    let written = write(&mut w).and_then(|()| {
+        let file = w
+            .into_inner()
+            .map_err(|e| Error::io(&tmp, e.into_error()))?;
+        file.sync_all().map_err(|e| Error::io(&tmp, e))
+    });
     if let Err(e) = written {
         let _ = std::fs::remove_file(&tmp);
-        return Err(Error::io(&tmp, e));
+        return Err(e);
     }
     std::fs::rename(&tmp, path).map_err(|e| {
         let _ = std::fs::remove_file(&tmp);
         Error::io(path, e)
     })
+}
+
+/// A new temporary file for `path` in its folder, created exclusively (`create_new`): a name
+/// already taken (another thread or process) moves to the next counter value.
+fn create_temp(path: &Path) -> Result<(PathBuf, File)> {
+    let mut last = None;
+    for _ in 0..64 {
+        let tmp = temp_path(path)?;
+        match OpenOptions::new().write(true).create_new(true).open(&tmp) {
+            Ok(f) => return Ok((tmp, f)),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => last = Some(e),
+            Err(e) => return Err(Error::io(&tmp, e)),
+        }
+    }
+    Err(Error::io(
+        path,
+        last.unwrap_or_else(|| std::io::Error::other("no free temporary file name")),
+    ))
 }
 
 /// Whether `path` is a temporary file of [`write_atomic`] (`.<name>.tmp-<id>`).
@@ -92,6 +126,58 @@ mod tests {
             .filter_map(|e| e.ok().map(|e| e.file_name()))
             .collect();
         assert_eq!(names, [std::ffi::OsString::from("a.json")]);
+        Ok(())
+    }
+
+    #[test]
+    fn concurrent_writers_leave_one_whole_file() -> Result<()> {
+        let dir = tempfile::tempdir().map_err(|e| Error::io(Path::new("tmp"), e))?;
+        let path = dir.path().join("out.npy");
+        // Eight writers, each a different 256 KiB content, written in pieces so that they
+        // overlap in time.
+        let contents: Vec<Vec<u8>> = (0..8u8).map(|i| vec![i; 256 << 10]).collect();
+        std::thread::scope(|s| {
+            for c in &contents {
+                let path = &path;
+                s.spawn(move || {
+                    for _ in 0..10 {
+                        write_atomic_with(path, |w| {
+                            for chunk in c.chunks(4096) {
+                                w.write_all(chunk).map_err(|e| Error::io(path, e))?;
+                            }
+                            Ok(())
+                        })
+                        .expect("write");
+                    }
+                });
+            }
+        });
+        let got = std::fs::read(&path).map_err(|e| Error::io(&path, e))?;
+        assert!(contents.contains(&got), "the file is a mix of writers");
+        let left: Vec<_> = std::fs::read_dir(dir.path())
+            .map_err(|e| Error::io(dir.path(), e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| is_temp_file(p))
+            .collect();
+        assert!(left.is_empty(), "temporary files left: {left:?}");
+        Ok(())
+    }
+
+    #[test]
+    fn a_failed_write_leaves_the_old_file_and_no_temporary() -> Result<()> {
+        let dir = tempfile::tempdir().map_err(|e| Error::io(Path::new("tmp"), e))?;
+        let path = dir.path().join("a.png");
+        write_atomic(&path, b"old")?;
+        let r = write_atomic_with(&path, |w| {
+            w.write_all(b"half").map_err(|e| Error::io(&path, e))?;
+            Err(Error::InvalidArgument("stopped".into()))
+        });
+        assert!(r.is_err());
+        assert_eq!(
+            std::fs::read(&path).map_err(|e| Error::io(&path, e))?,
+            b"old"
+        );
+        assert_eq!(remove_stale_temps(dir.path())?, 0);
         Ok(())
     }
 

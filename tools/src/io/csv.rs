@@ -94,7 +94,7 @@ pub fn write_points_csv(path: &Path, depth: &DepthMap) -> Result<()> {
             out.push_str(&format!("{},{},{z}\n", i % w, i / w));
         }
     }
-    std::fs::write(path, out).map_err(|e| Error::io(path, e))
+    crate::io::atomic::write_atomic(path, out.as_bytes())
 }
 
 #[cfg(test)]

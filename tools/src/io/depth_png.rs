@@ -122,8 +122,10 @@ pub fn write_depth_png(path: &Path, depth: &DepthMap, units_per_metre: f32) -> R
         raw,
     )
     .ok_or_else(|| Error::InvalidArgument("depth buffer size".into()))?;
-    buf.save_with_format(path, image::ImageFormat::Png)
-        .map_err(|e| Error::image(path, e))
+    crate::io::atomic::write_atomic_with(path, |w| {
+        buf.write_to(w, image::ImageFormat::Png)
+            .map_err(|e| Error::image(path, e))
+    })
 }
 
 #[cfg(test)]

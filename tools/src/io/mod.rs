@@ -2,10 +2,12 @@
 //! `.npy` ([`npy`]), CSV points ([`csv`]), raw KITTI Velodyne scans ([`velodyne`]) with their
 //! calibration ([`calib`]); RGB ([`rgb`]); resampling to the model's sizes ([`resize`]);
 //! depth visualisation ([`colorize`] with [`colormap`] and the legend [`font`]) and point
-//! clouds ([`ply`]); writing a file whole or not at all ([`atomic`]).
+//! clouds ([`ply`]); writing a file whole or not at all ([`atomic`]); outputs that never
+//! overwrite inputs ([`clash`]).
 
 pub mod atomic;
 pub mod calib;
+pub mod clash;
 pub mod colorize;
 pub mod colormap;
 pub mod csv;

@@ -3,6 +3,7 @@
 //! writing go through `npyz`.
 
 use crate::error::{Error, Result};
+use crate::io::atomic::write_atomic_with;
 use candle_dprompt::frame::{DepthMap, Intrinsics};
 use npyz::{DType, Order, TypeChar, WriterBuilder};
 use std::io::BufReader;
@@ -119,17 +120,18 @@ pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<()> {
             data.len()
         )));
     }
-    let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
     let shape: Vec<u64> = shape.iter().map(|&d| d as u64).collect();
     let io = |e: std::io::Error| Error::io(path, e);
-    let mut writer = npyz::WriteOptions::new()
-        .default_dtype()
-        .shape(&shape)
-        .writer(std::io::BufWriter::new(file))
-        .begin_nd()
-        .map_err(io)?;
-    writer.extend(data.iter().copied()).map_err(io)?;
-    writer.finish().map_err(io)
+    write_atomic_with(path, |file| {
+        let mut writer = npyz::WriteOptions::new()
+            .default_dtype()
+            .shape(&shape)
+            .writer(file)
+            .begin_nd()
+            .map_err(io)?;
+        writer.extend(data.iter().copied()).map_err(io)?;
+        writer.finish().map_err(io)
+    })
 }
 
 /// Writes a depth map as (H, W) float32 metres.

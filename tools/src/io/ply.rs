@@ -3,6 +3,7 @@
 //! z forward, metres; u, v the 0-based pixel column and row), with the pixel's RGB colour.
 
 use crate::error::{Error, Result};
+use crate::io::atomic::write_atomic_with;
 use crate::io::rgb::RgbImage;
 use candle_dprompt::frame::{DepthMap, Intrinsics};
 use std::io::Write;
@@ -84,28 +85,28 @@ pub fn ply_header(n: usize, format: PlyFormat) -> String {
 
 /// Writes points as PLY.
 pub fn write_ply(path: &Path, points: &[PlyVertex], format: PlyFormat) -> Result<()> {
-    let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-    let mut out = std::io::BufWriter::new(file);
     let io = |e: std::io::Error| Error::io(path, e);
-    out.write_all(ply_header(points.len(), format).as_bytes())
-        .map_err(io)?;
-    for p in points {
-        match format {
-            PlyFormat::Ascii => writeln!(
-                out,
-                "{} {} {} {} {} {}",
-                p.x, p.y, p.z, p.rgb[0], p.rgb[1], p.rgb[2]
-            )
-            .map_err(io)?,
-            PlyFormat::BinaryLittleEndian => {
-                for v in [p.x, p.y, p.z] {
-                    out.write_all(&v.to_le_bytes()).map_err(io)?;
+    write_atomic_with(path, |out| {
+        out.write_all(ply_header(points.len(), format).as_bytes())
+            .map_err(io)?;
+        for p in points {
+            match format {
+                PlyFormat::Ascii => writeln!(
+                    out,
+                    "{} {} {} {} {} {}",
+                    p.x, p.y, p.z, p.rgb[0], p.rgb[1], p.rgb[2]
+                )
+                .map_err(io)?,
+                PlyFormat::BinaryLittleEndian => {
+                    for v in [p.x, p.y, p.z] {
+                        out.write_all(&v.to_le_bytes()).map_err(io)?;
+                    }
+                    out.write_all(&p.rgb).map_err(io)?;
                 }
-                out.write_all(&p.rgb).map_err(io)?;
             }
         }
-    }
-    out.flush().map_err(io)
+        Ok(())
+    })
 }
 
 /// Back-projects `depth` ([`depth_to_points`]) and writes it ([`write_ply`]); returns the

@@ -110,17 +110,19 @@ pub fn read_rgb(path: &Path) -> Result<RgbImage> {
     RgbImage::new(w as usize, h as usize, img.into_raw())
 }
 
-/// Writes an 8-bit RGB PNG.
+/// Writes an 8-bit RGB PNG (atomically, [`crate::io::atomic`]).
 pub fn write_rgb_png(path: &Path, rgb: &RgbImage) -> Result<()> {
-    image::save_buffer_with_format(
-        path,
-        rgb.data(),
-        rgb.width() as u32,
-        rgb.height() as u32,
-        image::ExtendedColorType::Rgb8,
-        image::ImageFormat::Png,
-    )
-    .map_err(|e| Error::image(path, e))
+    use image::ImageEncoder as _;
+    crate::io::atomic::write_atomic_with(path, |w| {
+        image::codecs::png::PngEncoder::new(w)
+            .write_image(
+                rgb.data(),
+                rgb.width() as u32,
+                rgb.height() as u32,
+                image::ExtendedColorType::Rgb8,
+            )
+            .map_err(|e| Error::image(path, e))
+    })
 }
 
 #[cfg(test)]
