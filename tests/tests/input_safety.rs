@@ -246,3 +246,301 @@ fn concurrent_infer_runs_into_one_folder_leave_whole_files() {
         );
     }
 }
+
+/// CRC-32 (IEEE) of `bytes`, for PNG chunks.
+fn crc32(bytes: &[u8]) -> u32 {
+    let mut c = !0u32;
+    for &b in bytes {
+        c ^= u32::from(b);
+        for _ in 0..8 {
+            c = if c & 1 != 0 {
+                0xEDB8_8320 ^ (c >> 1)
+            } else {
+                c >> 1
+            };
+        }
+    }
+    !c
+}
+
+/// A DEFLATE bit stream, least significant bit first.
+#[derive(Default)]
+struct Bits {
+    out: Vec<u8>,
+    acc: u64,
+    n: u32,
+}
+
+impl Bits {
+    fn put(&mut self, value: u32, nbits: u32) {
+        self.acc |= u64::from(value) << self.n;
+        self.n += nbits;
+        while self.n >= 8 {
+            self.out.push(self.acc as u8);
+            self.acc >>= 8;
+            self.n -= 8;
+        }
+    }
+
+    /// A Huffman code, which DEFLATE packs most significant bit first.
+    fn code(&mut self, code: u32, len: u32) {
+        let rev = (0..len).fold(0, |r, i| r | (((code >> i) & 1) << (len - 1 - i)));
+        self.put(rev, len);
+    }
+
+    fn finish(mut self) -> Vec<u8> {
+        if self.n > 0 {
+            self.out.push(self.acc as u8);
+        }
+        self.out
+    }
+}
+
+/// A zlib stream of `n` zero bytes in one fixed-Huffman block: a literal 0, then matches of
+/// length 258 at distance 1 (13 bits for 258 bytes), the rest as literals.
+fn zlib_zeros(n: u64) -> Vec<u8> {
+    let mut b = Bits::default();
+    b.put(1, 1); // BFINAL
+    b.put(1, 2); // BTYPE 01: fixed Huffman codes
+    b.code(0x30, 8); // literal 0
+    let mut left = n - 1;
+    while left >= 258 {
+        b.code(0xC5, 8); // length code 285 = 258
+        b.code(0, 5); // distance code 0 = 1
+        left -= 258;
+    }
+    for _ in 0..left {
+        b.code(0x30, 8);
+    }
+    b.code(0, 7); // end of block (256)
+    let mut out = vec![0x78, 0x01];
+    out.extend(b.finish());
+    let adler = ((n % 65521) << 16) | 1;
+    out.extend((adler as u32).to_be_bytes());
+    out
+}
+
+/// A valid 8-bit greyscale PNG of `w` x `h` black pixels, a few KB per 100 MP.
+fn black_png(w: u32, h: u32) -> Vec<u8> {
+    let chunk = |out: &mut Vec<u8>, kind: &[u8; 4], data: &[u8]| {
+        out.extend((data.len() as u32).to_be_bytes());
+        let mut body = kind.to_vec();
+        body.extend_from_slice(data);
+        out.extend_from_slice(&body);
+        out.extend(crc32(&body).to_be_bytes());
+    };
+    let mut out = b"\x89PNG\r\n\x1a\n".to_vec();
+    let mut ihdr = w.to_be_bytes().to_vec();
+    ihdr.extend(h.to_be_bytes());
+    ihdr.extend([8, 0, 0, 0, 0]); // 8-bit, greyscale, deflate, adaptive filters, no interlace
+    chunk(&mut out, b"IHDR", &ihdr);
+    chunk(
+        &mut out,
+        b"IDAT",
+        &zlib_zeros(u64::from(h) * (1 + u64::from(w))),
+    );
+    chunk(&mut out, b"IEND", &[]);
+    out
+}
+
+/// Runs `dprompt args...` and returns (exit status, stderr, peak RSS of the child in MiB).
+#[cfg(target_os = "linux")]
+fn run_measured(args: &[&str], dir: &Path) -> (i32, String, f64) {
+    let err_path = dir.join("stderr.txt");
+    let err_file = std::fs::File::create(&err_path).expect("stderr file");
+    let child = Command::new(dprompt_binary())
+        .args(args)
+        .stdout(std::process::Stdio::null())
+        .stderr(err_file)
+        .spawn()
+        .expect("spawn dprompt");
+    let mut status = 0;
+    // SAFETY: an all-zero rusage is a valid value; wait4 fills it for this child only.
+    let mut usage: libc::rusage = unsafe { std::mem::zeroed() };
+    // SAFETY: waits for our own child; the pointers are to live locals.
+    let pid = unsafe { libc::wait4(child.id() as libc::pid_t, &mut status, 0, &mut usage) };
+    assert_eq!(pid, child.id() as libc::pid_t, "wait4");
+    let code = if libc::WIFEXITED(status) {
+        libc::WEXITSTATUS(status)
+    } else {
+        -1
+    };
+    let stderr = std::fs::read_to_string(&err_path).expect("stderr");
+    // ru_maxrss is in KiB on Linux.
+    (code, stderr, usage.ru_maxrss as f64 / 1024.0)
+}
+
+#[test]
+fn the_bomb_generator_makes_valid_pngs() {
+    let small = black_png(64, 48);
+    let img = image::load_from_memory(&small).expect("decodes");
+    assert_eq!((img.width(), img.height()), (64, 48));
+    assert!(img.to_luma8().into_raw().iter().all(|&v| v == 0));
+    assert!(black_png(20_000, 20_000).len() < 4 << 20, "a small file");
+}
+
+#[cfg(target_os = "linux")]
+#[test]
+fn a_20000x20000_png_bomb_is_refused_with_bounded_memory() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let bomb = dir.path().join("bomb.png");
+    std::fs::write(&bomb, black_png(20_000, 20_000)).expect("write bomb");
+    let csv = dir.path().join("bomb.csv");
+    std::fs::write(&csv, "x,y,depth_m\n10,10,1.5\n19990,19990,2.0\n").expect("csv");
+    let out = dir.path().join("out");
+    let (code, err, peak_mib) = run_measured(
+        &[
+            "infer",
+            "--quiet",
+            "--method",
+            "nearest",
+            "--accept-grey",
+            "--rgb",
+            s(&bomb),
+            "--sparse",
+            s(&csv),
+            "--out",
+            s(&out),
+        ],
+        dir.path(),
+    );
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("bomb.png") && err.contains("20000x20000") && err.contains("--max-pixels"),
+        "{err}"
+    );
+    assert!(peak_mib < 200.0, "peak RSS {peak_mib:.0} MiB");
+    assert!(!out.join("bomb_depth.npy").exists());
+    // As the sparse input (a 16-bit depth map is expected there, the budget comes first).
+    let rgb = dir.path().join("small.png");
+    write_rgb(&rgb, 64, 48, 3);
+    let (code, err, peak_mib) = run_measured(
+        &[
+            "infer",
+            "--quiet",
+            "--method",
+            "nearest",
+            "--rgb",
+            s(&rgb),
+            "--sparse",
+            s(&bomb),
+            "--out",
+            s(&out),
+        ],
+        dir.path(),
+    );
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("bomb.png") && err.contains("20000x20000"),
+        "{err}"
+    );
+    assert!(peak_mib < 200.0, "peak RSS {peak_mib:.0} MiB");
+    // An .npy whose header claims 10^10 values.
+    let npy = dir.path().join("claims.npy");
+    let mut header =
+        "{'descr': '<f4', 'fortran_order': False, 'shape': (100000, 100000), }".to_string();
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+    bytes.extend((header.len() as u16).to_le_bytes());
+    bytes.extend(header.as_bytes());
+    bytes.extend([0u8; 64]);
+    std::fs::write(&npy, bytes).expect("npy");
+    let (code, err, peak_mib) = run_measured(
+        &[
+            "infer",
+            "--quiet",
+            "--method",
+            "nearest",
+            "--rgb",
+            s(&rgb),
+            "--sparse",
+            s(&npy),
+            "--out",
+            s(&out),
+        ],
+        dir.path(),
+    );
+    assert_eq!(code, 1, "{err}");
+    assert!(
+        err.contains("claims.npy") && err.contains("10000000000"),
+        "{err}"
+    );
+    assert!(peak_mib < 200.0, "peak RSS {peak_mib:.0} MiB");
+}
+
+#[test]
+fn truncated_images_and_wrong_colour_types_are_refused_naming_the_file() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let (w, h) = (64u32, 48u32);
+    let sparse = dir.path().join("sparse.png");
+    write_sparse(&sparse, w as usize, h as usize, 4);
+    let pixels: Vec<u8> = (0..w * h * 3).map(|i| (i * 13 % 251) as u8).collect();
+    let mut jpeg = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new(&mut jpeg)
+        .encode(&pixels, w, h, image::ExtendedColorType::Rgb8)
+        .expect("jpeg");
+    let png_path = dir.path().join("whole.png");
+    write_rgb(&png_path, w, h, 4);
+    let png = read(&png_path);
+    let out = dir.path().join("out");
+    let mut cases: Vec<(PathBuf, &str)> = Vec::new();
+    for (name, bytes, needle) in [
+        ("cut.jpg", &jpeg[..jpeg.len() * 2 / 3], "truncated"),
+        ("cut.png", &png[..png.len() / 2], "truncated"),
+        ("no_iend.png", &png[..png.len() - 12], "IEND"),
+    ] {
+        let p = dir.path().join(name);
+        std::fs::write(&p, bytes).expect("write");
+        cases.push((p, needle));
+    }
+    let deep = dir.path().join("depth16.png");
+    write_sparse(&deep, w as usize, h as usize, 5);
+    cases.push((deep, "16-bit greyscale"));
+    let grey = dir.path().join("grey.png");
+    image::GrayImage::from_pixel(w, h, image::Luma([90]))
+        .save(&grey)
+        .expect("grey");
+    cases.push((grey.clone(), "--accept-grey"));
+    for (rgb, needle) in &cases {
+        let o = infer_nearest(rgb, &sparse, &out);
+        let err = text(&o.stderr);
+        let name = rgb.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+        assert_eq!(o.status.code(), Some(1), "{name}: {err}");
+        assert!(err.contains(name) && err.contains(needle), "{name}: {err}");
+    }
+    // The whole files are read; grey with the flag.
+    let jpg = dir.path().join("whole.jpg");
+    std::fs::write(&jpg, &jpeg).expect("write");
+    for rgb in [&jpg, &png_path] {
+        let o = infer_nearest(rgb, &sparse, &out);
+        assert!(o.status.success(), "{}", text(&o.stderr));
+    }
+    let o = run(&[
+        "infer",
+        "--quiet",
+        "--method",
+        "nearest",
+        "--accept-grey",
+        "--rgb",
+        s(&grey),
+        "--sparse",
+        s(&sparse),
+        "--out",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    // A truncated depth PNG as the sparse input is refused too.
+    let cut_sparse = dir.path().join("cut_sparse.png");
+    let sp = read(&sparse);
+    std::fs::write(&cut_sparse, &sp[..sp.len() - 12]).expect("write");
+    let o = infer_nearest(&png_path, &cut_sparse, &out);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("cut_sparse.png") && err.contains("IEND"),
+        "{err}"
+    );
+}

@@ -21,6 +21,23 @@ pub enum Error {
         source: image::ImageError,
     },
 
+    /// An image is larger than the decode budget (file size or header width x height);
+    /// refused before any pixel was decoded.
+    #[error("{path}: image too large to decode: {what}")]
+    ImageTooLarge { path: PathBuf, what: String },
+
+    /// A PNG or JPEG is truncated or corrupt (its decoder would have filled the rest in).
+    #[error("{path}: truncated or corrupt {format}: {why}")]
+    CorruptImage {
+        path: PathBuf,
+        format: String,
+        why: String,
+    },
+
+    /// An image given as RGB is not 8-bit colour.
+    #[error("{path}: expected an 8-bit colour (RGB) image, found {found}")]
+    NotRgb { path: PathBuf, found: String },
+
     /// A depth PNG is not 16-bit greyscale (an 8-bit or colour PNG where depth is expected).
     #[error(
         "{path}: expected a 16-bit greyscale depth PNG, found colour type {color_type} \

@@ -9,6 +9,31 @@ pub mod infer;
 use crate::error::Error;
 use crate::predictor::PredictorError;
 
+/// What reading one input may cost: the flags of `infer`, `eval` and `finetune`
+/// ([`crate::io::decode`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::Args)]
+pub struct DecodeArgs {
+    /// Most pixels (width x height, from the header, before decoding) of one image, and most
+    /// values of one .npy; larger inputs are refused.
+    #[arg(long, value_name = "N", default_value_t = crate::io::decode::DEFAULT_MAX_PIXELS)]
+    pub max_pixels: u64,
+    /// Read an 8-bit greyscale image given as RGB (every channel the grey value) instead of
+    /// refusing it.
+    #[arg(long)]
+    pub accept_grey: bool,
+}
+
+impl DecodeArgs {
+    /// Makes these the process's decode limits.
+    pub fn apply(&self) {
+        crate::io::decode::DecodeLimits {
+            max_pixels: self.max_pixels,
+            accept_grey: self.accept_grey,
+        }
+        .set_current();
+    }
+}
+
 /// Why a subcommand failed, with the exit status the binary uses.
 #[derive(Debug, thiserror::Error)]
 pub enum CommandError {

@@ -164,9 +164,12 @@ impl Dataset for Arkit {
         let (w0, h0) = (rgb.width(), rgb.height());
         let mut low = read_depth_png(&f.depth, DepthEncoding::MILLIMETRES)?;
         if let (Some(conf_path), Some(min)) = (&f.confidence, self.options.min_confidence) {
-            let img = image::open(conf_path)
-                .map_err(|e| Error::image(conf_path, e))?
-                .into_luma8();
+            let img = crate::io::decode::decode_image(
+                conf_path,
+                crate::io::decode::Expect::Any,
+                &crate::io::decode::DecodeLimits::current(),
+            )?
+            .into_luma8();
             if (img.width() as usize, img.height() as usize) != (low.width(), low.height()) {
                 return Err(Error::SizeMismatch {
                     what: format!("ARKit frame {}", f.id),

@@ -161,6 +161,8 @@ pub struct FinetuneArgs {
     /// The dtype of the final weights file.
     #[arg(long, value_enum, default_value = "f32")]
     pub save_dtype: SaveDtype,
+    #[command(flatten)]
+    pub decode: crate::commands::DecodeArgs,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,

@@ -21,6 +21,7 @@ pub fn parse_points_csv(text: &str, path: &Path, width: usize, height: usize) ->
     }
     let mut data = vec![0f32; width * height];
     let mut seen_data_or_header = false;
+    let mut points = 0usize;
     for (i, line) in text.lines().enumerate() {
         let lineno = i + 1;
         let line = line.trim();
@@ -70,6 +71,14 @@ pub fn parse_points_csv(text: &str, path: &Path, width: usize, height: usize) ->
                 format!("depth {z} must be finite and >= 0 metres"),
             ));
         }
+        points += 1;
+        if points > width * height {
+            return Err(Error::parse(
+                path,
+                lineno,
+                format!("more points than the {width}x{height} image has pixels"),
+            ));
+        }
         let idx = yr as usize * width + xr as usize;
         let z = z as f32;
         if z > 0.0 && (data[idx] == 0.0 || z < data[idx]) {
@@ -79,8 +88,29 @@ pub fn parse_points_csv(text: &str, path: &Path, width: usize, height: usize) ->
     Ok(DepthMap::new(width, height, data)?)
 }
 
-/// Reads a CSV of points (see [`parse_points_csv`]) from a file.
+/// The most bytes a CSV of points for a `width` x `height` image may have: 64 a pixel (a
+/// line per pixel with room for comments) and 1 MiB.
+pub fn max_csv_bytes(width: usize, height: usize) -> u64 {
+    (width as u64)
+        .saturating_mul(height as u64)
+        .saturating_mul(64)
+        .saturating_add(1 << 20)
+}
+
+/// Reads a CSV of points (see [`parse_points_csv`]) from a file. A file larger than
+/// [`max_csv_bytes`] is refused before it is read.
 pub fn read_points_csv(path: &Path, width: usize, height: usize) -> Result<DepthMap> {
+    let len = std::fs::metadata(path)
+        .map_err(|e| Error::io(path, e))?
+        .len();
+    let limit = max_csv_bytes(width, height);
+    if len > limit {
+        return Err(Error::InvalidArgument(format!(
+            "{}: {len} bytes is more than a CSV of points for a {width}x{height} image needs \
+             (at most {limit}); nothing was read",
+            path.display()
+        )));
+    }
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     parse_points_csv(&text, path, width, height)
 }

@@ -71,12 +71,11 @@ pub fn sun_rgbd_mm(v: u16) -> u16 {
 /// A 16-bit greyscale PNG's raw values: (width, height, row-major values). Any other colour
 /// type (8-bit grey, RGB, ...) is [`Error::NotDepthPng`] naming the file and the type.
 pub fn read_u16_png(path: &Path) -> Result<(usize, usize, Vec<u16>)> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?
-        .decode()
-        .map_err(|e| Error::image(path, e))?;
+    let img = crate::io::decode::decode_image(
+        path,
+        crate::io::decode::Expect::Any,
+        &crate::io::decode::DecodeLimits::current(),
+    )?;
     match img {
         DynamicImage::ImageLuma16(buf) => {
             let (w, h) = buf.dimensions();

@@ -11,6 +11,7 @@ pub mod clash;
 pub mod colorize;
 pub mod colormap;
 pub mod csv;
+pub mod decode;
 pub mod depth_png;
 pub mod font;
 pub mod npy;

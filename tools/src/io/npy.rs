@@ -29,6 +29,41 @@ pub fn read_npy(path: &Path) -> Result<NpyArray> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let npy = npyz::NpyFile::new(BufReader::new(file))
         .map_err(|e| npy_err(path, format!("not a readable .npy file: {e}")))?;
+    // Bound the array by its header before any data is read (an allocation of the claimed
+    // size could abort the process): at most one value per pixel of the decode budget, and no
+    // more values than the file holds bytes for.
+    let numel = npy
+        .shape()
+        .iter()
+        .try_fold(1u64, |n, &d| n.checked_mul(d))
+        .ok_or_else(|| npy_err(path, format!("shape {:?} overflows", npy.shape())))?;
+    let limit = crate::io::decode::DecodeLimits::current().max_pixels;
+    if numel > limit {
+        return Err(npy_err(
+            path,
+            format!(
+                "shape {:?} holds {numel} values, more than the limit of {limit} (--max-pixels N \
+                 raises it); nothing was read",
+                npy.shape()
+            ),
+        ));
+    }
+    let file_len = std::fs::metadata(path)
+        .map_err(|e| Error::io(path, e))?
+        .len();
+    if let DType::Plain(ts) = npy.dtype() {
+        let need = numel.saturating_mul(ts.size_field() as u64);
+        if need > file_len {
+            return Err(npy_err(
+                path,
+                format!(
+                    "shape {:?} needs {need} bytes of data but the file has {file_len} \
+                     (truncated)",
+                    npy.shape()
+                ),
+            ));
+        }
+    }
     let shape: Vec<usize> = npy.shape().iter().map(|&d| d as usize).collect();
     let order = npy.order();
     let data: Vec<f32> = match npy.dtype() {

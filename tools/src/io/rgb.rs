@@ -3,6 +3,7 @@
 //! (0.229, 0.224, 0.225))` after `T.ToTensor()` in data/nyu.py and data/kittidc.py).
 
 use crate::error::{Error, Result};
+use crate::io::decode::{decode_image, DecodeLimits, Expect};
 use candle_core::{Device, Tensor};
 use std::path::Path;
 
@@ -96,16 +97,12 @@ impl RgbImage {
     }
 }
 
-/// Decodes a PNG or JPEG (format from the file's bytes) to 8-bit RGB. Grey and RGBA images
-/// are converted (alpha dropped); 16-bit colour is reduced to 8 bits.
+/// Decodes a PNG or JPEG (format from the file's bytes) to 8-bit RGB under the process's
+/// [`DecodeLimits`] (pixel budget, complete files; see [`crate::io::decode`]). RGBA loses its
+/// alpha; 8-bit grey is an error unless the limits accept grey; 16-bit images are an error
+/// ([`Error::NotRgb`]: a depth map given as RGB).
 pub fn read_rgb(path: &Path) -> Result<RgbImage> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| Error::io(path, e))?
-        .with_guessed_format()
-        .map_err(|e| Error::io(path, e))?
-        .decode()
-        .map_err(|e| Error::image(path, e))?
-        .into_rgb8();
+    let img = decode_image(path, Expect::Rgb8, &DecodeLimits::current())?.into_rgb8();
     let (w, h) = img.dimensions();
     RgbImage::new(w as usize, h as usize, img.into_raw())
 }
