@@ -544,3 +544,222 @@ fn truncated_images_and_wrong_colour_types_are_refused_naming_the_file() {
         "{err}"
     );
 }
+
+/// `weights/tiny.safetensors` with `edit(key's header entry, key's data bytes)` applied to the
+/// tensor `key`, written to `out`.
+fn edited_tiny(out: &Path, key: &str, edit: impl FnOnce(&mut serde_json::Value, &mut [u8])) {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/tiny.safetensors");
+    let mut bytes = read(&src);
+    let n = u64::from_le_bytes(bytes[..8].try_into().expect("8 bytes")) as usize;
+    let mut header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(&bytes[8..8 + n]).expect("header");
+    let entry = header.get_mut(key).expect("key in tiny weights");
+    let offsets: Vec<usize> = entry["data_offsets"]
+        .as_array()
+        .expect("offsets")
+        .iter()
+        .map(|v| v.as_u64().expect("offset") as usize)
+        .collect();
+    let mut data = bytes[8 + n + offsets[0]..8 + n + offsets[1]].to_vec();
+    edit(entry, &mut data);
+    bytes[8 + n + offsets[0]..8 + n + offsets[1]].copy_from_slice(&data);
+    let mut text = serde_json::to_vec(&header).expect("json");
+    assert!(text.len() <= n, "edited header longer than the original");
+    text.resize(n, b' ');
+    bytes[8..8 + n].copy_from_slice(&text);
+    std::fs::write(out, bytes).expect("write weights");
+}
+
+#[test]
+fn weights_of_the_wrong_dtype_or_with_nan_are_refused_naming_key_and_file() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let rgb = dir.path().join("f.png");
+    let sparse = dir.path().join("f_sparse.png");
+    write_rgb(&rgb, 96, 64, 6);
+    write_sparse(&sparse, 96, 64, 6);
+    let key = "conv1_dep.0.weight";
+    let relabelled = dir.path().join("relabelled.safetensors");
+    edited_tiny(&relabelled, key, |e, _| {
+        assert_eq!(e["dtype"], "F32");
+        e["dtype"] = serde_json::Value::from("I32");
+    });
+    let nan = dir.path().join("nan.safetensors");
+    edited_tiny(&nan, key, |_, data| {
+        data[4..8].copy_from_slice(&f32::NAN.to_le_bytes());
+        data[12..16].copy_from_slice(&f32::INFINITY.to_le_bytes());
+    });
+    let out = dir.path().join("out");
+    let infer = |weights: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "infer",
+            "--quiet",
+            "--preset",
+            "tiny",
+            "--weights",
+            s(weights),
+            "--rgb",
+            s(&rgb),
+            "--sparse",
+            s(&sparse),
+            "--out",
+            s(&out),
+        ];
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+    let o = infer(&relabelled, &[]);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("relabelled.safetensors") && err.contains(key) && err.contains("I32"),
+        "{err}"
+    );
+    let o = infer(&nan, &[]);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("nan.safetensors")
+            && err.contains(key)
+            && err.contains("2 of ")
+            && err.contains("NaN"),
+        "{err}"
+    );
+    // The scan can be turned off; the dtype check cannot.
+    let o = infer(&nan, &["--skip-weight-scan"]);
+    assert!(
+        !text(&o.stderr).contains("NaN or infinite"),
+        "{}",
+        text(&o.stderr)
+    );
+    let o = infer(&relabelled, &["--skip-weight-scan"]);
+    assert!(text(&o.stderr).contains("I32"), "{}", text(&o.stderr));
+    // The untouched file runs.
+    let tiny = Path::new(env!("CARGO_MANIFEST_DIR")).join("../weights/tiny.safetensors");
+    let o = infer(&tiny, &[]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+}
+
+#[test]
+fn convert_weights_refuses_integer_and_nan_tensors_naming_them() {
+    let fixture =
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("data/fixtures/checkpoints/legacy_format.pth");
+    let bytes = read(&fixture);
+    let dir = tempfile::tempdir().expect("tmp");
+    let bin = built_binary("convert-weights", "weights-convert");
+    let convert = |input: &Path, extra: &[&str]| {
+        let out = input.with_extension("safetensors");
+        let o = Command::new(&bin)
+            .arg(input)
+            .arg(&out)
+            .args(extra)
+            .output()
+            .expect("run convert-weights");
+        (o, out)
+    };
+    // The legacy format has no checksums: its float storages become int32 storages of the
+    // same size by renaming the storage class.
+    let pos = bytes
+        .windows(12)
+        .position(|w| w == b"FloatStorage")
+        .expect("a float storage");
+    let mut ints = bytes[..pos].to_vec();
+    ints.extend_from_slice(b"IntStorage");
+    ints.extend_from_slice(&bytes[pos + 12..]);
+    let ints_path = dir.path().join("ints.pth");
+    std::fs::write(&ints_path, &ints).expect("write");
+    let (o, out) = convert(&ints_path, &["--kind", "depthprompting"]);
+    let err = text(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("ints.pth") && err.contains("int32") && err.contains("is stored as"),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing written");
+    // NaN in the first float storage.
+    let ckpt = weights_convert::torch_format::read(&bytes).expect("fixture reads");
+    let storage = ckpt
+        .storages
+        .iter()
+        .find(|s| s.dtype == weights_convert::DType::F32)
+        .expect("a float storage");
+    let range = storage.bytes.clone().expect("legacy storage bytes");
+    let base = ckpt.data.as_ptr() as usize - bytes.as_ptr() as usize;
+    let at = base + range.start;
+    let mut nan = bytes.clone();
+    nan[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let nan_path = dir.path().join("nan.pth");
+    std::fs::write(&nan_path, &nan).expect("write");
+    let (o, out) = convert(&nan_path, &[]);
+    let err = text(&o.stderr);
+    assert!(!o.status.success(), "{err}");
+    assert!(
+        err.contains("nan.pth") && err.contains("NaN or infinite") && err.contains("tensor "),
+        "{err}"
+    );
+    assert!(!out.exists(), "nothing written");
+    let (o, out) = convert(&nan_path, &["--allow-non-finite"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert!(out.is_file());
+}
+
+/// The cost of the weights' value scan on an official-size file (procedural NYU weights, f32,
+/// 1.3 GB): `cargo test --release -p dprompt-tests --test input_safety -- --ignored
+/// --nocapture scan_cost`. Prints the scan alone and `DepthCompleter::load` with and without
+/// it (the file warm in the page cache; the best of three).
+#[test]
+#[ignore = "measurement: writes a 1.3 GB file"]
+fn scan_cost_on_official_size_weights() {
+    use candle_core::{DType, Device, Tensor};
+    use candle_dprompt::api::{DepthCompleter, Preset};
+    use candle_dprompt::weights::loader::{set_value_scan, SafetensorsFile};
+    use candle_dprompt::weights::procedural::ProceduralWeights;
+    use candle_dprompt::weights::recording::RecordingBackend;
+    use std::time::Instant;
+    let dev = Device::Cpu;
+    let dir = tempfile::tempdir().expect("tmp");
+    let path = dir.path().join("nyu_procedural.safetensors");
+    let (vb, log) = RecordingBackend::var_builder(ProceduralWeights::fixtures(1), DType::F32, &dev);
+    drop(
+        candle_dprompt::model::DepthPrompting::new(
+            &candle_dprompt::config::DepthPromptConfig::nyu(),
+            vb,
+        )
+        .expect("keys"),
+    );
+    let gen = ProceduralWeights::fixtures(1);
+    let mut tensors: std::collections::HashMap<String, Tensor> = Default::default();
+    for (k, s) in log.shapes() {
+        tensors.insert(k.clone(), gen.tensor(&k, &s, &dev).expect("tensor"));
+    }
+    candle_core::safetensors::save(&tensors, &path).expect("save");
+    drop(tensors);
+    let size = std::fs::metadata(&path).expect("meta").len();
+    let best = |f: &dyn Fn()| {
+        (0..3)
+            .map(|_| {
+                let t = Instant::now();
+                f();
+                t.elapsed().as_secs_f64()
+            })
+            .fold(f64::INFINITY, f64::min)
+    };
+    let file = SafetensorsFile::open(&path).expect("open");
+    let keys: Vec<String> = file.tensors().keys().cloned().collect();
+    let scan = best(&|| assert!(keys.iter().all(|k| file.value_problem(k).is_none())));
+    let load = |on: bool| {
+        set_value_scan(on);
+        best(&|| {
+            DepthCompleter::load(Some(&path), Preset::Nyu, &dev, DType::F32).expect("load");
+        })
+    };
+    let without = load(false);
+    let with = load(true);
+    set_value_scan(true);
+    println!(
+        "official-size NYU weights, {:.2} GB f32, {} tensors: scan {scan:.3} s; \
+         DepthCompleter::load {with:.3} s with the scan, {without:.3} s without",
+        size as f64 / 1e9,
+        keys.len()
+    );
+    assert!(scan < with, "the scan is part of the load");
+}

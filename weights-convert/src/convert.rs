@@ -37,6 +37,8 @@ pub struct Options {
     pub keep_derived: bool,
     /// The nesting path of the state dict, instead of finding it.
     pub state_dict_path: Option<Vec<String>>,
+    /// Convert float tensors holding NaN or infinity instead of refusing them.
+    pub allow_non_finite: bool,
 }
 
 /// One converted or listed tensor.
@@ -227,6 +229,45 @@ fn dtype_label(d: Option<DType>) -> &'static str {
     }
 }
 
+/// What the kept tensors hold: with a kind (the model's own keys), every tensor except the
+/// derived buffers (`num_batches_tracked`, `relative_position_index`) must be a float; and
+/// no float tensor may hold NaN or infinity unless `opts.allow_non_finite`. Errors name the
+/// file and the tensor's name in the checkpoint.
+fn check_values(
+    input: &Path,
+    sd: &StateDict,
+    keep: &[kinds::Planned],
+    tensors: &[OutTensor<'_>],
+    opts: &Options,
+) -> Result<()> {
+    for (p, t) in keep.iter().zip(tensors) {
+        let original = &sd.tensors[p.source].original;
+        let derived = dprompt_schema::DERIVED_BUFFER_SUFFIXES
+            .iter()
+            .any(|s| t.name.ends_with(s));
+        if opts.kind.is_some() && !derived && !t.view.dtype.is_float() {
+            return Err(Error::NotFloat {
+                file: input.to_path_buf(),
+                tensor: original.clone(),
+                dtype: t.view.dtype.torch_name(),
+            });
+        }
+        if opts.allow_non_finite {
+            continue;
+        }
+        if let Some((count, first)) = t.view.non_finite() {
+            return Err(Error::NonFinite {
+                file: input.to_path_buf(),
+                tensor: original.clone(),
+                count,
+                numel: t.view.numel(),
+                first,
+            });
+        }
+    }
+    Ok(())
+}
+
 /// Converts `input` to a safetensors file at `output` (see the module doc). An `output` that
 /// is the `input` ([`Error::OutputIsInput`]) or in a folder that cannot be written is refused
 /// before the input is read.
@@ -281,6 +322,8 @@ pub fn convert_observed(
         }
         tensors.push(t);
     }
+
+    check_values(input, &sd, &plan.keep, &tensors, opts)?;
 
     if let Some(model) = opts.check {
         let expected = check::expected_rows(opts.kind, opts.keep_derived || opts.kind.is_none());

@@ -30,6 +30,30 @@ pub enum Error {
     )]
     OutputIsInput { input: PathBuf, output: PathBuf },
 
+    /// With a `--kind`, a tensor the model reads is not stored as a float type.
+    #[error(
+        "{file}: tensor {tensor} is stored as {dtype}, not a float type (float32, float16, \
+         bfloat16, float64); the model would use its integers as weights"
+    )]
+    NotFloat {
+        file: PathBuf,
+        tensor: String,
+        dtype: &'static str,
+    },
+
+    /// A float tensor holds NaN or infinite values.
+    #[error(
+        "{file}: tensor {tensor}: {count} of {numel} values are NaN or infinite (the first at \
+         flat index {first}); --allow-non-finite converts it anyway"
+    )]
+    NonFinite {
+        file: PathBuf,
+        tensor: String,
+        count: usize,
+        numel: usize,
+        first: usize,
+    },
+
     /// The file is neither a zip-format checkpoint nor a legacy (pre-1.6) PyTorch pickle.
     #[error(
         "not a PyTorch checkpoint: expected a zip archive (PK\\x03\\x04) or a legacy pickle \

@@ -50,6 +50,10 @@ struct Cli {
     #[arg(long, value_name = "PATH")]
     state_dict_key: Option<String>,
 
+    /// Convert float tensors that hold NaN or infinite values instead of refusing them.
+    #[arg(long)]
+    allow_non_finite: bool,
+
     /// Hide the progress bar (it is hidden anyway when stderr is not a terminal).
     #[arg(long)]
     quiet: bool,
@@ -179,6 +183,7 @@ fn run_convert(cli: &Cli) -> Result<()> {
             .and_then(weights_convert::check::official_model),
         keep_derived: cli.keep_derived,
         state_dict_path: state_dict_path(cli),
+        allow_non_finite: cli.allow_non_finite,
     };
     // One bar per step, replaced when the next step starts.
     let mut bar: Option<(Stage, ProgressBar)> = None;

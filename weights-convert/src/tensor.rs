@@ -320,6 +320,44 @@ impl TensorView<'_> {
         Ok(())
     }
 
+    /// `(count, first logical index)` of the NaN and infinite elements (all exponent bits
+    /// set) of a float view; `None` when every element is finite or the dtype is not a float.
+    pub fn non_finite(&self) -> Option<(usize, usize)> {
+        let sz = self.dtype.size();
+        let bad: fn(&[u8]) -> bool = match self.dtype {
+            DType::F32 => |b| u32::from_le_bytes(arr4(b)) & 0x7f80_0000 == 0x7f80_0000,
+            DType::F64 => {
+                |b| u64::from_le_bytes(arr8(b)) & 0x7ff0_0000_0000_0000 == 0x7ff0_0000_0000_0000
+            }
+            DType::F16 => |b| u16::from_le_bytes([b[0], b[1]]) & 0x7c00 == 0x7c00,
+            DType::BF16 => |b| u16::from_le_bytes([b[0], b[1]]) & 0x7f80 == 0x7f80,
+            _ => return None,
+        };
+        let (mut count, mut first, mut logical) = (0usize, None, 0usize);
+        if self.is_contiguous() {
+            let start = self.offset * sz;
+            for (i, b) in self.data[start..start + self.numel() * sz]
+                .chunks_exact(sz)
+                .enumerate()
+            {
+                if bad(b) {
+                    count += 1;
+                    first.get_or_insert(i);
+                }
+            }
+        } else {
+            let _ = self.for_each_index(|i| {
+                if bad(&self.data[i * sz..i * sz + sz]) {
+                    count += 1;
+                    first.get_or_insert(logical);
+                }
+                logical += 1;
+                Ok(())
+            });
+        }
+        first.map(|f| (count, f))
+    }
+
     /// Writes the logical values in C order as `out` (see [`Self::output_dtype`]),
     /// little-endian, streaming in bounded chunks.
     pub fn write_to(&self, out: DType, w: &mut dyn Write) -> std::io::Result<()> {

@@ -31,15 +31,25 @@ pub struct KeyAudit {
     requested: BTreeSet<String>,
     missing: BTreeMap<String, Vec<usize>>,
     mismatched: BTreeMap<String, (Vec<usize>, Vec<usize>)>,
+    /// Requested tensors of the right shape that hold what a model cannot use
+    /// ([`SafetensorsFile::value_problem`]).
+    bad_values: BTreeMap<String, String>,
 }
 
 impl KeyAudit {
-    /// Records a request for `name` at `shape`: `true` when `file` holds it at that shape,
-    /// otherwise the problem is recorded and `false` returned.
+    /// Records a request for `name` at `shape`: `true` when `file` holds it at that shape as
+    /// values a model can use (a float dtype, finite), otherwise the problem is recorded and
+    /// `false` returned.
     pub fn check(&mut self, file: &SafetensorsFile, name: &str, shape: &[usize]) -> bool {
         self.requested.insert(name.to_string());
         match file.tensors().get(name).map(|e| e.shape.clone()) {
-            Some(stored) if stored.as_slice() == shape => true,
+            Some(stored) if stored.as_slice() == shape => match file.value_problem(name) {
+                None => true,
+                Some(problem) => {
+                    self.bad_values.insert(name.to_string(), problem);
+                    false
+                }
+            },
             Some(stored) => {
                 self.mismatched
                     .insert(name.to_string(), (shape.to_vec(), stored));
@@ -70,7 +80,17 @@ impl KeyAudit {
             .map(|(k, e)| (k.clone(), e.shape.clone()))
             .collect();
         if self.missing.is_empty() && self.mismatched.is_empty() && unexpected.is_empty() {
-            return Ok(());
+            if self.bad_values.is_empty() {
+                return Ok(());
+            }
+            return Err(LoadError::BadValues {
+                path: file.path().to_path_buf(),
+                problems: self
+                    .bad_values
+                    .iter()
+                    .map(|(k, p)| (k.clone(), p.clone()))
+                    .collect(),
+            });
         }
         Err(LoadError::KeyMismatch {
             path: file.path().to_path_buf(),

@@ -115,7 +115,7 @@ pub struct EvalArgs {
     #[arg(long, value_name = "K/N", value_parser = parse_shard)]
     pub shard: Option<Shard>,
     #[command(flatten)]
-    pub decode: super::DecodeArgs,
+    pub checks: super::InputCheckArgs,
     /// Hide the progress display (bar, spinners).
     #[arg(long)]
     pub quiet: bool,
@@ -293,7 +293,7 @@ pub struct EvalSummary {
 /// Runs `dprompt eval` (or `eval merge`, see [`merge`]). With --out, into that folder
 /// (continuing a run of the same settings there) and writes eval.json and eval.csv.
 pub fn run(args: &EvalArgs) -> Result<EvalSummary, CommandError> {
-    args.decode.apply();
+    args.checks.apply();
     let dataset = args.dataset()?;
     let root = args.root()?;
     let shard = args.shard.unwrap_or_default();

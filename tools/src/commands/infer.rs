@@ -69,7 +69,7 @@ pub struct InferArgs {
     #[arg(long, value_name = "K/N", value_parser = parse_shard)]
     pub shard: Option<Shard>,
     #[command(flatten)]
-    pub decode: super::DecodeArgs,
+    pub checks: super::InputCheckArgs,
     /// Hide the progress display (bar, spinners).
     #[arg(long)]
     pub quiet: bool,
@@ -96,7 +96,7 @@ pub struct InferSummary {
 
 /// Runs `dprompt infer`.
 pub fn run(args: &InferArgs) -> Result<InferSummary, CommandError> {
-    args.decode.apply();
+    args.checks.apply();
     let depth_scale = args.depth_scale.unwrap_or(args.preset.depth_scale());
     if !(depth_scale.is_finite() && depth_scale > 0.0) {
         return Err(Error::InvalidArgument(format!(

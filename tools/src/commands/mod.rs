@@ -9,10 +9,11 @@ pub mod infer;
 use crate::error::Error;
 use crate::predictor::PredictorError;
 
-/// What reading one input may cost: the flags of `infer`, `eval` and `finetune`
-/// ([`crate::io::decode`]).
+/// What reading one input may cost and what is checked: the flags of `infer`, `eval` and
+/// `finetune` ([`crate::io::decode`], and the weights' value scan of
+/// `candle_dprompt::weights::loader`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::Args)]
-pub struct DecodeArgs {
+pub struct InputCheckArgs {
     /// Most pixels (width x height, from the header, before decoding) of one image, and most
     /// values of one .npy; larger inputs are refused.
     #[arg(long, value_name = "N", default_value_t = crate::io::decode::DEFAULT_MAX_PIXELS)]
@@ -21,16 +22,21 @@ pub struct DecodeArgs {
     /// refusing it.
     #[arg(long)]
     pub accept_grey: bool,
+    /// Do not scan the weights for NaN and infinite values (saves a fraction of a second on
+    /// the official checkpoints; their dtypes are checked anyway).
+    #[arg(long)]
+    pub skip_weight_scan: bool,
 }
 
-impl DecodeArgs {
-    /// Makes these the process's decode limits.
+impl InputCheckArgs {
+    /// Makes these the process's decode limits and weights check.
     pub fn apply(&self) {
         crate::io::decode::DecodeLimits {
             max_pixels: self.max_pixels,
             accept_grey: self.accept_grey,
         }
         .set_current();
+        candle_dprompt::weights::loader::set_value_scan(!self.skip_weight_scan);
     }
 }
 

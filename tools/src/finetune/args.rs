@@ -162,7 +162,7 @@ pub struct FinetuneArgs {
     #[arg(long, value_enum, default_value = "f32")]
     pub save_dtype: SaveDtype,
     #[command(flatten)]
-    pub decode: crate::commands::DecodeArgs,
+    pub checks: crate::commands::InputCheckArgs,
     /// Hide the progress bar.
     #[arg(long)]
     pub quiet: bool,

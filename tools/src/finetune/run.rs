@@ -115,7 +115,7 @@ pub fn run_with(
     ) -> candle_dprompt::Result<DepthPrompting>,
 ) -> Result<FinetuneReport> {
     let t0 = Instant::now();
-    args.decode.apply();
+    args.checks.apply();
     check_outputs(args)?;
     let device = Device::Cpu;
     let size = args.train_size()?;

@@ -11,7 +11,13 @@ use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 
 use super::header::{parse_header, TensorEntry};
+use super::values::{count_non_finite, is_model_float, value_scan};
 use super::{ExpectedKeys, LoadError};
+
+/// The safetensors name of a dtype (`F32`, `I32`, ...).
+fn dtype_name(d: DType) -> String {
+    format!("{d:?}").to_uppercase()
+}
 
 /// A memory-mapped safetensors file whose header has been validated.
 #[derive(Debug)]
@@ -111,6 +117,32 @@ impl SafetensorsFile {
                 mismatched,
             })
         }
+    }
+
+    /// What is wrong with the tensor `name` for a model ([`super::values`]): a stored dtype
+    /// that is not a float type the model accepts, or (when the value scan is on) NaN or
+    /// infinite elements; `None` when it is fine or absent.
+    pub fn value_problem(&self, name: &str) -> Option<String> {
+        let e = self.tensors.get(name)?;
+        if !is_model_float(e.dtype) {
+            return Some(format!(
+                "stored as {}, not a float type the model accepts (F32, F16, BF16, F64); \
+                 an integer or relabelled tensor is not a weight",
+                dtype_name(e.dtype)
+            ));
+        }
+        if !value_scan() {
+            return None;
+        }
+        let bytes: &[u8] = self.map.as_deref().unwrap_or(&[]);
+        let data = bytes.get(self.data_start + e.start..self.data_start + e.end)?;
+        count_non_finite(e.dtype, data).map(|(count, first)| {
+            format!(
+                "{count} of {} values are NaN or infinite (the first at flat index {first}); \
+                 the file is corrupt",
+                e.shape.iter().product::<usize>()
+            )
+        })
     }
 
     /// One tensor as stored, converted to `dtype`, on `device`.

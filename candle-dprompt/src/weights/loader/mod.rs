@@ -10,6 +10,11 @@
 //!    (from a [`RecordingBackend`](super::recording::RecordingBackend) run or a list such as
 //!    `reference/state_dict_nyu.tsv`) and reports every missing, unexpected and mis-shaped key
 //!    in one [`LoadError::KeyMismatch`].
+//!    Loading a model (`api::build_checked`, `api::KeyAudit`) also checks what each tensor it
+//!    asks for holds ([`SafetensorsFile::value_problem`]): a float dtype the model accepts,
+//!    and no NaN or infinity (unless [`set_value_scan`] turned the scan off); every bad tensor
+//!    in one [`LoadError::BadValues`]. (This key check alone compares names and shapes, so a
+//!    list may expect integer buffers.)
 //! 4. [`load`] does 2 and 3 and returns a `VarBuilder` that converts each tensor (f32, f16,
 //!    bf16, ... on disk) to the compute dtype it was built with.
 //!
@@ -30,11 +35,13 @@ mod expected;
 mod file;
 mod header;
 mod resolve;
+mod values;
 
 pub use expected::{expected_from_tsv, ExpectedKeys};
 pub use file::{SafetensorsBackend, SafetensorsFile};
 pub use header::{TensorEntry, MAX_HEADER_BYTES};
 pub use resolve::{resolve, resolve_with, SearchPaths, WeightsSource, CACHE_DIR_NAME, WEIGHTS_ENV};
+pub use values::{count_non_finite, is_model_float, set_value_scan, value_scan};
 
 /// Everything that can go wrong finding, reading and checking a weights file.
 #[derive(Debug, thiserror::Error)]
@@ -134,6 +141,15 @@ pub enum LoadError {
         mismatched: Vec<(String, Vec<usize>, Vec<usize>)>,
     },
 
+    /// Tensors the model asks for hold what it cannot use: a dtype that is not a float type
+    /// it accepts, or NaN / infinite values (every such tensor listed).
+    #[error("{}", bad_values_text(.path, .problems))]
+    BadValues {
+        path: PathBuf,
+        /// `(key, what is wrong)`.
+        problems: Vec<(String, String)>,
+    },
+
     /// A line of an expected-key list could not be parsed.
     #[error("expected-key list, line {line}: {what}")]
     ExpectedList { line: usize, what: String },
@@ -141,6 +157,18 @@ pub enum LoadError {
     /// A tensor operation failed while building a tensor.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),
+}
+
+fn bad_values_text(path: &Path, problems: &[(String, String)]) -> String {
+    let mut s = format!(
+        "{}: {} weight tensor(s) hold values the model cannot use",
+        path.display(),
+        problems.len()
+    );
+    for (k, what) in problems {
+        let _ = write!(s, "\n  {k}: {what}");
+    }
+    s
 }
 
 fn looked_list(looked: &[(PathBuf, WeightsSource)]) -> String {
