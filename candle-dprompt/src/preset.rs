@@ -99,6 +99,16 @@ impl Preset {
         }
     }
 
+    /// The farthest sparse point taken as a measurement, metres: twice the preset's depth
+    /// range (NYU and tiny 20 m, KITTI 160 m, beyond a Velodyne HDL-64's 120 m). Farther
+    /// points are sensor errors or bad units; `dprompt infer` drops them and says how many.
+    pub fn max_sparse_depth(self) -> f32 {
+        match self {
+            Preset::Nyu | Preset::Tiny => 20.0,
+            Preset::Kitti => 160.0,
+        }
+    }
+
     /// The usual 16-bit depth PNG scale (units per metre) of the preset's sensors.
     pub fn depth_scale(self) -> f32 {
         match self {

@@ -763,3 +763,215 @@ fn scan_cost_on_official_size_weights() {
     );
     assert!(scan < with, "the scan is part of the load");
 }
+
+/// The KITTI raw calibration folder of the test data, copied to `dir` with `edit` applied to
+/// (file name, text).
+fn edited_calib(dir: &Path, edit: impl Fn(&str, String) -> String) -> PathBuf {
+    let src = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("data/frames/kitti_dc/andreaconti_torch_kitti/tests/test_data/raw");
+    let out = dir.join("calib");
+    std::fs::create_dir_all(&out).expect("mkdir");
+    for name in ["calib_cam_to_cam.txt", "calib_velo_to_cam.txt"] {
+        let text = std::fs::read_to_string(src.join(name)).expect("calib");
+        std::fs::write(out.join(name), edit(name, text)).expect("write calib");
+    }
+    out
+}
+
+#[test]
+fn messages_name_the_right_key_file_and_flag() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let rgb = dir.path().join("scan.png");
+    write_rgb(&rgb, 1242, 375, 7);
+    // A Velodyne scan of a few points in front of the car.
+    let scan = dir.path().join("scan.bin");
+    let points: Vec<u8> = (0..200)
+        .flat_map(|i| [5.0 + i as f32 * 0.2, (i % 7) as f32 - 3.0, -1.0, 0.5])
+        .flat_map(f32::to_le_bytes)
+        .collect();
+    std::fs::write(&scan, points).expect("scan");
+    let out = dir.path().join("out");
+    let infer_scan = |calib: &Path| {
+        run(&[
+            "infer",
+            "--quiet",
+            "--preset",
+            "kitti",
+            "--method",
+            "nearest",
+            "--rgb",
+            s(&rgb),
+            "--sparse",
+            s(&scan),
+            "--calib",
+            s(calib),
+            "--out",
+            s(&out),
+        ])
+    };
+    // A calibration value that is not a number: named as such, with its file and line.
+    let calib = edited_calib(dir.path(), |name, text| {
+        if name == "calib_cam_to_cam.txt" {
+            text.replacen("P_rect_02: 7.215377e+02", "P_rect_02: 7.215377e+O2", 1)
+        } else {
+            text
+        }
+    });
+    let o = infer_scan(&calib);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("calib_cam_to_cam.txt:")
+            && err.contains("P_rect_02")
+            && err.contains("\"7.215377e+O2\" is not a number"),
+        "{err}"
+    );
+    assert!(!err.contains("missing"), "{err}");
+    // A NaN: the file is named.
+    let calib = edited_calib(dir.path(), |name, text| {
+        if name == "calib_velo_to_cam.txt" {
+            text.replacen("T: -4.069766e-03", "T: nan", 1)
+        } else {
+            text
+        }
+    });
+    let o = infer_scan(&calib);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("calib_velo_to_cam.txt:") && err.contains("'T'") && err.contains("not finite"),
+        "{err}"
+    );
+    // The unmodified calibration runs.
+    let calib = edited_calib(dir.path(), |_, text| text);
+    let o = infer_scan(&calib);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+
+    // An OS error says its cause once.
+    let missing = dir.path().join("no_such_frame.png");
+    let sparse = dir.path().join("s.png");
+    write_sparse(&sparse, 16, 12, 3);
+    let o = infer_nearest(&missing, &sparse, &out);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(err.contains("no_such_frame.png"), "{err}");
+    assert_eq!(err.matches("No such file or directory").count(), 1, "{err}");
+
+    // The PyTorch checkpoint hint: a --check convert-weights accepts, or none for tiny.
+    let pth = dir.path().join("Depthprompting_depthformer_nyu.tar");
+    std::fs::write(&pth, b"not read").expect("write");
+    let small = dir.path().join("small.png");
+    write_rgb(&small, 16, 12, 3);
+    for (preset, want, unwanted) in [
+        ("nyu", "--check nyu", "--check tiny"),
+        ("tiny", "--kind depthprompting`", "--check"),
+    ] {
+        let o = run(&[
+            "infer",
+            "--quiet",
+            "--preset",
+            preset,
+            "--weights",
+            s(&pth),
+            "--rgb",
+            s(&small),
+            "--sparse",
+            s(&sparse),
+            "--out",
+            s(&out),
+        ]);
+        let err = text(&o.stderr);
+        assert!(!o.status.success(), "{err}");
+        assert!(
+            err.contains("convert-weights") && err.contains(want),
+            "{preset}: {err}"
+        );
+        assert!(!err.contains(unwanted), "{preset}: {err}");
+    }
+    let help = text(
+        &Command::new(built_binary("convert-weights", "weights-convert"))
+            .arg("--help")
+            .output()
+            .expect("help")
+            .stdout,
+    );
+    assert!(help.contains("nyu") && !help.contains("tiny"), "{help}");
+}
+
+#[test]
+fn sparse_points_beyond_the_presets_range_are_dropped_and_counted() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let rgb = dir.path().join("far.png");
+    write_rgb(&rgb, 40, 30, 8);
+    let csv = dir.path().join("far.csv");
+    std::fs::write(&csv, "x,y,depth_m\n1,1,1.5\n5,5,2.5\n9,9,1e30\n20,20,25\n").expect("csv");
+    let out = dir.path().join("out");
+    let o = run(&[
+        "infer",
+        "--quiet",
+        "--method",
+        "nearest",
+        "--rgb",
+        s(&rgb),
+        "--sparse",
+        s(&csv),
+        "--out",
+        s(&out),
+    ]);
+    let err = text(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("dropped 2 sparse point(s) beyond 20 m"),
+        "{err}"
+    );
+    assert!(
+        text(&o.stdout).contains("2 sparse points"),
+        "{}",
+        text(&o.stdout)
+    );
+    let depth = dprompt_tools::io::npy::read_depth_npy(&out.join("far_depth.npy")).expect("npy");
+    assert!(
+        depth.data().iter().all(|&v| v <= 2.5),
+        "no far point was used"
+    );
+    // --max-sparse-depth raises the limit; a limit under every point leaves none.
+    let o = run(&[
+        "infer",
+        "--quiet",
+        "--method",
+        "nearest",
+        "--max-sparse-depth",
+        "30",
+        "--rgb",
+        s(&rgb),
+        "--sparse",
+        s(&csv),
+        "--out",
+        s(&out),
+    ]);
+    let err = text(&o.stderr);
+    assert!(
+        o.status.success() && err.contains("dropped 1 sparse point(s) beyond 30 m"),
+        "{err}"
+    );
+    let o = run(&[
+        "infer",
+        "--quiet",
+        "--method",
+        "nearest",
+        "--max-sparse-depth",
+        "1",
+        "--rgb",
+        s(&rgb),
+        "--sparse",
+        s(&csv),
+        "--out",
+        s(&out),
+    ]);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("far.csv") && err.contains("all 4 points lie beyond"),
+        "{err}"
+    );
+}

@@ -98,6 +98,16 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 .with_context(|| format!("dprompt infer --rgb {}", args.rgb.display()))?;
             let run = &summary.run;
             for o in &run.outputs {
+                if o.dropped_far > 0 {
+                    eprintln!(
+                        "warning: {}: dropped {} sparse point(s) beyond {} m \
+                         (--max-sparse-depth)",
+                        o.stem,
+                        o.dropped_far,
+                        args.max_sparse_depth
+                            .unwrap_or(args.preset.max_sparse_depth())
+                    );
+                }
                 println!(
                     "{}: {}x{}, {} sparse points -> depth {:.3}..{:.3} m, {} files in {}",
                     o.stem,

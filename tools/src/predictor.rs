@@ -186,6 +186,15 @@ pub struct ModelPredictor {
     method: Method,
 }
 
+/// ` --check NAME` when `preset` is one of convert-weights' official models (nyu, kitti),
+/// else nothing.
+fn convert_check_flag(preset: &str) -> String {
+    match preset {
+        "nyu" | "kitti" => format!(" --check {preset}"),
+        _ => String::new(),
+    }
+}
+
 impl ModelPredictor {
     /// Loads a converted safetensors checkpoint of `preset` (every key and shape checked).
     /// An official PyTorch `.tar`/`.pth`/`.pt` is refused with the conversion command.
@@ -196,12 +205,15 @@ impl ModelPredictor {
             .unwrap_or("")
             .to_ascii_lowercase();
         if matches!(ext.as_str(), "tar" | "pth" | "pt" | "ckpt") {
+            // `--check` knows the official models only; the tiny preset has no official
+            // checkpoint, so no --check is suggested for it.
+            let check = convert_check_flag(preset.name());
             return Err(Error::InvalidArgument(format!(
                 "{} is a PyTorch checkpoint; convert it once with `convert-weights {} \
-                 model.safetensors --kind depthprompting --check {}` and pass the .safetensors",
+                 {}.safetensors --kind depthprompting{check}` and pass the .safetensors",
                 weights.display(),
                 weights.display(),
-                preset.name()
+                weights.with_extension("").display(),
             )));
         }
         let completer = DepthCompleter::load(Some(weights), preset, &Device::Cpu, DType::F32)?;

@@ -28,6 +28,11 @@ pub struct InferArgs {
     /// default by preset.
     #[arg(long)]
     pub depth_scale: Option<f32>,
+    /// Sparse points farther than this many metres are dropped (and counted in a warning) as
+    /// sensor errors or wrong units; default by preset: twice its depth range (nyu, tiny
+    /// 20 m, kitti 160 m). `inf` keeps every point.
+    #[arg(long, value_name = "METRES")]
+    pub max_sparse_depth: Option<f32>,
     /// KITTI raw calibration folder (calib_cam_to_cam.txt, calib_velo_to_cam.txt) for .bin scans.
     #[arg(long)]
     pub calib: Option<PathBuf>,
@@ -116,6 +121,9 @@ pub fn run(args: &InferArgs) -> Result<InferSummary, CommandError> {
             } else {
                 KittiCamera::Image02
             },
+            max_depth: args
+                .max_sparse_depth
+                .unwrap_or(args.preset.max_sparse_depth()),
         },
         ply: args.ply,
         intrinsics: flag_intrinsics(args)?,

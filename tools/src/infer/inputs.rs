@@ -26,6 +26,9 @@ pub struct SparseOptions {
     pub calib: Option<PathBuf>,
     /// The camera a scan is projected into.
     pub camera: KittiCamera,
+    /// Sparse points farther than this (metres) are dropped and counted
+    /// ([`InferInput::dropped_far`]); `Preset::max_sparse_depth` by default.
+    pub max_depth: f32,
 }
 
 /// One input pair, read and checked.
@@ -38,6 +41,8 @@ pub struct InferInput {
     pub sparse: DepthMap,
     /// Intrinsics when the input gives them (the KITTI calibration of a scan).
     pub intrinsics: Option<Intrinsics>,
+    /// Sparse points dropped for lying beyond [`SparseOptions::max_depth`].
+    pub dropped_far: usize,
 }
 
 /// Reads `rgb_path` and `sparse_path`. Errors: an unknown sparse extension, an 8-bit or colour
@@ -92,17 +97,47 @@ pub fn read_input(rgb_path: &Path, sparse_path: &Path, opts: &SparseOptions) -> 
         "sparse depth",
         &sparse,
     )?;
+    let (sparse, dropped_far) = drop_far_points(sparse, opts.max_depth)?;
     if sparse.num_valid() == 0 {
-        return Err(Error::EmptySparse {
-            what: sparse_path.display().to_string(),
-        });
+        let what = if dropped_far > 0 {
+            format!(
+                "{} (all {dropped_far} points lie beyond --max-sparse-depth {} m)",
+                sparse_path.display(),
+                opts.max_depth
+            )
+        } else {
+            sparse_path.display().to_string()
+        };
+        return Err(Error::EmptySparse { what });
     }
     Ok(InferInput {
         stem: stem(rgb_path),
         rgb,
         sparse,
         intrinsics,
+        dropped_far,
     })
+}
+
+/// `sparse` without its points beyond `max_depth` metres (set to 0, "no measurement"), and
+/// how many there were.
+pub fn drop_far_points(sparse: DepthMap, max_depth: f32) -> Result<(DepthMap, usize)> {
+    if !(max_depth > 0.0) {
+        return Err(Error::InvalidArgument(format!(
+            "--max-sparse-depth {max_depth}: must be > 0 metres"
+        )));
+    }
+    let far = sparse.data().iter().filter(|&&v| v > max_depth).count();
+    if far == 0 {
+        return Ok((sparse, 0));
+    }
+    let (w, h) = (sparse.width(), sparse.height());
+    let data = sparse
+        .into_data()
+        .into_iter()
+        .map(|v| if v > max_depth { 0.0 } else { v })
+        .collect();
+    Ok((DepthMap::new(w, h, data)?, far))
 }
 
 /// The (rgb, sparse) pairs of two folders, matched by file stem (`frame.jpg` with

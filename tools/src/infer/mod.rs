@@ -51,6 +51,8 @@ pub struct InferOutput {
     /// (W, H) of the input and of every output.
     pub size: (usize, usize),
     pub sparse_points: usize,
+    /// Sparse points dropped for lying beyond `--max-sparse-depth`.
+    pub dropped_far: usize,
     /// Range of the dense depth, metres.
     pub min: f32,
     pub max: f32,
@@ -251,6 +253,7 @@ fn write_one(
         stem: input.stem.clone(),
         size: (pred.depth.width(), pred.depth.height()),
         sparse_points: input.sparse.num_valid(),
+        dropped_far: input.dropped_far,
         min: d.iter().copied().fold(f32::INFINITY, f32::min),
         max: d.iter().copied().fold(f32::NEG_INFINITY, f32::max),
         files,

@@ -13,6 +13,11 @@ use std::path::{Path, PathBuf};
 pub struct CalibFile {
     path: PathBuf,
     values: BTreeMap<String, Vec<f64>>,
+    /// Keys whose values are not all numbers: (1-based line, the first token that is not a
+    /// number), so that asking for one says so instead of calling it missing.
+    unparsed: BTreeMap<String, (usize, String)>,
+    /// 1-based line of each numeric key.
+    lines: BTreeMap<String, usize>,
 }
 
 impl CalibFile {
@@ -25,24 +30,60 @@ impl CalibFile {
     /// Parses calibration text; `path` names it in errors.
     pub fn parse(text: &str, path: &Path) -> Self {
         let mut values = BTreeMap::new();
-        for line in text.lines() {
+        let mut unparsed = BTreeMap::new();
+        let mut lines = BTreeMap::new();
+        for (i, line) in text.lines().enumerate() {
             let Some((key, rest)) = line.split_once(':') else {
                 continue;
             };
+            let key = key.trim().to_string();
             let parsed: std::result::Result<Vec<f64>, _> =
                 rest.split_whitespace().map(str::parse::<f64>).collect();
-            if let Ok(v) = parsed {
-                values.insert(key.trim().to_string(), v);
+            match parsed {
+                Ok(v) => {
+                    unparsed.remove(&key);
+                    lines.insert(key.clone(), i + 1);
+                    values.insert(key, v);
+                }
+                Err(_) => {
+                    let bad = rest
+                        .split_whitespace()
+                        .find(|t| t.parse::<f64>().is_err())
+                        .unwrap_or_default()
+                        .to_string();
+                    values.remove(&key);
+                    unparsed.insert(key, (i + 1, bad));
+                }
             }
         }
         Self {
             path: path.to_path_buf(),
             values,
+            unparsed,
+            lines,
         }
     }
 
-    /// The values of `key`, which must have exactly `n` of them.
+    /// The values of `key`, which must be exactly `n` finite numbers. A key present with a
+    /// value that is not a number, or NaN / infinite, is [`Error::Parse`] naming the file, the
+    /// line and the key; an absent key [`Error::CalibKeyMissing`].
     pub fn get(&self, key: &str, n: usize) -> Result<&[f64]> {
+        if let Some((line, bad)) = self.unparsed.get(key) {
+            return Err(Error::parse(
+                &self.path,
+                *line,
+                format!("calibration key '{key}': {bad:?} is not a number"),
+            ));
+        }
+        if let Some(v) = self.values.get(key) {
+            if let Some(bad) = v.iter().find(|x| !x.is_finite()) {
+                return Err(Error::parse(
+                    &self.path,
+                    self.lines.get(key).copied().unwrap_or(0),
+                    format!("calibration key '{key}': value {bad} is not finite"),
+                ));
+            }
+        }
         let v = self.values.get(key).ok_or_else(|| Error::CalibKeyMissing {
             path: self.path.clone(),
             key: key.to_string(),
@@ -187,6 +228,9 @@ pub fn read_numbers_txt(path: &Path) -> Result<Vec<f64>> {
             let v = tok
                 .parse::<f64>()
                 .map_err(|_| Error::parse(path, i + 1, format!("{tok:?} is not a number")))?;
+            if !v.is_finite() {
+                return Err(Error::parse(path, i + 1, format!("{tok:?} is not finite")));
+            }
             out.push(v);
         }
     }
@@ -203,7 +247,7 @@ pub fn read_intrinsics_txt(path: &Path) -> Result<Intrinsics> {
             format!("expected 9 numbers (a 3x3 K), found {}", k.len()),
         ));
     }
-    Ok(Intrinsics::from_matrix(&k)?)
+    Intrinsics::from_matrix(&k).map_err(|e| Error::parse(path, 1, e.to_string()))
 }
 
 #[cfg(test)]
@@ -221,6 +265,28 @@ mod tests {
             "{err}"
         );
         assert!(f.get("T", 4).is_err());
+    }
+
+    #[test]
+    fn a_value_that_is_not_a_number_or_not_finite_is_named_with_file_and_line() {
+        let text = "calib_time: 09-Jan-2012 13:57:47\nP_rect_02: 7.2e2 0 x6 45\nT: 1 nan 3\n";
+        let f = CalibFile::parse(text, Path::new("cam.txt"));
+        let err = f
+            .get("P_rect_02", 12)
+            .expect_err("not a number")
+            .to_string();
+        assert!(
+            err.contains("cam.txt:2") && err.contains("P_rect_02") && err.contains("\"x6\""),
+            "{err}"
+        );
+        assert!(!err.contains("missing"), "{err}");
+        let err = f.get("T", 3).expect_err("NaN").to_string();
+        assert!(
+            err.contains("cam.txt:3") && err.contains("not finite"),
+            "{err}"
+        );
+        let err = f.get("R", 9).expect_err("absent").to_string();
+        assert!(err.contains("missing"), "{err}");
     }
 
     #[test]
