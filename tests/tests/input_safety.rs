@@ -975,3 +975,82 @@ fn sparse_points_beyond_the_presets_range_are_dropped_and_counted() {
         "{err}"
     );
 }
+
+#[test]
+fn eval_on_error_stops_by_default_and_skip_lists_the_frame() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let root = dir.path().join("frames");
+    for sub in ["rgb", "gt"] {
+        std::fs::create_dir_all(root.join(sub)).expect("mkdir");
+    }
+    let (w, h) = (48u32, 32u32);
+    for i in 0..3 {
+        let gt: Vec<f32> = (0..w * h)
+            .map(|p| 1.0 + ((p + i) % 40) as f32 / 10.0)
+            .collect();
+        let gt = DepthMap::new(w as usize, h as usize, gt).expect("gt");
+        write_depth_png(&root.join(format!("gt/{i:04}.png")), &gt, 1000.0).expect("gt png");
+        write_rgb(&root.join(format!("rgb/{i:04}.png")), w, h, i);
+    }
+    // Frame 0001's image is cut short.
+    let bad = root.join("rgb/0001.png");
+    let bytes = read(&bad);
+    std::fs::write(&bad, &bytes[..bytes.len() / 2]).expect("truncate");
+    let eval = |out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--quiet",
+            "--dataset",
+            "folder",
+            "--root",
+            s(&root),
+            "--methods",
+            "nearest",
+            "--samples",
+            "50",
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+    let out = dir.path().join("stop");
+    let o = eval(&out, &[]);
+    let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("0001.png") && err.contains("truncated"),
+        "{err}"
+    );
+    let out = dir.path().join("skip");
+    let o = eval(&out, &["--on-error", "skip"]);
+    let (stdout, err) = (text(&o.stdout), text(&o.stderr));
+    assert!(o.status.success(), "{err}");
+    assert!(stdout.contains("2 frames, 1 skipped on error"), "{stdout}");
+    let json: serde_json::Value =
+        serde_json::from_slice(&read(&out.join("eval.json"))).expect("eval.json");
+    assert_eq!(json["frames"], 2, "the skipped frame is not averaged");
+    let skipped = json["skipped_frames"].as_array().expect("skipped_frames");
+    assert_eq!(skipped.len(), 1, "{json}");
+    assert_eq!(skipped[0]["id"], "0001");
+    assert_eq!(skipped[0]["position"], 1);
+    let reason = skipped[0]["reason"].as_str().unwrap_or_default();
+    assert!(
+        reason.contains("0001.png") && reason.contains("truncated"),
+        "{reason}"
+    );
+    let images = &json["settings"][0]["results"][0]["images"];
+    assert_eq!(images, 2, "{json}");
+    // Fixed, the same command resumes and evaluates the frame it skipped.
+    write_rgb(&bad, w, h, 1);
+    let o = eval(&out, &["--on-error", "skip"]);
+    let stdout = text(&o.stdout);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert!(
+        stdout.contains("3 frames") && !stdout.contains("skipped on error"),
+        "{stdout}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_slice(&read(&out.join("eval.json"))).expect("eval.json");
+    assert!(json.get("skipped_frames").is_none(), "{json}");
+}

@@ -21,8 +21,8 @@ use crate::eval::runner::{report_from_records, report_header, select_frames};
 use crate::eval::settings::parse_counts;
 use crate::eval::shard::parse_shard;
 use crate::eval::{
-    run_eval_in_memory, run_eval_into, EvalOutcome, EvalPlan, EvalReport, PointPattern, RangeBias,
-    RunManifest, RunOptions, RunPlaces, RunSettings, Setting, Shard, Sparsity,
+    run_eval_in_memory, run_eval_into, EvalOutcome, EvalPlan, EvalReport, OnError, PointPattern,
+    RangeBias, RunManifest, RunOptions, RunPlaces, RunSettings, Setting, Shard, Sparsity,
 };
 use crate::io::clash::{ensure_writable_dir, InputSet};
 use crate::io::velodyne::PixelRounding;
@@ -114,6 +114,11 @@ pub struct EvalArgs {
     /// shards' folders into the whole set's report.
     #[arg(long, value_name = "K/N", value_parser = parse_shard)]
     pub shard: Option<Shard>,
+    /// A frame that cannot be read or predicted: stop the run with its error, or skip it
+    /// (listed with the reason in eval.json, counted in the tables, never averaged; a
+    /// resumed run tries it again).
+    #[arg(long, value_enum, default_value = "stop")]
+    pub on_error: OnError,
     #[command(flatten)]
     pub checks: super::InputCheckArgs,
     /// Hide the progress display (bar, spinners).
@@ -340,6 +345,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, CommandError> {
         settings,
         frames,
         seed: args.seed,
+        on_error: args.on_error,
     };
     let Some(dir) = &args.out else {
         let outcome = run_eval_in_memory(ds.as_ref(), &plan, &predictors, !args.quiet)?;

@@ -23,7 +23,8 @@ pub use record::FrameRecord;
 pub use report::EvalReport;
 pub use run_dir::{merge, RunDirError, RunManifest, RunPlaces, RunSettings};
 pub use runner::{
-    run_eval, run_eval_in_memory, run_eval_into, EvalOutcome, EvalPlan, RunOptions, SharedDataset,
+    run_eval, run_eval_in_memory, run_eval_into, EvalOutcome, EvalPlan, OnError, RunOptions,
+    SharedDataset,
 };
 pub use settings::{PointPattern, RangeBias, Setting, Sparsity};
 pub use shard::Shard;

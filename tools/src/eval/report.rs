@@ -72,6 +72,17 @@ pub struct ShardReport {
     pub frames_total: usize,
 }
 
+/// A frame left out by `--on-error skip`: it could not be read or predicted. Listed in the
+/// report, counted in its tables, never averaged.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
+pub struct SkippedFrame {
+    /// Position in the run's frame list.
+    pub position: usize,
+    pub id: String,
+    /// The error, as printed.
+    pub reason: String,
+}
+
 /// Everything one `dprompt eval` measured. Holds no timing and no path, so the same
 /// inputs and seed give the same JSON; a merge of shards gives the JSON of one unsharded run.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -94,6 +105,10 @@ pub struct EvalReport {
     /// The shard of a partial result; absent for the whole set (unsharded, or merged).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub shard: Option<ShardReport>,
+    /// Frames left out by `--on-error skip`, with the reason (absent when none); `frames`
+    /// counts the frames scored.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub skipped_frames: Vec<SkippedFrame>,
 }
 
 impl EvalReport {
@@ -106,6 +121,10 @@ impl EvalReport {
                 sh.index, sh.count, self.frames, sh.frames_total
             ),
             None => format!("{} frames", self.frames),
+        };
+        let frames = match self.skipped_frames.len() {
+            0 => frames,
+            n => format!("{frames}, {n} skipped on error (listed in eval.json)"),
         };
         for s in &self.settings {
             let _ = writeln!(

@@ -14,7 +14,9 @@
 use super::prefetch::{read_ahead, Throughput, READ_AHEAD};
 use super::protocol::EvalDataset;
 use super::record::{FrameRecord, ImageScores, MethodRecord, SettingRecord, RECORD_FORMAT};
-use super::report::{EvalReport, MethodResult, ReportHeader, SettingReport, ShardReport};
+use super::report::{
+    EvalReport, MethodResult, ReportHeader, SettingReport, ShardReport, SkippedFrame,
+};
 use super::run_dir::{RunDir, RunDirError, RunManifest};
 use super::settings::Setting;
 use crate::datasets::Dataset;
@@ -41,6 +43,40 @@ pub struct EvalPlan {
     pub frames: Vec<usize>,
     /// The seed written to the report.
     pub seed: u64,
+    /// What a frame that cannot be read or predicted does to the run (`--on-error`).
+    pub on_error: OnError,
+}
+
+/// `--on-error`: what a frame that cannot be read, prepared or predicted does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum OnError {
+    /// Stop the run with the error (the default).
+    #[default]
+    Stop,
+    /// Leave the frame out, list it with the reason in the report (`skipped_frames` of
+    /// eval.json) and count it in the tables; it has no record, so a resumed run tries it
+    /// again.
+    Skip,
+}
+
+/// A frame read on the reader thread, or (with [`OnError::Skip`]) why it could not be.
+enum Loaded {
+    Frame(PreparedFrame),
+    Failed(SkippedFrame),
+}
+
+/// The [`SkippedFrame`] of the frame at `position` that failed with `e`.
+fn skipped(ds: &SharedDataset, plan: &EvalPlan, position: usize, e: &Error) -> SkippedFrame {
+    let id = plan
+        .frames
+        .get(position)
+        .and_then(|&i| ds.id(i).ok())
+        .unwrap_or_else(|| format!("#{position}"));
+    SkippedFrame {
+        position,
+        id,
+        reason: e.to_string(),
+    }
 }
 
 /// Frame indices: all, or those whose ids `split` lists (one per line, `#` comments, in the
@@ -229,6 +265,8 @@ fn score_frame(
 /// Evaluates the frames at `positions` of `plan.frames`, reading the next ones while the
 /// predictors run, and hands each record to `on_record` in order. Returns the throughput of
 /// the loop (the predictors are built beforehand, once).
+/// With `plan.on_error` [`OnError::Skip`], a frame that fails to load or predict is handed to
+/// `on_skip` instead of stopping the loop (writing a record still stops it).
 pub fn evaluate_frames(
     ds: &SharedDataset,
     plan: &EvalPlan,
@@ -236,19 +274,35 @@ pub fn evaluate_frames(
     positions: Vec<usize>,
     bar: &ProgressBar,
     mut on_record: impl FnMut(FrameRecord) -> Result<()>,
+    mut on_skip: impl FnMut(SkippedFrame),
 ) -> Result<Throughput> {
     let cfg = mask_config(plan.preset);
     let what = format!("eval {} x {} settings", ds.name(), plan.settings.len());
     let start = Instant::now();
     let mut done = 0;
+    let skip = plan.on_error == OnError::Skip;
     read_ahead(
         positions,
         READ_AHEAD,
-        |position| prepare_frame(ds, plan, position),
-        |frame| {
-            let rec = score_frame(&frame, plan, predictors, &cfg, bar, &what)?;
-            on_record(rec)?;
-            done += 1;
+        |position| match prepare_frame(ds, plan, position) {
+            Ok(frame) => Ok(Loaded::Frame(frame)),
+            Err(e) if skip => Ok(Loaded::Failed(skipped(ds, plan, position, &e))),
+            Err(e) => Err(e),
+        },
+        |loaded| {
+            match loaded {
+                Loaded::Frame(frame) => {
+                    match score_frame(&frame, plan, predictors, &cfg, bar, &what) {
+                        Ok(rec) => {
+                            on_record(rec)?;
+                            done += 1;
+                        }
+                        Err(e) if skip => on_skip(skipped(ds, plan, frame.position, &e)),
+                        Err(e) => return Err(e),
+                    }
+                }
+                Loaded::Failed(s) => on_skip(s),
+            }
             bar.inc(1);
             Ok(())
         },
@@ -332,6 +386,7 @@ pub fn report_from_records(
         methods: header.methods.clone(),
         settings,
         shard,
+        skipped_frames: Vec::new(),
     })
 }
 
@@ -391,6 +446,7 @@ pub fn run_eval_in_memory(
 ) -> Result<EvalOutcome> {
     let bar = eval_bar(ds, plan, plan.frames.len(), 0, progress);
     let mut records = Vec::with_capacity(plan.frames.len());
+    let mut skipped_frames = Vec::new();
     let throughput = evaluate_frames(
         ds,
         plan,
@@ -401,10 +457,13 @@ pub fn run_eval_in_memory(
             records.push(r);
             Ok(())
         },
+        |s| skipped_frames.push(s),
     )?;
     bar.finish_and_clear();
+    let mut report = report_from_records(&report_header(ds, plan, predictors), &records, None)?;
+    report.skipped_frames = skipped_frames;
     Ok(EvalOutcome {
-        report: report_from_records(&report_header(ds, plan, predictors), &records, None)?,
+        report,
         computed: throughput.frames,
         resumed: 0,
         throughput,
@@ -460,18 +519,27 @@ pub fn run_eval_into(
     let bar = eval_bar(ds, plan, shard.len_of(total), resumed, opts.progress);
     let frames_dir = run_dir.frames_dir();
     let mut written = 0;
-    let throughput = evaluate_frames(ds, plan, predictors, todo, &bar, |rec| {
-        rec.write(&frames_dir)?;
-        records.push(rec);
-        written += 1;
-        if opts.pause_after_records == Some(written) {
-            bar.finish_and_clear();
-            loop {
-                std::thread::sleep(std::time::Duration::from_secs(3600));
+    let mut skipped_frames = Vec::new();
+    let throughput = evaluate_frames(
+        ds,
+        plan,
+        predictors,
+        todo,
+        &bar,
+        |rec| {
+            rec.write(&frames_dir)?;
+            records.push(rec);
+            written += 1;
+            if opts.pause_after_records == Some(written) {
+                bar.finish_and_clear();
+                loop {
+                    std::thread::sleep(std::time::Duration::from_secs(3600));
+                }
             }
-        }
-        Ok(())
-    })?;
+            Ok(())
+        },
+        |s| skipped_frames.push(s),
+    )?;
     bar.finish_and_clear();
     records.sort_by_key(|r| r.position);
     let shard_report = (!shard.is_whole()).then_some(ShardReport {
@@ -479,7 +547,8 @@ pub fn run_eval_into(
         count: shard.count(),
         frames_total: total,
     });
-    let report = report_from_records(&header, &records, shard_report)?;
+    let mut report = report_from_records(&header, &records, shard_report)?;
+    report.skipped_frames = skipped_frames;
     Ok(EvalOutcome {
         report,
         computed: throughput.frames,
