@@ -28,7 +28,7 @@ fn write_rgb(path: &Path, w: u32, h: u32, seed: u32) {
 fn write_sparse(path: &Path, w: usize, h: usize, seed: usize) {
     let data: Vec<f32> = (0..w * h)
         .map(|i| {
-            if (i + seed) % 97 == 0 {
+            if (i + seed).is_multiple_of(97) {
                 0.5 + ((i * 31 + seed * 7) % 500) as f32 / 100.0
             } else {
                 0.0
@@ -345,6 +345,8 @@ fn black_png(w: u32, h: u32) -> Vec<u8> {
 
 /// Runs `dprompt args...` and returns (exit status, stderr, peak RSS of the child in MiB).
 #[cfg(target_os = "linux")]
+// The child is reaped by wait4, which std does not know about.
+#[allow(clippy::zombie_processes)]
 fn run_measured(args: &[&str], dir: &Path) -> (i32, String, f64) {
     let err_path = dir.join("stderr.txt");
     let err_file = std::fs::File::create(&err_path).expect("stderr file");
@@ -439,7 +441,7 @@ fn a_20000x20000_png_bomb_is_refused_with_bounded_memory() {
     let npy = dir.path().join("claims.npy");
     let mut header =
         "{'descr': '<f4', 'fortran_order': False, 'shape': (100000, 100000), }".to_string();
-    while (10 + header.len() + 1) % 64 != 0 {
+    while !(10 + header.len() + 1).is_multiple_of(64) {
         header.push(' ');
     }
     header.push('\n');

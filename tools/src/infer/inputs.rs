@@ -122,7 +122,7 @@ pub fn read_input(rgb_path: &Path, sparse_path: &Path, opts: &SparseOptions) -> 
 /// `sparse` without its points beyond `max_depth` metres (set to 0, "no measurement"), and
 /// how many there were.
 pub fn drop_far_points(sparse: DepthMap, max_depth: f32) -> Result<(DepthMap, usize)> {
-    if !(max_depth > 0.0) {
+    if max_depth.is_nan() || max_depth <= 0.0 {
         return Err(Error::InvalidArgument(format!(
             "--max-sparse-depth {max_depth}: must be > 0 metres"
         )));

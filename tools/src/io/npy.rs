@@ -52,7 +52,7 @@ pub fn read_npy(path: &Path) -> Result<NpyArray> {
         .map_err(|e| Error::io(path, e))?
         .len();
     if let DType::Plain(ts) = npy.dtype() {
-        let need = numel.saturating_mul(ts.size_field() as u64);
+        let need = numel.saturating_mul(ts.size_field());
         if need > file_len {
             return Err(npy_err(
                 path,
