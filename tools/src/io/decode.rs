@@ -91,9 +91,20 @@ pub fn decode_image(path: &Path, expect: Expect, limits: &DecodeLimits) -> Resul
         });
     }
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
-    let format = image::guess_format(&bytes).map_err(|e| Error::image(path, e))?;
-    check_complete(path, format, &bytes)?;
-    let mut reader = image::ImageReader::with_format(Cursor::new(&bytes[..]), format);
+    decode_image_bytes(path, &bytes, expect, limits)
+}
+
+/// [`decode_image`] of a file's `bytes` already in memory; `path` names it in errors (the
+/// file-size limit is the caller's).
+pub fn decode_image_bytes(
+    path: &Path,
+    bytes: &[u8],
+    expect: Expect,
+    limits: &DecodeLimits,
+) -> Result<DynamicImage> {
+    let format = image::guess_format(bytes).map_err(|e| Error::image(path, e))?;
+    check_complete(path, format, bytes)?;
+    let mut reader = image::ImageReader::with_format(Cursor::new(bytes), format);
     // The crate's own allocation limit as a second fence; ours is checked below, on the header.
     let mut crate_limits = image::Limits::default();
     crate_limits.max_alloc = Some(limits.max_pixels.saturating_mul(8).max(1 << 20));
