@@ -416,21 +416,25 @@ fn a_20000x20000_png_bomb_is_refused_with_bounded_memory() {
     // As the sparse input (a 16-bit depth map is expected there, the budget comes first).
     let rgb = dir.path().join("small.png");
     write_rgb(&rgb, 64, 48, 3);
-    let (code, err, peak_mib) = run_measured(
-        &[
-            "infer",
-            "--quiet",
-            "--method",
-            "nearest",
-            "--rgb",
-            s(&rgb),
-            "--sparse",
-            s(&bomb),
-            "--out",
-            s(&out),
-        ],
-        dir.path(),
-    );
+    // `infer` on the small frame with `sparse` as its sparse input, measured.
+    let with_sparse = |sparse: &Path| {
+        run_measured(
+            &[
+                "infer",
+                "--quiet",
+                "--method",
+                "nearest",
+                "--rgb",
+                s(&rgb),
+                "--sparse",
+                s(sparse),
+                "--out",
+                s(&out),
+            ],
+            dir.path(),
+        )
+    };
+    let (code, err, peak_mib) = with_sparse(&bomb);
     assert_eq!(code, 1, "{err}");
     assert!(
         err.contains("bomb.png") && err.contains("20000x20000"),
@@ -450,21 +454,7 @@ fn a_20000x20000_png_bomb_is_refused_with_bounded_memory() {
     bytes.extend(header.as_bytes());
     bytes.extend([0u8; 64]);
     std::fs::write(&npy, bytes).expect("npy");
-    let (code, err, peak_mib) = run_measured(
-        &[
-            "infer",
-            "--quiet",
-            "--method",
-            "nearest",
-            "--rgb",
-            s(&rgb),
-            "--sparse",
-            s(&npy),
-            "--out",
-            s(&out),
-        ],
-        dir.path(),
-    );
+    let (code, err, peak_mib) = with_sparse(&npy);
     assert_eq!(code, 1, "{err}");
     assert!(
         err.contains("claims.npy") && err.contains("10000000000"),

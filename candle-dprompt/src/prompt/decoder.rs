@@ -279,7 +279,8 @@ impl PromptDecoder {
         for layer in self.layers_mut() {
             layer.set_impl(imp)?;
         }
-        if self.heads.is_some() || self.layers().iter().any(|l| l.is_prepared()) {
+        // Prepared layers (all of them or none): rebuild the merged heads for the new choice.
+        if self.gd_dec1.is_prepared() {
             self.heads = self.build_merged_heads()?;
         }
         Ok(())
