@@ -451,9 +451,14 @@ fn demo_scores_three_methods_on_an_unseen_scene() {
         seed: 3,
         scene: dprompt_tools::finetune::args::SceneArg::Indoor,
         points: 150,
+        lines: None,
+        sweep: false,
+        scenes: 10,
         out: dir.path().join("demo"),
     };
-    let r = demo::run_with(&args, &toy_cfg(), &toy_build).expect("demo");
+    let demo::Demo::Scene(r) = demo::run_with(&args, &toy_cfg(), &toy_build).expect("demo") else {
+        panic!("a single-scene demo gave a sweep")
+    };
     let names: Vec<&str> = r.methods.iter().map(|m| m.name).collect();
     assert_eq!(
         names,
@@ -467,6 +472,32 @@ fn demo_scores_three_methods_on_an_unseen_scene() {
     }
     assert!(r.picture.is_file());
     assert!(r.table().contains("depth prompting"));
+    // Lines of the scene's scan instead of points: fewer pixels than the whole scan, and a
+    // line count outside 1..=64 is refused.
+    let lines = DemoArgs {
+        lines: Some(8),
+        ..args.clone()
+    };
+    let demo::Demo::Scene(l) = demo::run_with(&lines, &toy_cfg(), &toy_build).expect("lines")
+    else {
+        panic!("a single-scene demo gave a sweep")
+    };
+    assert!(
+        l.points > 8 && l.points < 96 * 64 / 2,
+        "{} pixels",
+        l.points
+    );
+    assert!(l.table().contains("8 LiDAR lines"), "{}", l.table());
+    for bad in [0, 65] {
+        let a = DemoArgs {
+            lines: Some(bad),
+            ..args.clone()
+        };
+        assert!(
+            demo::run_with(&a, &toy_cfg(), &toy_build).is_err(),
+            "--lines {bad}"
+        );
+    }
 }
 
 // ---------------------------------------------------------------------------------------
@@ -622,4 +653,71 @@ fn cli_demo_runs_on_the_committed_tiny_weights() {
         assert!(rmse.is_finite() && rmse > 0.0, "{line}");
     }
     assert!(dir.path().join("demo.png").is_file());
+}
+
+/// `demo --sweep --scenes 2` on the committed weights: every setting of the sweep is a row
+/// with three finite methods, the CSV holds one line per setting and method, the plot is a
+/// PNG. The ranking is the benchmark's business (README), not this test's.
+#[test]
+fn cli_demo_sweep_prints_a_finite_table_csv_and_plot() {
+    let weights = workspace_root().join("weights").join("tiny.safetensors");
+    let dir = tempfile::tempdir().expect("tempdir");
+    let out = dir.path().display().to_string();
+    let o = dprompt(&[
+        "demo",
+        "--sweep",
+        "--scenes",
+        "2",
+        "--weights",
+        &weights.display().to_string(),
+        "--out",
+        &out,
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let settings = demo::sweep::settings();
+    for s in &settings {
+        let line = stdout
+            .lines()
+            .find(|l| l.starts_with(&format!("{} ", s.label)))
+            .unwrap_or_else(|| panic!("no row for {}:\n{stdout}", s.label));
+        let cells: Vec<&str> = line.split('|').collect();
+        // input + pixels | 3 methods | best
+        assert_eq!(cells.len(), 5, "{line}");
+        for cell in &cells[1..4] {
+            let v: Vec<f64> = cell
+                .split_whitespace()
+                .map(|x| x.parse().expect("a number"))
+                .collect();
+            assert_eq!(v.len(), 3, "{line}");
+            assert!(v.iter().all(|x| x.is_finite()), "{line}");
+            assert!(
+                v[0] > 0.0 && v[1] > 0.0 && (0.0..=1.0).contains(&v[2]),
+                "{line}"
+            );
+        }
+        assert!(
+            demo::METHOD_NAMES.contains(&cells[4].trim()),
+            "best {:?}",
+            cells[4]
+        );
+    }
+    let csv = std::fs::read_to_string(dir.path().join("sweep.csv")).expect("sweep.csv");
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 1 + 3 * settings.len(), "{csv}");
+    for l in &lines[1..] {
+        let f: Vec<&str> = l.split(',').collect();
+        assert_eq!(f.len(), 9, "{l}");
+        for x in [f[2], f[4], f[5], f[6], f[7]] {
+            assert!(x.parse::<f64>().is_ok_and(f64::is_finite), "{l}");
+        }
+        assert_eq!(f[8], "2");
+    }
+    let png = std::fs::read(dir.path().join("sweep.png")).expect("sweep.png");
+    assert!(png.starts_with(b"\x89PNG"));
+    let img = image::load_from_memory(&png).expect("decodes").to_rgb8();
+    assert!(
+        img.width() >= 720 && img.height() >= 400,
+        "{:?}",
+        img.dimensions()
+    );
 }

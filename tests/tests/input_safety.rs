@@ -1046,3 +1046,54 @@ fn eval_on_error_stops_by_default_and_skip_lists_the_frame() {
         serde_json::from_slice(&read(&out.join("eval.json"))).expect("eval.json");
     assert!(json.get("skipped_frames").is_none(), "{json}");
 }
+
+#[test]
+fn eval_drops_shipped_sparse_points_beyond_the_range_with_a_warning() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let root = dir.path().join("frames");
+    for sub in ["rgb", "sparse", "gt"] {
+        std::fs::create_dir_all(root.join(sub)).expect("mkdir");
+    }
+    let (w, h) = (48usize, 32usize);
+    let gt = DepthMap::new(w, h, vec![2.0; w * h]).expect("gt");
+    write_depth_png(&root.join("gt/0000.png"), &gt, 1000.0).expect("gt png");
+    write_rgb(&root.join("rgb/0000.png"), w as u32, h as u32, 3);
+    // Three points at 2 m and one at 60 m (beyond the nyu preset's 20 m).
+    let mut sparse = vec![0f32; w * h];
+    for (i, z) in [(100, 2.0), (500, 2.0), (900, 2.0), (1300, 60.0)] {
+        sparse[i] = z;
+    }
+    let sparse = DepthMap::new(w, h, sparse).expect("sparse");
+    write_depth_png(&root.join("sparse/0000.png"), &sparse, 1000.0).expect("sparse png");
+    let eval = |extra: &[&str]| {
+        let mut args = vec![
+            "eval",
+            "--quiet",
+            "--dataset",
+            "folder",
+            "--root",
+            s(&root),
+            "--methods",
+            "nearest",
+        ];
+        args.extend_from_slice(extra);
+        run(&args)
+    };
+    let o = eval(&[]);
+    let (stdout, err) = (text(&o.stdout), text(&o.stderr));
+    assert!(o.status.success(), "{err}");
+    assert!(
+        err.contains("frame 0000: dropped 1 sparse point(s) beyond --max-sparse-depth 20 m"),
+        "{err}"
+    );
+    // Without the far point, nearest fill of three exact points on a flat 2 m wall is exact.
+    let rmse_line = stdout
+        .lines()
+        .find(|l| l.contains("nearest"))
+        .unwrap_or_else(|| panic!("{stdout}"));
+    assert!(rmse_line.contains("0.0000"), "{stdout}");
+    // A limit above the point keeps it (and says nothing).
+    let o = eval(&["--max-sparse-depth", "100"]);
+    let err = text(&o.stderr);
+    assert!(o.status.success() && !err.contains("dropped"), "{err}");
+}

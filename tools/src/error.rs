@@ -130,6 +130,10 @@ pub enum Error {
     #[error("invalid argument: {0}")]
     InvalidArgument(String),
 
+    /// A chart could not be drawn (the plotting crate's error, with the chart's name).
+    #[error("drawing {what}: {message}")]
+    Plot { what: String, message: String },
+
     /// The library rejected a depth map or a sampling request.
     #[error(transparent)]
     Depth(#[from] candle_dprompt::Error),

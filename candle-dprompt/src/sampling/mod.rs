@@ -14,15 +14,21 @@
 //! [`Error::NoSparsePoints`]. [`range_cut`] is a filter and may return an all-zero map.
 //!
 //! Files: `points` (random points, grid, range cut), `lidar` (scan-line labels and the two
-//! line rules), `augment` (the training-time random sparsity and the [`SparsePattern`] enum).
+//! line rules), `augment` (the training-time random sparsity and the [`SparsePattern`] enum),
+//! `dense` (a depth camera with holes, a low-resolution prior), `mixture` (every sensor
+//! pattern as one [`SensorPattern`], and the tiny model's random [`SensorMix`]).
 
 mod augment;
+mod dense;
 mod lidar;
+mod mixture;
 mod points;
 
 pub use augment::{Augmented, SparsePattern, SparsityAugment};
+pub use dense::{depth_camera, low_resolution, DepthCamera, DARK_LUMA, EDGE_STEP, SHINY_LUMA};
 pub use lidar::{
     lidar_line_labels, lidar_lines, lidar_lines_with, LinePoint, LineRule, LIDAR_LINES,
     MAX_LINE_LABEL, PITCH_INTERVALS,
 };
+pub use mixture::{planar_luma, PatternSource, SensorMix, SensorPattern};
 pub use points::{grid, random_points, random_points_with_rng, range_cut, MIN_SAMPLE_DEPTH};

@@ -9,7 +9,7 @@ use super::bvh::Bvh;
 use super::draw::Draw;
 use super::geometry::Ray;
 use super::math::{Mat3, Pose, Vec3};
-use super::scenes::Scene;
+use super::scenes::{Scene, SceneSpec};
 use crate::frame::DepthMap;
 use crate::{Error, Result};
 use rayon::prelude::*;
@@ -108,6 +108,25 @@ impl Lidar {
         Lidar {
             azimuth_step_deg: 0.09,
             ..Lidar::new(64, [-24.9, 2.0])
+        }
+    }
+
+    /// A scanner of `lines` lines whose vertical field is the camera's of `spec`, mounted 5 cm
+    /// above it with its axes, firing every degree over the camera's horizontal field (about
+    /// 1.6 pixels at the tiny preset's 96 pixels for 60 degrees, so that even 64 lines leave
+    /// gaps): an indoor robot's LiDAR, every line in view.
+    pub fn covering(spec: &SceneSpec, lines: usize) -> Lidar {
+        let k = &spec.intrinsics;
+        let (w, h) = (spec.width as f64, spec.height as f64);
+        let top = (k.cy + 0.5).atan2(k.fy).to_degrees();
+        let bottom = (h - 0.5 - k.cy).atan2(k.fy).to_degrees();
+        let half_h = (k.cx + 0.5).max(w - 0.5 - k.cx).atan2(k.fx).to_degrees();
+        Lidar {
+            azimuth_step_deg: 1.0,
+            azimuth_fov_deg: (2.0 * half_h + 1.0).min(360.0),
+            min_range: 0.1,
+            mount: Lidar::mount_at(Vec3::new(0.0, -0.05, 0.0)),
+            ..Lidar::new(lines, [-bottom, top])
         }
     }
 

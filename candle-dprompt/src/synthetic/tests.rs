@@ -233,6 +233,51 @@ fn lidar_points_lie_on_the_rendered_surfaces() -> Result<()> {
 }
 
 #[test]
+fn a_covering_scanner_spans_the_view_and_its_subsets_keep_lines() -> Result<()> {
+    use crate::sampling::{lidar_lines_with, LineRule};
+    let spec = SceneSpec::indoor(96, 64);
+    for seed in [0, 7] {
+        let scene = spec.build(seed)?;
+        let frame = scene.render()?;
+        let scan = Lidar::covering(&spec, 64).scan_labelled(&scene, Noise::NONE, 0)?;
+        let (agree, total) = agreement(&scan.depth, &frame.depth);
+        assert!(
+            agree as f64 > 0.95 * total as f64,
+            "seed {seed}: {agree} of {total}"
+        );
+        // Every line is in view (a line at the field's edge may lose every pixel to its
+        // neighbour's nearer points) and the points reach the top and bottom rows.
+        let seen = scan.lines_seen().len();
+        assert!(seen >= 60, "seed {seed}: {seen} lines seen");
+        let rows: Vec<usize> = (0..64)
+            .filter(|y| {
+                scan.depth.data()[y * 96..(y + 1) * 96]
+                    .iter()
+                    .any(|&z| z > 0.0)
+            })
+            .collect();
+        assert!(
+            rows.first() <= Some(&1) && rows.last() >= Some(&62),
+            "rows {rows:?}"
+        );
+        assert!(
+            (96 * 20..96 * 50).contains(&total),
+            "seed {seed}: {total} points"
+        );
+        // Fewer lines, fewer rows: the even-spaced subset of 4 lines holds about 4 rows' worth.
+        let i = &spec.intrinsics;
+        let k = crate::frame::Intrinsics::new(i.fx, i.fy, i.cx, i.cy)?;
+        let four = lidar_lines_with(&scan.depth, &k, 4, LineRule::EvenlySpaced)?;
+        let n = four.num_valid();
+        assert!(
+            (96..=4 * 96).contains(&n),
+            "seed {seed}: 4 lines kept {n} points"
+        );
+    }
+    Ok(())
+}
+
+#[test]
 fn every_requested_line_is_seen_indoors() -> Result<()> {
     // The room is closed, so every line hits; +-15 degrees fits the camera's +-23.7.
     let scene = SceneSpec::nyu().build(4)?;

@@ -29,7 +29,7 @@ pub use augment::{
     JitterOrder, ResizeBase, Rgb,
 };
 pub use checkpoint::{Checkpoint, SaveWeights, CHECKPOINT_FORMAT};
-pub use log::{render_loss_curve, CsvLog};
+pub use log::CsvLog;
 pub use safetensors_file::{canonical_header, write_safetensors};
 pub use select::{is_buffer, is_foundation_key, TrainableSet, VarRole, FOUNDATION_PREFIXES};
 pub use trainer::{StepReport, Trainer, TrainerConfig};

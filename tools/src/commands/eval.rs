@@ -119,6 +119,11 @@ pub struct EvalArgs {
     /// resumed run tries it again).
     #[arg(long, value_enum, default_value = "stop")]
     pub on_error: OnError,
+    /// Sparse points farther than this many metres are dropped (a warning names the frame
+    /// and the count) as sensor errors or wrong units; default by preset: twice its depth
+    /// range (nyu, tiny 20 m, kitti 160 m). `inf` keeps every point.
+    #[arg(long, value_name = "METRES")]
+    pub max_sparse_depth: Option<f32>,
     #[command(flatten)]
     pub checks: super::InputCheckArgs,
     /// Hide the progress display (bar, spinners).
@@ -346,6 +351,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, CommandError> {
         frames,
         seed: args.seed,
         on_error: args.on_error,
+        max_sparse_depth: args.max_sparse_depth.unwrap_or(preset.max_sparse_depth()),
     };
     let Some(dir) = &args.out else {
         let outcome = run_eval_in_memory(ds.as_ref(), &plan, &predictors, !args.quiet)?;

@@ -21,6 +21,7 @@ use super::run_dir::{RunDir, RunDirError, RunManifest};
 use super::settings::Setting;
 use crate::datasets::Dataset;
 use crate::error::{Error, Result};
+use crate::infer::inputs::drop_far_points;
 use crate::predictor::{Predictor, Preset};
 use crate::progress::frames_bar;
 use candle_dprompt::frame::DepthMap;
@@ -45,6 +46,9 @@ pub struct EvalPlan {
     pub seed: u64,
     /// What a frame that cannot be read or predicted does to the run (`--on-error`).
     pub on_error: OnError,
+    /// Sparse points beyond this many metres are dropped, with a warning
+    /// (`--max-sparse-depth`).
+    pub max_sparse_depth: f32,
 }
 
 /// `--on-error`: what a frame that cannot be read, prepared or predicted does.
@@ -195,7 +199,19 @@ fn prepare_frame(ds: &SharedDataset, plan: &EvalPlan, position: usize) -> Result
     let mut sparse = Vec::with_capacity(plan.settings.len());
     for setting in &plan.settings {
         sparse.push(match setting.source(&sample)?.resolve(&sample) {
-            Ok(s) => s,
+            Ok(s) => {
+                let (kept, far) = drop_far_points(s, plan.max_sparse_depth)?;
+                if far > 0 {
+                    eprintln!(
+                        "warning: {}: frame {}: dropped {far} sparse point(s) beyond \
+                         --max-sparse-depth {} m",
+                        ds.name(),
+                        sample.id,
+                        plan.max_sparse_depth
+                    );
+                }
+                kept
+            }
             // A range cut or a pattern that leaves nothing: an empty input, which methods
             // that need points skip.
             Err(Error::EmptySparse { .. })

@@ -138,7 +138,12 @@ pub struct FinetuneArgs {
     /// Random sparsity per frame (default by preset: kitti lines, else points).
     #[arg(long, value_enum)]
     pub sparsity: Option<Sparsity>,
-    /// Most random points per frame with --sparsity points (the reference: 500).
+    /// A dataset's sparse points farther than this many metres are dropped (a warning names
+    /// the frame and the count); default by preset: twice its depth range (nyu, tiny 20 m,
+    /// kitti 160 m). `inf` keeps every point.
+    #[arg(long, value_name = "METRES")]
+    pub max_sparse_depth: Option<f32>,
+    /// Most random points per frame with --sparsity points or mixed (the reference: 500).
     #[arg(long, default_value_t = 500)]
     pub sp_max: usize,
     /// Turn the training augmentation (scale, rotation, flip, colour jitter) off.

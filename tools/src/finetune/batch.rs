@@ -1,7 +1,8 @@
 //! One micro-batch: the reference's training augmentation ([`augment_sample`]) and a random
 //! sparsity level per frame (data/nyu.py `num_sample == 'random'`: 1..=max points drawn from
 //! the augmented ground truth; data/kittidc.py `random_lidar`: 1..=64 scan lines of the
-//! frame's own LiDAR scan), stacked into the model's input tensors.
+//! frame's own LiDAR scan; or, not in the reference, a mixture of every sensor pattern:
+//! [`SensorMix`]), stacked into the model's input tensors.
 //!
 //! Every random draw of frame j of micro-batch m at optimizer step s comes from
 //! `sample_rng(seed, s, m * batch + j)`: augmentation first, then the sparsity, from the
@@ -10,7 +11,9 @@
 use candle_core::{Device, Tensor};
 use candle_dprompt::api::{IMAGENET_MEAN, IMAGENET_STD};
 use candle_dprompt::frame::Intrinsics;
-use candle_dprompt::sampling::{LineRule, SparsityAugment, LIDAR_LINES};
+use candle_dprompt::sampling::{
+    planar_luma, Augmented, LineRule, PatternSource, SensorMix, SparsityAugment, LIDAR_LINES,
+};
 use candle_dprompt::tuning::{augment_sample, sample_rng, AugmentConfig, AugmentParams};
 
 use super::data::TrainFrame;
@@ -24,6 +27,20 @@ pub enum Sparsity {
     /// 1..=64 scan lines of the frame's own LiDAR scan (KITTI's training; needs a sparse
     /// scan and intrinsics: KITTI train, synthetic outdoor).
     Lines,
+    /// One sensor pattern per frame, drawn from the tiny model's mixture ([`SensorMix::tiny`]
+    /// with `--sp-max` points at most): random points, lines of the frame's own scan, a grid,
+    /// a depth camera with holes, a low-resolution prior (needs a scan and intrinsics:
+    /// synthetic scenes, KITTI train).
+    Mixed,
+}
+
+/// The flag's value, for messages.
+fn sparsity_name(s: Sparsity) -> &'static str {
+    match s {
+        Sparsity::Points => "points",
+        Sparsity::Lines => "lines",
+        Sparsity::Mixed => "mixed",
+    }
 }
 
 /// The model's inputs and target for one micro-batch.
@@ -91,11 +108,12 @@ pub fn micro_batch(
             FinetuneError::InvalidArgument(format!("frame {i} of {}", frames.len()))
         })?;
         let mut rng = sample_rng(recipe.seed, step, (micro * indices.len() + j) as u64);
-        let keep_scan = recipe.sparsity == Sparsity::Lines;
+        let keep_scan = recipe.sparsity != Sparsity::Points;
         let scan = if keep_scan {
             Some(f.sparse.as_ref().ok_or_else(|| {
                 FinetuneError::InvalidArgument(format!(
-                    "--sparsity lines: frame {} has no LiDAR scan (use --sparsity points)",
+                    "--sparsity {}: frame {} has no LiDAR scan (use --sparsity points)",
+                    sparsity_name(recipe.sparsity),
                     f.id
                 ))
             })?)
@@ -103,23 +121,49 @@ pub fn micro_batch(
             None
         };
         let a = augment_sample(&recipe.augment, &f.rgb, &f.gt, scan, &mut rng)?;
+        let intrinsics = || -> Result<Intrinsics> {
+            let k = f.intrinsics.as_ref().ok_or_else(|| {
+                FinetuneError::InvalidArgument(format!(
+                    "--sparsity {}: frame {} has no intrinsics",
+                    sparsity_name(recipe.sparsity),
+                    f.id
+                ))
+            })?;
+            augmented_intrinsics(
+                k,
+                f.rgb.width(),
+                f.rgb.height(),
+                recipe.augment.top_crop,
+                &a.params,
+            )
+        };
         let aug = match (recipe.sparsity, &a.sparse) {
             (Sparsity::Points, _) => SparsityAugment::RandomPoints { max: recipe.sp_max }
                 .apply_with_rng(&a.gt, &mut rng)?,
+            (Sparsity::Mixed, Some(scan)) => {
+                let k = intrinsics()?;
+                let luma = planar_luma(a.rgb.data(), a.gt.width() * a.gt.height())?;
+                let src = PatternSource {
+                    depth: &a.gt,
+                    luma: &luma,
+                    scan: Some(scan),
+                    intrinsics: Some(&k),
+                };
+                let mix = SensorMix {
+                    max_points: recipe.sp_max,
+                    ..SensorMix::tiny()
+                };
+                let pattern = mix.draw(a.gt.width(), a.gt.height(), &mut rng)?;
+                let depth = if a.gt.num_valid() == 0 {
+                    a.gt.clone()
+                } else {
+                    pattern.apply(&src, &mut rng)?
+                };
+                let drawn = depth.num_valid();
+                Augmented { depth, drawn }
+            }
             (Sparsity::Lines, Some(scan)) => {
-                let k = f.intrinsics.as_ref().ok_or_else(|| {
-                    FinetuneError::InvalidArgument(format!(
-                        "--sparsity lines: frame {} has no intrinsics",
-                        f.id
-                    ))
-                })?;
-                let k = augmented_intrinsics(
-                    k,
-                    f.rgb.width(),
-                    f.rgb.height(),
-                    recipe.augment.top_crop,
-                    &a.params,
-                )?;
+                let k = intrinsics()?;
                 SparsityAugment::RandomLines {
                     max_lines: LIDAR_LINES,
                     intrinsics: k,
@@ -127,7 +171,7 @@ pub fn micro_batch(
                 }
                 .apply_with_rng(scan, &mut rng)?
             }
-            (Sparsity::Lines, None) => {
+            (Sparsity::Lines | Sparsity::Mixed, None) => {
                 return Err(FinetuneError::InvalidArgument(
                     "the augmentation dropped the LiDAR scan".into(),
                 ))

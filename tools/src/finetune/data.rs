@@ -16,6 +16,7 @@ use rand_chacha::ChaCha8Rng;
 use super::error::{FinetuneError, Result};
 use crate::datasets::kind::DatasetKind;
 use crate::datasets::Dataset;
+use crate::infer::inputs::drop_far_points;
 use crate::io::depth_png::DepthEncoding;
 use crate::io::rgb::RgbImage;
 
@@ -70,8 +71,9 @@ pub fn planar_rgb(width: usize, height: usize, hwc: &[u8]) -> Result<Rgb> {
     Ok(Rgb::new(width, height, data)?)
 }
 
-/// Renders synthetic scene `seed` of `kind` at `size` (height, width) as a training frame;
-/// a street also gets a noiseless 64-line LiDAR scan.
+/// Renders synthetic scene `seed` of `kind` at `size` (height, width) as a training frame
+/// with a noiseless 64-line LiDAR scan (a street's HDL-64, a room's scanner covering the
+/// camera's view: [`Lidar::covering`]).
 pub fn synthetic_frame(kind: SceneKind, size: (usize, usize), seed: u64) -> Result<TrainFrame> {
     let (h, w) = size;
     let spec = match kind {
@@ -80,10 +82,11 @@ pub fn synthetic_frame(kind: SceneKind, size: (usize, usize), seed: u64) -> Resu
     };
     let scene = spec.build(seed)?;
     let frame = scene.render()?;
-    let sparse = match kind {
-        SceneKind::Outdoor => Some(Lidar::hdl64().scan(&scene, Noise::NONE, seed)?),
-        SceneKind::Indoor => None,
+    let lidar = match kind {
+        SceneKind::Outdoor => Lidar::hdl64(),
+        SceneKind::Indoor => Lidar::covering(&spec, 64),
     };
+    let sparse = Some(lidar.scan(&scene, Noise::NONE, seed)?);
     let i = spec.intrinsics;
     Ok(TrainFrame {
         id: format!("{}-{seed}", kind_name(kind)),
@@ -124,8 +127,9 @@ pub fn choose_shots(len: usize, shots: Option<usize>, seed: u64) -> Result<Vec<u
     }
 }
 
-/// A dataset frame as a training frame; it must have ground truth.
-fn dataset_frame(ds: &dyn Dataset, index: usize) -> Result<TrainFrame> {
+/// A dataset frame as a training frame; it must have ground truth. Sparse points beyond
+/// `max_sparse_depth` metres are dropped, with a warning naming the frame.
+fn dataset_frame(ds: &dyn Dataset, index: usize, max_sparse_depth: f32) -> Result<TrainFrame> {
     let s = ds.load(index)?;
     let gt = s.gt.ok_or_else(|| {
         FinetuneError::InvalidArgument(format!(
@@ -134,22 +138,39 @@ fn dataset_frame(ds: &dyn Dataset, index: usize) -> Result<TrainFrame> {
             s.id
         ))
     })?;
+    let sparse = match s.sparse {
+        Some(sp) => {
+            let (kept, far) = drop_far_points(sp, max_sparse_depth)?;
+            if far > 0 {
+                eprintln!(
+                    "warning: {}: frame {}: dropped {far} sparse point(s) beyond \
+                     --max-sparse-depth {max_sparse_depth} m",
+                    ds.name(),
+                    s.id
+                );
+            }
+            Some(kept)
+        }
+        None => None,
+    };
     let rgb: &RgbImage = &s.rgb;
     Ok(TrainFrame {
         id: s.id.clone(),
         rgb: planar_rgb(rgb.width(), rgb.height(), rgb.data())?,
         gt,
-        sparse: s.sparse,
+        sparse,
         intrinsics: s.intrinsics,
     })
 }
 
 /// The training frames: `shots` of the source chosen under `seed` (every frame when `None`),
-/// loaded into memory, with the number of frames the source has.
+/// loaded into memory, with the number of frames the source has. A dataset's sparse points
+/// beyond `max_sparse_depth` metres are dropped (synthetic scans are exact).
 pub fn load_training_set(
     source: &DataSource,
     shots: Option<usize>,
     seed: u64,
+    max_sparse_depth: f32,
 ) -> Result<(Vec<TrainFrame>, usize)> {
     match source {
         DataSource::Synthetic { kind, count, size } => {
@@ -174,7 +195,7 @@ pub fn load_training_set(
             let picked = choose_shots(ds.len(), shots, seed)?;
             let frames = picked
                 .iter()
-                .map(|&i| dataset_frame(ds.as_ref(), i))
+                .map(|&i| dataset_frame(ds.as_ref(), i, max_sparse_depth))
                 .collect::<Result<Vec<_>>>()?;
             Ok((frames, ds.len()))
         }

@@ -1,112 +1,92 @@
 //! The run folder's logs: `loss.csv` (`step,epoch,loss,lr`, one line per optimizer step,
 //! cut back to the checkpoint's step on resume so that it never holds a step twice) and
-//! `loss.png` (the curve, with its step range and loss range written under it).
+//! `loss.png` (the chart: every step's loss, its moving average, the learning-rate steps).
+//!
+//! `loss.csv` is written whole and atomically at every checkpoint and at the end (never
+//! appended to in place), so that the file on disk always matches a checkpoint: a run
+//! stopped between two leaves the log of the last one, and no half line.
 
-use std::fs::{File, OpenOptions};
-use std::io::{LineWriter, Write};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
-use candle_dprompt::tuning::{render_loss_curve, CsvLog, StepReport};
+use candle_dprompt::tuning::{CsvLog, StepReport};
 
 use super::error::{FinetuneError, Result};
-use crate::io::font::{draw_text, GLYPH_H};
-use crate::io::rgb::{write_rgb_png, RgbImage};
+use crate::io::atomic::write_atomic_with;
+use crate::io::plot::write_loss_chart;
 
-/// The CSV log of a run and the losses it holds.
+/// Steps averaged by the loss chart's smoothed curve.
+pub const SMOOTHING_WINDOW: usize = 50;
+
+/// The CSV log of a run, held in memory and saved whole.
 pub struct RunLog {
-    csv: CsvLog<LineWriter<File>>,
-    /// `(step, loss)` of every line, old and new.
-    pub losses: Vec<(u64, f64)>,
+    path: PathBuf,
+    lines: Vec<String>,
+    /// `(step, loss, lr)` of every line, old and new.
+    pub steps: Vec<(u64, f64, f64)>,
 }
 
-fn parse_line(line: &str) -> Option<(u64, f64)> {
+fn parse_line(line: &str) -> Option<(u64, f64, f64)> {
     let mut it = line.split(',');
     let step = it.next()?.trim().parse().ok()?;
     let _epoch = it.next()?;
     let loss = it.next()?.trim().parse().ok()?;
-    Some((step, loss))
+    let lr = it.next()?.trim().parse().ok()?;
+    Some((step, loss, lr))
 }
 
 impl RunLog {
-    /// A fresh log at `path` (`resume_step = None`), or the existing one cut to the lines with
-    /// `step <= resume_step` (a missing file starts a fresh log).
+    /// A fresh log for `path` (`resume_step = None`), or the existing one cut to the lines with
+    /// `step <= resume_step` (a missing file starts a fresh log). Nothing is written until
+    /// [`RunLog::save`].
     pub fn open(path: &Path, resume_step: Option<u64>) -> Result<Self> {
-        let mut kept = Vec::new();
-        let mut losses = Vec::new();
+        let mut lines = Vec::new();
+        let mut steps = Vec::new();
         if let Some(k) = resume_step {
             if let Ok(text) = std::fs::read_to_string(path) {
                 for line in text.lines().skip(1) {
-                    if let Some((step, loss)) = parse_line(line) {
-                        if step <= k {
-                            kept.push(line.to_string());
-                            losses.push((step, loss));
+                    if let Some(parsed) = parse_line(line) {
+                        if parsed.0 <= k {
+                            lines.push(line.to_string());
+                            steps.push(parsed);
                         }
                     }
                 }
             }
         }
-        let file = OpenOptions::new()
-            .create(true)
-            .write(true)
-            .truncate(true)
-            .open(path)
-            .map_err(|e| FinetuneError::io(path, e))?;
-        let mut out = LineWriter::new(file);
-        writeln!(out, "{}", CsvLog::<LineWriter<File>>::HEADER)
-            .and_then(|_| kept.iter().try_for_each(|l| writeln!(out, "{l}")))
-            .and_then(|_| out.flush())
-            .map_err(|e| FinetuneError::io(path, e))?;
         Ok(Self {
-            csv: CsvLog::append(out),
-            losses,
+            path: path.to_path_buf(),
+            lines,
+            steps,
         })
     }
 
-    /// Appends a step.
-    pub fn write(&mut self, r: &StepReport) -> Result<()> {
-        self.csv.write(r)?;
-        self.losses.push((r.step, r.loss));
+    /// Records a step.
+    pub fn write(&mut self, r: &StepReport) {
+        self.lines.push(CsvLog::<Vec<u8>>::line(r));
+        self.steps.push((r.step, r.loss, r.lr));
+    }
+
+    /// Writes the whole log to its file, atomically.
+    pub fn save(&self) -> Result<()> {
+        let path = &self.path;
+        write_atomic_with(path, |w| {
+            use std::io::Write as _;
+            writeln!(w, "{}", CsvLog::<Vec<u8>>::HEADER)
+                .and_then(|_| self.lines.iter().try_for_each(|l| writeln!(w, "{l}")))
+                .map_err(|e| crate::Error::io(path, e))
+        })?;
         Ok(())
     }
 
-    /// Flushes to disk.
-    pub fn flush(self) -> Result<Vec<(u64, f64)>> {
-        self.csv.into_inner()?;
-        Ok(self.losses)
+    /// `(step, loss)` of every step.
+    pub fn losses(&self) -> Vec<(u64, f64)> {
+        self.steps.iter().map(|&(s, l, _)| (s, l)).collect()
     }
 }
 
-/// Writes the loss curve of `losses` to `path`: a 480x240 plot and a caption strip with two
-/// lines of numbers: the step range `first - last`, then `first loss - last loss   min loss`.
-pub fn write_loss_png(path: &Path, losses: &[(u64, f64)]) -> Result<()> {
-    let (w, h) = (480usize, 240usize);
-    let values: Vec<f64> = losses.iter().map(|(_, l)| *l).collect();
-    let mut img = render_loss_curve(&values, w, h)?;
-    let caption_h = 2 * GLYPH_H + 12;
-    img.resize(w * (h + caption_h) * 3, 255);
-    let first = losses.first().copied().unwrap_or((0, f64::NAN));
-    let last = losses.last().copied().unwrap_or((0, f64::NAN));
-    let min = values
-        .iter()
-        .copied()
-        .filter(|v| v.is_finite())
-        .fold(f64::INFINITY, f64::min);
-    // The built-in font has digits, '.', '-', '+', 'e', 'm' only: numbers, no words.
-    let lines = [
-        format!("{} - {}", first.0, last.0),
-        format!("{:.4} - {:.4}   {:.4}", first.1, last.1, min),
-    ];
-    for (i, text) in lines.iter().enumerate() {
-        let y0 = h + 4 + i * (GLYPH_H + 4);
-        draw_text(text, 6, y0, 1, |x, y| {
-            if x < w && y < h + caption_h {
-                let p = (y * w + x) * 3;
-                img[p..p + 3].copy_from_slice(&[0, 0, 0]);
-            }
-        });
-    }
-    let rgb = RgbImage::new(w, h + caption_h, img)?;
-    Ok(write_rgb_png(path, &rgb)?)
+/// Writes the loss chart of `steps` (`(step, loss, lr)`) to `path`.
+pub fn write_loss_png(path: &Path, title: &str, steps: &[(u64, f64, f64)]) -> Result<()> {
+    write_loss_chart(path, title, steps, SMOOTHING_WINDOW).map_err(FinetuneError::from)
 }
 
 #[cfg(test)]
@@ -124,16 +104,28 @@ mod tests {
                 epoch: 0,
                 loss: step as f64,
                 lr: 1e-3,
-            })?;
+            });
+            if step == 3 {
+                log.save()?;
+            }
         }
-        assert_eq!(log.flush()?.len(), 4);
+        // Saved at step 3 only: the file holds three steps, whole.
+        let text = std::fs::read_to_string(&path).map_err(|e| FinetuneError::io(&path, e))?;
+        assert_eq!(text.lines().count(), 4, "{text}");
+        log.save()?;
         let log = RunLog::open(&path, Some(2))?;
-        assert_eq!(log.losses, vec![(1, 1.0), (2, 2.0)]);
-        log.flush()?;
+        assert_eq!(log.losses(), vec![(1, 1.0), (2, 2.0)]);
+        assert_eq!(log.steps[1], (2, 2.0, 1e-3));
+        log.save()?;
         let text = std::fs::read_to_string(&path).map_err(|e| FinetuneError::io(&path, e))?;
         assert_eq!(text.lines().count(), 3, "{text}");
+        assert!(text.starts_with("step,epoch,loss,lr\n"));
         let png = dir.path().join("loss.png");
-        write_loss_png(&png, &[(1, 2.0), (2, 1.0), (3, 0.5)])?;
+        write_loss_png(
+            &png,
+            "loss",
+            &[(1, 2.0, 1e-3), (2, 1.0, 1e-3), (3, 0.5, 1e-4)],
+        )?;
         assert!(png.exists());
         Ok(())
     }

@@ -127,7 +127,13 @@ pub fn run_with(
             "--sp-max must be >= 1".into(),
         ));
     }
-    let (frames, source_frames) = load_training_set(&source, args.shots, args.seed)?;
+    let (frames, source_frames) = load_training_set(
+        &source,
+        args.shots,
+        args.seed,
+        args.max_sparse_depth
+            .unwrap_or(args.preset.max_sparse_depth()),
+    )?;
     let plan = StepPlan::new(
         frames.len(),
         args.batch,
@@ -216,19 +222,27 @@ pub fn run_with(
                 loss: r.loss,
             });
         }
-        log.write(&r)?;
+        log.write(&r);
         bar.set_message(format!("epoch {} loss {:.4}", r.epoch, r.loss));
         bar.inc(1);
         if r.step % every == 0 || r.step == total {
             let path = checkpoint_path(&run_dir, r.step);
             trainer.save_checkpoint(&varmap, &path, SaveWeights::All)?;
+            log.save()?;
             checkpoints.push(path);
         }
     }
     bar.finish_and_clear();
-    let losses = log.flush()?;
-    if !losses.is_empty() {
-        write_loss_png(&png, &losses)?;
+    log.save()?;
+    let losses = log.losses();
+    if !log.steps.is_empty() {
+        let title = format!(
+            "dprompt finetune: {} preset, {} steps, seed {}",
+            args.preset.name(),
+            log.steps.len(),
+            args.seed
+        );
+        write_loss_png(&png, &title, &log.steps)?;
     }
     let dtype = match args.save_dtype {
         SaveDtype::F32 => DType::F32,

@@ -3,7 +3,7 @@
 //! calibration ([`calib`]); RGB ([`rgb`]); resampling to the model's sizes ([`resize`]);
 //! depth visualisation ([`colorize`] with [`colormap`] and the legend [`font`]) and point
 //! clouds ([`ply`]); writing a file whole or not at all ([`atomic`]); outputs that never
-//! overwrite inputs ([`clash`]).
+//! overwrite inputs ([`clash`]); charts with axes and legends ([`plot`]).
 
 pub mod atomic;
 pub mod calib;
@@ -15,6 +15,7 @@ pub mod decode;
 pub mod depth_png;
 pub mod font;
 pub mod npy;
+pub mod plot;
 pub mod ply;
 pub mod resize;
 pub mod rgb;
