@@ -6,7 +6,8 @@
 //! that needs weights exits with status 2 when `--weights` is missing (see
 //! `dprompt_tools::predictor`); other errors exit with status 1. `finetune` trains (few-shot
 //! adaptation, or the tiny preset from scratch on synthetic scenes); `demo` runs the
-//! committed tiny weights on a synthetic scene they never saw.
+//! committed tiny weights on a synthetic scene they never saw (`--sweep`: on every sensor
+//! pattern over N of them).
 
 mod bench;
 
@@ -37,7 +38,8 @@ enum Command {
     /// from scratch on synthetic scenes; checkpoints, loss.csv, loss.png, final weights.
     Finetune(Box<dprompt_tools::finetune::FinetuneArgs>),
     /// Run the tiny model on a synthetic scene it never trained on: a picture (RGB | sparse |
-    /// prediction | error) and the metrics of nearest fill, aligned foundation and the model.
+    /// prediction | error) and the metrics of nearest fill, aligned foundation and the model;
+    /// with --sweep, every sensor pattern on N held-out scenes (table, sweep.csv, sweep.png).
     /// Default weights: weights/tiny.safetensors (current folder, else the source tree).
     Demo(dprompt_tools::demo::DemoArgs),
 }

@@ -7,6 +7,10 @@ use super::ApiError;
 use crate::frame::DepthMap;
 use crate::{Error, Result};
 
+/// The largest depth PNG [`SparseDepth::from_png16`] decodes, width x height: 50 megapixels,
+/// the `dprompt` CLI's default `--max-pixels` (well above any depth sensor's frame).
+pub const MAX_PNG16_PIXELS: u64 = 50_000_000;
+
 /// Sparse depth in metres on the frame's pixel grid (0 = no measurement): every value finite
 /// and >= 0, at least one > 0.
 #[derive(Debug, Clone, PartialEq)]
@@ -84,23 +88,52 @@ impl SparseDepth {
 
     /// Reads a 16-bit grey PNG (KITTI's `velodyne_raw` or `groundtruth` format) and divides by
     /// `units_per_metre`. An 8-bit or RGB file is refused ([`ApiError::Image`]), since its
-    /// values cannot be depth in those units.
+    /// values cannot be depth in those units; so is a file over [`MAX_PNG16_PIXELS`] (read
+    /// from the header, before any pixel is decoded) and a truncated or corrupt one.
     pub fn from_png16(path: &Path, units_per_metre: f32) -> std::result::Result<Self, ApiError> {
-        let img = image::open(path).map_err(|e| ApiError::Image {
+        Self::from_png16_within(path, units_per_metre, MAX_PNG16_PIXELS)
+    }
+
+    /// [`Self::from_png16`] with another pixel budget (width x height).
+    pub fn from_png16_within(
+        path: &Path,
+        units_per_metre: f32,
+        max_pixels: u64,
+    ) -> std::result::Result<Self, ApiError> {
+        use image::ImageDecoder as _;
+        let bad = |what: String| ApiError::Image {
             path: path.to_path_buf(),
-            what: e.to_string(),
-        })?;
-        let image::DynamicImage::ImageLuma16(buf) = img else {
-            return Err(ApiError::Image {
-                path: path.to_path_buf(),
-                what: format!("expected a 16-bit grey PNG, got {:?}", img.color()),
-            });
+            what,
         };
-        let (w, h) = buf.dimensions();
+        let file = std::fs::File::open(path).map_err(|e| bad(e.to_string()))?;
+        let decoder = image::codecs::png::PngDecoder::new(std::io::BufReader::new(file))
+            .map_err(|e| bad(e.to_string()))?;
+        let (w, h) = decoder.dimensions();
+        let pixels = u64::from(w) * u64::from(h);
+        if pixels > max_pixels {
+            return Err(bad(format!(
+                "{w}x{h} (W x H) is {pixels} pixels, over the budget of {max_pixels}"
+            )));
+        }
+        if decoder.color_type() != image::ColorType::L16 {
+            return Err(bad(format!(
+                "expected a 16-bit grey PNG, got {:?}",
+                decoder.color_type()
+            )));
+        }
+        let mut bytes = vec![0u8; decoder.total_bytes() as usize];
+        decoder
+            .read_image(&mut bytes)
+            .map_err(|e| bad(format!("truncated or corrupt: {e}")))?;
+        // The decoder writes 16-bit samples in native byte order.
+        let raw: Vec<u16> = bytes
+            .chunks_exact(2)
+            .map(|b| u16::from_ne_bytes([b[0], b[1]]))
+            .collect();
         Ok(Self::from_u16(
             w as usize,
             h as usize,
-            buf.as_raw(),
+            &raw,
             units_per_metre,
         )?)
     }
@@ -160,5 +193,36 @@ mod tests {
         ));
         let k = SparseDepth::from_u16(2, 1, &[0, 512], 256.0).unwrap();
         assert_eq!(k.map().get(1, 0), Some(2.0));
+    }
+
+    #[test]
+    fn png16_is_read_within_its_budget_and_strictly() {
+        let dir = std::env::temp_dir().join(format!("dprompt-png16-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("d.png");
+        let img = image::ImageBuffer::<image::Luma<u16>, Vec<u16>>::from_fn(40, 30, |x, y| {
+            image::Luma([if (x + y) % 7 == 0 { 1000 + x as u16 } else { 0 }])
+        });
+        img.save(&path).unwrap();
+        let s = SparseDepth::from_png16(&path, 1000.0).unwrap();
+        assert_eq!((s.width(), s.height()), (40, 30));
+        assert_eq!(s.map().get(0, 0), Some(1.0));
+        assert_eq!(s.map().get(7, 0), Some(1.007));
+        // Over the budget: refused from the header, naming the size.
+        let err = SparseDepth::from_png16_within(&path, 1000.0, 1199).unwrap_err();
+        assert!(err.to_string().contains("40x30"), "{err}");
+        // Cut short: an error, not a map with a zero tail.
+        let bytes = std::fs::read(&path).unwrap();
+        let cut = dir.join("cut.png");
+        std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+        assert!(SparseDepth::from_png16(&cut, 1000.0).is_err());
+        // 8-bit grey is not depth in these units.
+        let grey = dir.join("g.png");
+        image::GrayImage::from_pixel(4, 4, image::Luma([9]))
+            .save(&grey)
+            .unwrap();
+        let err = SparseDepth::from_png16(&grey, 1000.0).unwrap_err();
+        assert!(err.to_string().contains("16-bit"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

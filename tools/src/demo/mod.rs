@@ -64,7 +64,7 @@ pub struct DemoArgs {
     /// Scenes of the sweep (seeds 1000000 + --seed on).
     #[arg(long, default_value_t = 10, requires = "sweep")]
     pub scenes: usize,
-    /// Output folder (the picture is demo.png there).
+    /// Output folder (demo.png there; with --sweep, sweep.csv and sweep.png).
     #[arg(long, default_value = "demo-out")]
     pub out: PathBuf,
 }

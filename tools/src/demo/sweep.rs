@@ -121,6 +121,8 @@ impl SweepReport {
             self.weights.display()
         );
         s += "means over the scenes; RMSE and MAE in metres\n";
+        s += "foundation + lsq: the model's D0, the foundation's depth fitted to the input \
+              (with >= 16 points; raw below, as the reference)\n";
         s += &format!("{:<15} {:>7} |", "input", "pixels");
         for name in METHOD_NAMES {
             s += &format!(" {:^26} |", name);
