@@ -102,7 +102,7 @@ pub fn depth_camera<R: RngCore + ?Sized>(
     let mut keep: Vec<bool> = src
         .iter()
         .zip(luma)
-        .map(|(&z, &l)| z > MIN_SAMPLE_DEPTH && l >= DARK_LUMA && l <= SHINY_LUMA)
+        .map(|(&z, l)| z > MIN_SAMPLE_DEPTH && (DARK_LUMA..=SHINY_LUMA).contains(l))
         .collect();
     // The far side of every depth step loses its return.
     for y in 0..h {
