@@ -160,15 +160,27 @@ pub fn depth_camera<R: RngCore + ?Sized>(
     DepthMap::new(w, h, data)
 }
 
+/// How a low-resolution map is registered to the image (as the ARKit reader's two ways).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LowResRegistration {
+    /// Each block's value fills the block: a dense, blocky map.
+    Upsampled,
+    /// Each block's value at the block's centre pixel: one point per low-resolution sample,
+    /// nothing invented.
+    Scattered,
+}
+
 /// A low-resolution prior: the mean valid depth of each `factor` x `factor` block (blocks
-/// with fewer than half their pixels valid are holes), upsampled back by nearest neighbour,
-/// each block's value scaled by `1 + relative_noise * N(0, 1)`. `factor` 8 is a phone LiDAR
-/// beside its camera. Errors: `factor` 0 or larger than the map, a negative or non-finite
-/// noise ([`Error::InvalidConfig`]), a source with no measurement ([`Error::NoSparsePoints`]).
+/// with fewer than half their pixels valid are holes), each block's value scaled by
+/// `1 + relative_noise * N(0, 1)`, registered to the image as `registration` says. `factor`
+/// 8 is a phone LiDAR beside its camera. Errors: `factor` 0 or larger than the map, a
+/// negative or non-finite noise ([`Error::InvalidConfig`]), a source with no measurement
+/// ([`Error::NoSparsePoints`]).
 pub fn low_resolution<R: RngCore + ?Sized>(
     depth: &DepthMap,
     factor: usize,
     relative_noise: f64,
+    registration: LowResRegistration,
     rng: &mut R,
 ) -> Result<DepthMap> {
     let (w, h) = (depth.width(), depth.height());
@@ -205,8 +217,16 @@ pub fn low_resolution<R: RngCore + ?Sized>(
                 continue;
             }
             let v = (sum / n as f64 * noise).max(0.0) as f32;
-            for y in ys.clone() {
-                out[y * w + xs.start..y * w + xs.end].fill(v);
+            match registration {
+                LowResRegistration::Upsampled => {
+                    for y in ys.clone() {
+                        out[y * w + xs.start..y * w + xs.end].fill(v);
+                    }
+                }
+                LowResRegistration::Scattered => {
+                    let (cy, cx) = ((ys.start + ys.end) / 2, (xs.start + xs.end) / 2);
+                    out[cy * w + cx] = v;
+                }
             }
         }
     }
@@ -218,6 +238,8 @@ mod tests {
     use super::*;
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
+
+    const UP: LowResRegistration = LowResRegistration::Upsampled;
 
     /// 48x32: a wall at 4 m with a box at 2 m in columns 10..20, rows 8..24; luminance 0.5
     /// except a dark patch (rows 0..4, columns 40..48) and a bright one (rows 28..32, 0..6).
@@ -296,7 +318,7 @@ mod tests {
     #[test]
     fn low_resolution_averages_blocks_and_upsamples() -> Result<()> {
         let (d, _) = scene();
-        let out = low_resolution(&d, 8, 0.0, &mut ChaCha8Rng::seed_from_u64(0))?;
+        let out = low_resolution(&d, 8, 0.0, UP, &mut ChaCha8Rng::seed_from_u64(0))?;
         let (w, o) = (48, out.data());
         // Block (x 8..16, y 8..16): columns 10..16 are the box (2 m), 8..10 the wall (4 m).
         let mean = (2.0 * 4.0 + 6.0 * 2.0) / 8.0;
@@ -307,6 +329,17 @@ mod tests {
         }
         assert_eq!(o[0], 4.0);
         assert_eq!(out.num_valid(), 48 * 32);
+        // Scattered: the same values, one per block at its centre pixel.
+        let sc = low_resolution(
+            &d,
+            8,
+            0.0,
+            LowResRegistration::Scattered,
+            &mut ChaCha8Rng::seed_from_u64(0),
+        )?;
+        assert_eq!(sc.num_valid(), 6 * 4);
+        assert!((sc.data()[12 * w + 12] - mean).abs() < 1e-5);
+        assert_eq!(sc.data()[4 * w + 4], 4.0);
         // A block with fewer than half its pixels valid is a hole.
         let mut data = d.into_data();
         data[..8].fill(0.0);
@@ -314,7 +347,7 @@ mod tests {
             data[y * w..y * w + 8].fill(0.0);
         }
         let holed = DepthMap::new(48, 32, data)?;
-        let out = low_resolution(&holed, 8, 0.0, &mut ChaCha8Rng::seed_from_u64(0))?;
+        let out = low_resolution(&holed, 8, 0.0, UP, &mut ChaCha8Rng::seed_from_u64(0))?;
         assert_eq!(out.data()[0], 0.0);
         assert_eq!(out.data()[8], 4.0);
         Ok(())
@@ -348,16 +381,16 @@ mod tests {
             Err(Error::ShapeMismatch { .. })
         ));
         assert!(matches!(
-            low_resolution(&d, 0, 0.0, &mut rng),
+            low_resolution(&d, 0, 0.0, UP, &mut rng),
             Err(Error::InvalidConfig(_))
         ));
         assert!(matches!(
-            low_resolution(&d, 33, 0.0, &mut rng),
+            low_resolution(&d, 33, 0.0, UP, &mut rng),
             Err(Error::InvalidConfig(_))
         ));
         let empty = DepthMap::zeros(48, 32).expect("valid map");
         assert!(matches!(
-            low_resolution(&empty, 8, 0.0, &mut rng),
+            low_resolution(&empty, 8, 0.0, UP, &mut rng),
             Err(Error::NoSparsePoints(_))
         ));
     }

@@ -6,7 +6,7 @@
 //! random points, a subset of the frame's own LiDAR scan, a grid, a depth camera with holes,
 //! a low-resolution prior. [`SensorMix::draw`] picks a pattern and its density at random.
 
-use super::dense::{depth_camera, low_resolution, DepthCamera};
+use super::dense::{depth_camera, low_resolution, DepthCamera, LowResRegistration};
 use super::lidar::{lidar_lines_with, LineRule, LIDAR_LINES};
 use super::points::{grid, random_points_with_rng, uniform_below};
 use crate::frame::{DepthMap, Intrinsics};
@@ -38,8 +38,13 @@ pub enum SensorPattern {
     Grid { rows: usize, cols: usize },
     /// A Kinect-like dense map with holes and noise.
     DepthCamera(DepthCamera),
-    /// Block means over `factor` x `factor`, upsampled (a phone LiDAR), with per-block noise.
-    LowResolution { factor: usize, relative_noise: f64 },
+    /// Block means over `factor` x `factor` (a phone LiDAR), with per-block noise, upsampled
+    /// to a dense map or scattered one point per block.
+    LowResolution {
+        factor: usize,
+        relative_noise: f64,
+        registration: LowResRegistration,
+    },
 }
 
 impl SensorPattern {
@@ -84,7 +89,8 @@ impl SensorPattern {
             SensorPattern::LowResolution {
                 factor,
                 relative_noise,
-            } => low_resolution(src.depth, factor, relative_noise, rng),
+                registration,
+            } => low_resolution(src.depth, factor, relative_noise, registration, rng),
         }
     }
 }
@@ -103,7 +109,8 @@ pub struct SensorMix {
     pub grid: u32,
     /// A depth camera with 55 to 95 % of the pixels valid, 1 % noise.
     pub depth_camera: u32,
-    /// A low-resolution prior of factor 4, 8 or 16, 1 % noise.
+    /// A low-resolution prior of factor 4, 8 or 16, 1 % noise, upsampled (the scattered form
+    /// is a grid of block means, which the grid and point draws already cover).
     pub low_resolution: u32,
 }
 
@@ -194,6 +201,7 @@ impl SensorMix {
             _ => SensorPattern::LowResolution {
                 factor: (4 << uniform_below(rng, 3)).min(width.min(height)),
                 relative_noise: 0.01,
+                registration: LowResRegistration::Upsampled,
             },
         })
     }

@@ -25,7 +25,9 @@ mod mixture;
 mod points;
 
 pub use augment::{Augmented, SparsePattern, SparsityAugment};
-pub use dense::{depth_camera, low_resolution, DepthCamera, DARK_LUMA, EDGE_STEP, SHINY_LUMA};
+pub use dense::{
+    depth_camera, low_resolution, DepthCamera, LowResRegistration, DARK_LUMA, EDGE_STEP, SHINY_LUMA,
+};
 pub use lidar::{
     lidar_line_labels, lidar_lines, lidar_lines_with, LinePoint, LineRule, LIDAR_LINES,
     MAX_LINE_LABEL, PITCH_INTERVALS,

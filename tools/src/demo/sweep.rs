@@ -9,7 +9,9 @@ use candle_core::Device;
 use candle_dprompt::baseline::nearest_fill;
 use candle_dprompt::frame::DepthMap;
 use candle_dprompt::model::DepthPrompting;
-use candle_dprompt::sampling::{planar_luma, DepthCamera, PatternSource, SensorPattern};
+use candle_dprompt::sampling::{
+    planar_luma, DepthCamera, LowResRegistration, PatternSource, SensorPattern,
+};
 use candle_dprompt::synthetic::SceneKind;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -29,7 +31,9 @@ pub struct Setting {
 }
 
 /// The sweep's settings: random points 500 to 1, scans of 64 to 4 lines, a grid of about 100
-/// points, a depth camera with holes (75 % of the pixels, 1 % noise), a 1/8 resolution prior.
+/// points, a depth camera with holes (75 % of the pixels, 1 % noise), a 1/8 resolution prior
+/// upsampled to a dense map and scattered one point per block (the ARKit reader's two
+/// registrations).
 pub fn settings() -> Vec<Setting> {
     let mut out: Vec<Setting> = [500, 200, 100, 32, 8, 4, 1]
         .into_iter()
@@ -50,13 +54,19 @@ pub fn settings() -> Vec<Setting> {
         label: "depth camera".into(),
         pattern: SensorPattern::DepthCamera(DepthCamera::typical()),
     });
-    out.push(Setting {
-        label: "1/8 resolution".into(),
-        pattern: SensorPattern::LowResolution {
-            factor: 8,
-            relative_noise: 0.01,
-        },
-    });
+    for (label, registration) in [
+        ("1/8 res, dense", LowResRegistration::Upsampled),
+        ("1/8 res, points", LowResRegistration::Scattered),
+    ] {
+        out.push(Setting {
+            label: label.into(),
+            pattern: SensorPattern::LowResolution {
+                factor: 8,
+                relative_noise: 0.01,
+                registration,
+            },
+        });
+    }
     out
 }
 
@@ -372,7 +382,7 @@ mod tests {
     #[test]
     fn the_settings_cover_every_family_once_per_density() {
         let s = settings();
-        assert_eq!(s.len(), 15);
+        assert_eq!(s.len(), 16);
         let labels: Vec<&str> = s.iter().map(|x| x.label.as_str()).collect();
         let mut dedup = labels.clone();
         dedup.sort_unstable();
