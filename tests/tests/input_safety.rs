@@ -968,6 +968,22 @@ fn sparse_points_beyond_the_presets_range_are_dropped_and_counted() {
     );
 }
 
+/// `dprompt eval --quiet --dataset folder --root ROOT --methods nearest EXTRA...`.
+fn eval_nearest(root: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec![
+        "eval",
+        "--quiet",
+        "--dataset",
+        "folder",
+        "--root",
+        s(root),
+        "--methods",
+        "nearest",
+    ];
+    args.extend_from_slice(extra);
+    run(&args)
+}
+
 #[test]
 fn eval_on_error_stops_by_default_and_skip_lists_the_frame() {
     let dir = tempfile::tempdir().expect("tmp");
@@ -989,22 +1005,9 @@ fn eval_on_error_stops_by_default_and_skip_lists_the_frame() {
     let bytes = read(&bad);
     std::fs::write(&bad, &bytes[..bytes.len() / 2]).expect("truncate");
     let eval = |out: &Path, extra: &[&str]| {
-        let mut args = vec![
-            "eval",
-            "--quiet",
-            "--dataset",
-            "folder",
-            "--root",
-            s(&root),
-            "--methods",
-            "nearest",
-            "--samples",
-            "50",
-            "--out",
-            s(out),
-        ];
+        let mut args = vec!["--samples", "50", "--out", s(out)];
         args.extend_from_slice(extra);
-        run(&args)
+        eval_nearest(&root, &args)
     };
     let out = dir.path().join("stop");
     let o = eval(&out, &[]);
@@ -1065,20 +1068,7 @@ fn eval_drops_shipped_sparse_points_beyond_the_range_with_a_warning() {
     }
     let sparse = DepthMap::new(w, h, sparse).expect("sparse");
     write_depth_png(&root.join("sparse/0000.png"), &sparse, 1000.0).expect("sparse png");
-    let eval = |extra: &[&str]| {
-        let mut args = vec![
-            "eval",
-            "--quiet",
-            "--dataset",
-            "folder",
-            "--root",
-            s(&root),
-            "--methods",
-            "nearest",
-        ];
-        args.extend_from_slice(extra);
-        run(&args)
-    };
+    let eval = |extra: &[&str]| eval_nearest(&root, extra);
     let o = eval(&[]);
     let (stdout, err) = (text(&o.stdout), text(&o.stderr));
     assert!(o.status.success(), "{err}");

@@ -6,7 +6,7 @@
 use std::path::Path;
 use std::sync::Once;
 
-use plotters::coord::Shift;
+use plotters::coord::{CoordTranslate, Shift};
 use plotters::prelude::*;
 use plotters::style::{register_font, FontStyle};
 
@@ -177,16 +177,25 @@ fn draw_panel(
             .map_err(err)?;
     }
     if legend {
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font((FONT, 12))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        draw_legend(&mut chart, what)?;
     }
     Ok(())
+}
+
+/// The series' legend, framed, at the chart's top right.
+fn draw_legend<'a, DB, CT>(chart: &mut ChartContext<'a, DB, CT>, what: &str) -> Result<()>
+where
+    DB: DrawingBackend + 'a,
+    CT: CoordTranslate,
+{
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .label_font((FONT, 12))
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .draw()
+        .map_err(|e| plot_error(what, e))
 }
 
 /// `0.0012`, `0.05`, `3`, `120`: a tick label short enough for a log axis.
@@ -291,14 +300,7 @@ pub fn render_loss_chart(
                 )))
                 .map_err(err)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::UpperRight)
-            .label_font((FONT, 12))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        draw_legend(&mut chart, title)?;
         if let Some(&(_, _, lr0)) = steps.first() {
             root.draw(&Text::new(
                 format!("start lr {lr0:.1e}"),
