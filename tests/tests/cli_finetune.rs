@@ -393,9 +393,12 @@ fn sparsity_lines_draws_random_line_counts_of_the_frames_own_scan() {
         assert!(points >= 1.0, "step {step}: no sparse point");
     }
 
-    // Rooms have no scan: a clear error, not a silent fallback to points.
-    let rooms = [synthetic_frame(SceneKind::Indoor, (64, 96), 1).expect("room")];
-    let err = micro_batch(&rooms, &[0], &recipe, 0, 0, &dev).expect_err("no scan");
+    // Rooms carry their covering scan; a frame without one (a dataset that ships none) is a
+    // clear error, not a silent fallback to points.
+    let mut room = synthetic_frame(SceneKind::Indoor, (64, 96), 1).expect("room");
+    assert!(room.sparse.as_ref().is_some_and(|s| s.num_valid() > 0));
+    room.sparse = None;
+    let err = micro_batch(&[room], &[0], &recipe, 0, 0, &dev).expect_err("no scan");
     assert!(err.to_string().contains("no LiDAR scan"), "{err}");
 }
 

@@ -55,8 +55,8 @@ pub fn settings() -> Vec<Setting> {
         pattern: SensorPattern::DepthCamera(DepthCamera::typical()),
     });
     for (label, registration) in [
-        ("1/8 res, dense", LowResRegistration::Upsampled),
-        ("1/8 res, points", LowResRegistration::Scattered),
+        ("1/8 res (dense)", LowResRegistration::Upsampled),
+        ("1/8 res (points)", LowResRegistration::Scattered),
     ] {
         out.push(Setting {
             label: label.into(),
@@ -133,18 +133,18 @@ impl SweepReport {
         s += "means over the scenes; RMSE and MAE in metres\n";
         s += "foundation + lsq: the model's D0, the foundation's depth fitted to the input \
               (with >= 16 points; raw below, as the reference)\n";
-        s += &format!("{:<15} {:>7} |", "input", "pixels");
+        s += &format!("{:<16} {:>7} |", "input", "pixels");
         for name in METHOD_NAMES {
             s += &format!(" {:^26} |", name);
         }
         s += " best\n";
-        s += &format!("{:<15} {:>7} |", "", "");
+        s += &format!("{:<16} {:>7} |", "", "");
         for _ in METHOD_NAMES {
             s += &format!(" {:>8} {:>8} {:>8} |", "RMSE", "MAE", "delta1");
         }
         s += "\n";
         for r in &self.rows {
-            s += &format!("{:<15} {:>6.2}% |", r.setting.label, 100.0 * r.density);
+            s += &format!("{:<16} {:>6.2}% |", r.setting.label, 100.0 * r.density);
             for m in &r.methods {
                 s += &format!(" {:>8.4} {:>8.4} {:>8.4} |", m.rmse, m.mae, m.delta1);
             }
@@ -166,10 +166,10 @@ impl SweepReport {
             for m in &r.methods {
                 s += &format!(
                     "{},{},{:.6},{},{:.6},{:.6},{:.6},{:.6},{}\n",
-                    r.setting.pattern.family(),
-                    r.setting.label,
+                    csv_field(r.setting.pattern.family()),
+                    csv_field(&r.setting.label),
                     r.density,
-                    m.name,
+                    csv_field(m.name),
                     m.rmse,
                     m.mae,
                     m.delta1,
@@ -179,6 +179,16 @@ impl SweepReport {
             }
         }
         s
+    }
+}
+
+/// `text` as one CSV field: quoted (inner quotes doubled) when it holds a comma, a quote or a
+/// line break.
+fn csv_field(text: &str) -> String {
+    if text.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", text.replace('"', "\"\""))
+    } else {
+        text.to_string()
     }
 }
 
@@ -380,6 +390,13 @@ mod tests {
     }
 
     #[test]
+    fn csv_fields_with_commas_are_quoted() {
+        assert_eq!(csv_field("4 lines"), "4 lines");
+        assert_eq!(csv_field("a, b"), "\"a, b\"");
+        assert_eq!(csv_field("say \"x\""), "\"say \"\"x\"\"\"");
+    }
+
+    #[test]
     fn the_settings_cover_every_family_once_per_density() {
         let s = settings();
         assert_eq!(s.len(), 16);
@@ -388,6 +405,11 @@ mod tests {
         dedup.sort_unstable();
         dedup.dedup();
         assert_eq!(dedup.len(), labels.len(), "{labels:?}");
+        // Labels are table cells and CSV fields: no comma, no column wider than the table's.
+        assert!(
+            labels.iter().all(|l| !l.contains(',') && l.len() <= 16),
+            "{labels:?}"
+        );
         for f in ["points", "lines", "grid", "depth camera", "low resolution"] {
             assert!(s.iter().any(|x| x.pattern.family() == f), "{f}");
         }
