@@ -23,9 +23,91 @@ fn npy_err(path: &Path, message: impl Into<String>) -> Error {
     }
 }
 
+/// The longest `.npy` header read, bytes: NumPy's own limit (`max_header_size`, 10000 since
+/// NumPy 1.24, for the same reason: parsing a Python literal of untrusted length is slow).
+pub const MAX_NPY_HEADER: usize = 10_000;
+/// The deepest bracket nesting a header may have (a plain array's header has 2: the dict and
+/// its shape tuple). The header parser backtracks: deeply nested input took minutes.
+pub const MAX_NPY_HEADER_NESTING: usize = 4;
+
+/// Checks the preamble and header of an `.npy` file before the header parser sees it: the
+/// magic, a version 1 to 3, a header of at most [`MAX_NPY_HEADER`] bytes within the file,
+/// printable ASCII, brackets nested at most [`MAX_NPY_HEADER_NESTING`] deep.
+fn check_npy_header(path: &Path) -> Result<()> {
+    use std::io::Read as _;
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut head = Vec::with_capacity(12);
+    file.take(12)
+        .read_to_end(&mut head)
+        .map_err(|e| Error::io(path, e))?;
+    if head.len() < 10 || &head[..6] != b"\x93NUMPY" {
+        return Err(npy_err(path, "not a .npy file (no \\x93NUMPY magic)"));
+    }
+    let (len, start) = match head[6] {
+        1 => (usize::from(u16::from_le_bytes([head[8], head[9]])), 10),
+        2 | 3 if head.len() == 12 => (
+            u32::from_le_bytes([head[8], head[9], head[10], head[11]]) as usize,
+            12,
+        ),
+        v => {
+            return Err(npy_err(
+                path,
+                format!("unsupported .npy version {v} (1, 2 and 3 are read)"),
+            ))
+        }
+    };
+    if len > MAX_NPY_HEADER {
+        return Err(npy_err(
+            path,
+            format!("header of {len} bytes, over the {MAX_NPY_HEADER} NumPy itself reads"),
+        ));
+    }
+    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let mut header = Vec::with_capacity(start + len);
+    file.take((start + len) as u64)
+        .read_to_end(&mut header)
+        .map_err(|e| Error::io(path, e))?;
+    if header.len() < start + len {
+        return Err(npy_err(path, "the file ends inside its header"));
+    }
+    let header = &header[start..];
+    if let Some(b) = header
+        .iter()
+        .find(|&&b| !(b == b'\n' || (b' '..=b'~').contains(&b)))
+    {
+        return Err(npy_err(
+            path,
+            format!("the header holds byte {b:#04x}, not printable ASCII"),
+        ));
+    }
+    let mut depth = 0usize;
+    for &b in header {
+        match b {
+            b'(' | b'[' | b'{' => {
+                depth += 1;
+                if depth > MAX_NPY_HEADER_NESTING {
+                    return Err(npy_err(
+                        path,
+                        format!(
+                            "the header nests brackets deeper than {MAX_NPY_HEADER_NESTING} \
+                             (a plain array's has 2)"
+                        ),
+                    ));
+                }
+            }
+            b')' | b']' | b'}' => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+    }
+    Ok(())
+}
+
 /// Reads a float32 or float64 `.npy` (f64 is rounded to f32). Other dtypes (integers,
-/// structured, object arrays) are an [`Error::Npy`] naming the dtype.
+/// structured, object arrays) are an [`Error::Npy`] naming the dtype; so is a header longer
+/// than [`MAX_NPY_HEADER`] or nested deeper than [`MAX_NPY_HEADER_NESTING`], refused before
+/// it is parsed.
 pub fn read_npy(path: &Path) -> Result<NpyArray> {
+    check_npy_header(path)?;
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
     let npy = npyz::NpyFile::new(BufReader::new(file))
         .map_err(|e| npy_err(path, format!("not a readable .npy file: {e}")))?;
@@ -186,5 +268,58 @@ mod tests {
             fortran_to_c(&[2, 3], &f),
             vec![0.0, 1.0, 2.0, 3.0, 4.0, 5.0]
         );
+    }
+
+    /// A version-1 `.npy` with `header` (padded with spaces and a newline) and `data`.
+    fn npy_bytes(header: &str, data: &[u8]) -> Vec<u8> {
+        let mut h = header.as_bytes().to_vec();
+        while (10 + h.len() + 1) % 64 != 0 {
+            h.push(b' ');
+        }
+        h.push(b'\n');
+        let mut out = b"\x93NUMPY\x01\x00".to_vec();
+        out.extend_from_slice(&(h.len() as u16).to_le_bytes());
+        out.extend_from_slice(&h);
+        out.extend_from_slice(data);
+        out
+    }
+
+    #[test]
+    fn headers_are_bounded_before_they_are_parsed() {
+        let dir = tempfile::tempdir().expect("tmp");
+        let path = dir.path().join("a.npy");
+        let read = |bytes: &[u8]| {
+            std::fs::write(&path, bytes).expect("write");
+            read_npy(&path)
+        };
+        let plain = "{'descr': '<f4', 'fortran_order': False, 'shape': (1, 2), }";
+        let ok = read(&npy_bytes(plain, &[0, 0, 128, 63, 0, 0, 0, 64])).expect("plain");
+        assert_eq!(
+            (ok.shape.clone(), ok.data.clone()),
+            (vec![1, 2], vec![1.0, 2.0])
+        );
+        // Deep nesting: refused at once, naming the limit (it took the parser minutes).
+        let deep = format!("{{'descr': {}'<f4'{}}}", "(".repeat(60), ")".repeat(60));
+        let err = read(&npy_bytes(&deep, &[])).expect_err("deep").to_string();
+        assert!(err.contains("nests brackets deeper than 4"), "{err}");
+        // Longer than NumPy's 10000 bytes (version 2, u32 length).
+        let mut long = b"\x93NUMPY\x02\x00".to_vec();
+        long.extend_from_slice(&20_000u32.to_le_bytes());
+        long.extend(std::iter::repeat_n(b' ', 20_000));
+        let err = read(&long).expect_err("long").to_string();
+        assert!(err.contains("header of 20000 bytes"), "{err}");
+        // Not ASCII, cut inside the header, no magic, an unknown version.
+        let err = read(&npy_bytes("{'descr': '\u{e9}'}", &[]))
+            .expect_err("utf8")
+            .to_string();
+        assert!(err.contains("not printable ASCII"), "{err}");
+        let cut = npy_bytes(plain, &[]);
+        let err = read(&cut[..40]).expect_err("cut").to_string();
+        assert!(err.contains("ends inside its header"), "{err}");
+        assert!(read(b"PK\x03\x04 not numpy").is_err());
+        let mut v9 = npy_bytes(plain, &[]);
+        v9[6] = 9;
+        let err = read(&v9).expect_err("v9").to_string();
+        assert!(err.contains("version 9"), "{err}");
     }
 }
