@@ -321,5 +321,14 @@ mod tests {
         v9[6] = 9;
         let err = read(&v9).expect_err("v9").to_string();
         assert!(err.contains("version 9"), "{err}");
+        // The fuzz target's 154-byte find (16 unclosed braces): npyz's header parser spun on it
+        // for over 10 minutes; now a typed error before the parser runs.
+        let hex = "934e554d5059010076007b276465736372273a20273c6634272c202020207b7b7b7b7b7b7b7b7b7b7b7b7b7b7b7b20202020637220202020646572273a2046617065273a2028322c2033292c7e207d203a2046617065273a2028322c2033292c207d20202020202020200d0a2020202020202060202020207f00000000000000202026202020202020202020202020202020202020202000803f";
+        let found: Vec<u8> = (0..hex.len())
+            .step_by(2)
+            .map(|i| u8::from_str_radix(&hex[i..i + 2], 16).expect("hex"))
+            .collect();
+        assert_eq!(found.len(), 154);
+        assert!(read(&found).is_err());
     }
 }
