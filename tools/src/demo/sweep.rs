@@ -195,27 +195,26 @@ fn csv_field(text: &str) -> String {
 /// How far `pred` leaves the depth range of `input`'s valid pixels, as a fraction of the
 /// end it passes (0 when inside or when the input is empty).
 pub fn range_excess(pred: &DepthMap, input: &DepthMap) -> f64 {
-    let valid = |d: &DepthMap| -> Option<(f64, f64)> {
-        d.data()
-            .iter()
-            .filter(|v| **v > 0.0 && v.is_finite())
-            .fold(None, |acc, &v| {
-                let v = f64::from(v);
-                Some(acc.map_or((v, v), |(a, b): (f64, f64)| (a.min(v), b.max(v))))
-            })
-    };
-    let (Some((lo, hi)), Some((plo, phi))) = (valid(input), {
-        let all = pred.data().iter().filter(|v| v.is_finite());
-        all.fold(None, |acc: Option<(f64, f64)>, &v| {
-            let v = f64::from(v);
-            Some(acc.map_or((v, v), |(a, b)| (a.min(v), b.max(v))))
-        })
-    }) else {
+    let measured = input.data().iter().copied().filter(|v| *v > 0.0);
+    let (Some((lo, hi)), Some((plo, phi))) = (
+        finite_range(measured),
+        finite_range(pred.data().iter().copied()),
+    ) else {
         return 0.0;
     };
     let below = if plo < lo { (lo - plo) / lo } else { 0.0 };
     let above = if phi > hi { (phi - hi) / hi } else { 0.0 };
     below.max(above)
+}
+
+/// The smallest and largest finite value, `None` when there is none.
+fn finite_range(values: impl Iterator<Item = f32>) -> Option<(f64, f64)> {
+    values
+        .filter(|v| v.is_finite())
+        .map(f64::from)
+        .fold(None, |acc, v| {
+            Some(acc.map_or((v, v), |(a, b)| (a.min(v), b.max(v))))
+        })
 }
 
 /// The stream of setting `index` on scene `seed`: one per pair, so that a setting's input
