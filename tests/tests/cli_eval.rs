@@ -631,3 +631,59 @@ fn a_frame_whose_depth_does_not_fit_its_image_is_refused() {
         .expect("grey png");
     eval_refused(&folder, &["16-bit", "0000000005.png"]);
 }
+
+#[test]
+fn resident_f16_scores_as_f32_and_unknown_precisions_are_refused() {
+    let weights = workspace_root().join("weights/tiny.safetensors");
+    let (h5, weights) = (nyu_h5(), weights.to_str().expect("utf-8").to_string());
+    let h5 = h5.to_str().expect("utf-8").to_string();
+    let rmse = |resident: &str| -> f64 {
+        let out = tempfile::tempdir().expect("tmp");
+        let args = [
+            "eval",
+            "--dataset",
+            "nyu",
+            "--root",
+            &h5,
+            "--quiet",
+            "--preset",
+            "tiny",
+            "--weights",
+            &weights,
+            "--samples",
+            "100",
+            "--methods",
+            "model",
+            "--resident",
+            resident,
+            "--out",
+            out.path().to_str().expect("utf-8"),
+        ];
+        let o = run(&args);
+        assert!(o.status.success(), "{args:?}: {}", text(&o.stderr));
+        let report: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(out.path().join("eval.json")).expect("eval.json"),
+        )
+        .expect("json");
+        report["settings"][0]["results"][0]["metrics"]["rmse"]
+            .as_f64()
+            .unwrap_or(f64::NAN)
+    };
+    let (full, half) = (rmse("f32"), rmse("f16"));
+    assert!(full.is_finite() && full > 0.0, "{full}");
+    assert!(
+        (half - full).abs() <= 1e-2 * full,
+        "f16 {half} vs f32 {full}"
+    );
+    let o = run(&[
+        "eval",
+        "--dataset",
+        "nyu",
+        "--root",
+        &h5,
+        "--resident",
+        "f8",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o.stderr).contains("'f8'"), "{}", text(&o.stderr));
+}

@@ -4,6 +4,7 @@
 
 use anyhow::{Context, Result};
 use candle_core::DType;
+use candle_dprompt::weights::resident::Resident;
 use candle_dprompt::Preset;
 use clap::{Args, ValueEnum};
 use std::path::{Path, PathBuf};
@@ -65,6 +66,11 @@ pub struct BenchArgs {
     /// through DepthCompleter::load.
     #[arg(long, value_enum, default_value_t = WeightsDtype::F32)]
     weights_dtype: WeightsDtype,
+    /// Model stage: the precision the weight matrices are kept in memory (f32, f16, bf16;
+    /// DepthCompleter::load_resident): half precision holds them in half the bytes and
+    /// widens one layer's matrix at a time.
+    #[arg(long, default_value = "f32", value_parser = parse_resident)]
+    resident: Resident,
     /// Prompt stage: also time every layer (convs, concats, residual adds) of the first
     /// --conv choice, medians over --reps forwards.
     #[arg(long)]
@@ -94,6 +100,11 @@ fn preset_or_by_width(preset: Option<Preset>, width: usize) -> Preset {
         None if width >= 1000 => Preset::Kitti,
         None => Preset::Nyu,
     }
+}
+
+fn parse_resident(s: &str) -> Result<Resident, String> {
+    s.parse()
+        .map_err(|e: candle_dprompt::weights::resident::UnknownResident| e.to_string())
 }
 
 #[derive(Clone, Copy, PartialEq, Eq, Debug, ValueEnum)]

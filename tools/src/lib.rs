@@ -15,6 +15,7 @@ pub mod eval;
 pub mod finetune;
 pub mod infer;
 pub mod io;
+pub mod memory;
 pub mod predictor;
 pub mod preset_arg;
 pub mod progress;

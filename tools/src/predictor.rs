@@ -16,6 +16,7 @@ use candle_core::{DType, Device};
 use candle_dprompt::api::{DenseDepth, DepthCompleter};
 use candle_dprompt::baseline::nearest_fill;
 use candle_dprompt::frame::DepthMap;
+use candle_dprompt::weights::resident::Resident;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -91,6 +92,14 @@ pub struct PredictorOptions {
     pub weights: Option<PathBuf>,
     /// Show a spinner while the weights load (false: `--quiet`; hidden off a terminal anyway).
     pub progress: bool,
+    /// The precision the weight matrices are kept in (`--resident`).
+    pub resident: Resident,
+}
+
+/// `--resident`'s parser: f32, f16 or bf16.
+pub fn parse_resident(s: &str) -> std::result::Result<Resident, String> {
+    s.parse()
+        .map_err(|e: candle_dprompt::weights::resident::UnknownResident| e.to_string())
 }
 
 /// Why [`make_predictor`] failed.
@@ -148,7 +157,7 @@ pub fn make_predictors(
             weights.display()
         );
         with_spinner(&what, opts.progress, || {
-            ModelPredictor::load(weights, opts.preset, method)
+            ModelPredictor::load(weights, opts.preset, method, opts.resident)
         })
     })
 }
@@ -198,7 +207,12 @@ fn convert_check_flag(preset: &str) -> String {
 impl ModelPredictor {
     /// Loads a converted safetensors checkpoint of `preset` (every key and shape checked).
     /// An official PyTorch `.tar`/`.pth`/`.pt` is refused with the conversion command.
-    pub fn load(weights: &Path, preset: Preset, method: Method) -> Result<Self> {
+    pub fn load(
+        weights: &Path,
+        preset: Preset,
+        method: Method,
+        resident: Resident,
+    ) -> Result<Self> {
         let ext = weights
             .extension()
             .and_then(|e| e.to_str())
@@ -216,7 +230,15 @@ impl ModelPredictor {
                 weights.with_extension("").display(),
             )));
         }
-        let completer = DepthCompleter::load(Some(weights), preset, &Device::Cpu, DType::F32)?;
+        let completer = DepthCompleter::load_resident(
+            Some(weights),
+            preset,
+            &Device::Cpu,
+            DType::F32,
+            resident,
+        )?;
+        // What loading left free (f32 values narrowed, BatchNorm folds) goes back to the OS.
+        crate::memory::release_free_memory();
         Ok(Self::from_completer(completer, method))
     }
 
@@ -300,6 +322,7 @@ mod tests {
             preset: Preset::Nyu,
             weights: None,
             progress: false,
+            resident: Resident::F32,
         };
         let p = make_predictor(Method::Nearest, &opts)
             .map_err(|e| Error::InvalidArgument(e.to_string()))?;
@@ -344,6 +367,7 @@ mod tests {
             preset: Preset::Tiny,
             weights: Some(PathBuf::from("tiny.safetensors")),
             progress: false,
+            resident: Resident::F32,
         };
         let mut loads = Vec::new();
         let methods = [Method::Model, Method::Nearest, Method::Foundation];

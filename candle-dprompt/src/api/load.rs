@@ -16,6 +16,7 @@ use candle_nn::var_builder::SimpleBackend;
 use candle_nn::VarBuilder;
 
 use crate::weights::loader::{LoadError, SafetensorsFile};
+use crate::weights::resident::{Resident, ResidentBackend};
 
 /// Buffers a checkpoint holds that a port derives or never reads: not reported as unexpected
 /// when the model does not ask for them (`num_batches_tracked` of every BatchNorm, Swin's
@@ -173,9 +174,24 @@ pub fn build_checked<T, E>(
     device: &Device,
     build: impl FnOnce(VarBuilder<'static>) -> Result<T, E>,
 ) -> Result<Result<T, E>, LoadError> {
+    build_checked_resident(path, dtype, Resident::F32, device, build)
+}
+
+/// [`build_checked`] with the weight matrices served in `resident`
+/// ([`crate::weights::resident`]); a half `resident` needs the f32 compute dtype.
+pub fn build_checked_resident<T, E>(
+    path: &Path,
+    dtype: DType,
+    resident: Resident,
+    device: &Device,
+    build: impl FnOnce(VarBuilder<'static>) -> Result<T, E>,
+) -> Result<Result<T, E>, LoadError> {
     let file = Arc::new(SafetensorsFile::open(path)?);
     let backend = CheckingBackend::new(file);
-    let vb = VarBuilder::from_backend(Box::new(backend.clone()), dtype, device.clone());
+    let vb = match resident {
+        Resident::F32 => VarBuilder::from_backend(Box::new(backend.clone()), dtype, device.clone()),
+        half => ResidentBackend::var_builder(backend.clone(), half, device),
+    };
     let built = build(vb);
     backend.report()?;
     Ok(built)

@@ -51,8 +51,11 @@ pub(crate) mod input;
 mod load;
 mod sparse;
 
+pub use crate::weights::resident::Resident;
 pub use input::{Fit, InputSpec, Plan, IMAGENET_MEAN, IMAGENET_STD};
-pub use load::{build_checked, CheckingBackend, KeyAudit, DERIVED_BUFFER_SUFFIXES};
+pub use load::{
+    build_checked, build_checked_resident, CheckingBackend, KeyAudit, DERIVED_BUFFER_SUFFIXES,
+};
 pub use sparse::SparseDepth;
 // The preset of a model and its test protocol lives in its own module; the API names it here.
 pub use crate::preset::{Preset, TINY_WORKING_SIZE};
@@ -85,6 +88,9 @@ pub enum ApiError {
         "compute dtype {0:?} is not supported (use F32 or F64; f16/bf16 files load into either)"
     )]
     UnsupportedDtype(DType),
+    /// Half-precision resident weights widen to f32: they need the f32 compute dtype.
+    #[error("resident weights {resident} need the F32 compute dtype, not {dtype:?}")]
+    UnsupportedResident { resident: Resident, dtype: DType },
 }
 
 impl From<candle_core::Error> for ApiError {
@@ -142,9 +148,31 @@ impl DepthCompleter {
         device: &Device,
         dtype: DType,
     ) -> Result<Self, ApiError> {
-        Self::load_with(weights, preset, device, dtype, |cfg, vb| {
-            DepthPrompting::new(cfg, vb)
-        })
+        Self::load_resident(weights, preset, device, dtype, Resident::F32)
+    }
+
+    /// [`Self::load`] with the weight matrices kept in memory in `resident` precision
+    /// ([`crate::weights::resident`]): with [`Resident::F16`] or [`Resident::Bf16`] the
+    /// model holds about half the bytes (an f16 file's matrices are taken as stored, an f32
+    /// file's narrowed tensor by tensor, so no f32 copy of the model is ever made), and the
+    /// kernels widen one layer's matrix at a time. A half `resident` needs `dtype` F32.
+    pub fn load_resident(
+        weights: Option<&Path>,
+        preset: Preset,
+        device: &Device,
+        dtype: DType,
+        resident: Resident,
+    ) -> Result<Self, ApiError> {
+        check_dtype(dtype)?;
+        if resident.is_half() && dtype != DType::F32 {
+            return Err(ApiError::UnsupportedResident { resident, dtype });
+        }
+        let path = loader::resolve(preset.file_name(), weights)?;
+        let cfg = preset.config();
+        let model = build_checked_resident(&path, dtype, resident, device, |vb| {
+            DepthPrompting::new(&cfg, vb)
+        })??;
+        Self::from_model(model, preset.input_spec(), device, dtype)
     }
 
     /// [`Self::load`] with the model built by `build` from the preset's config and a
@@ -164,8 +192,9 @@ impl DepthCompleter {
     }
 
     /// Wraps a built model, in its inference form
-    /// ([`DepthPrompting::prepare_for_inference`]); `device` and `dtype` are those its
-    /// weights live in.
+    /// ([`DepthPrompting::prepare_for_inference`], then
+    /// [`DepthPrompting::release_plain_weights`]: one copy of the conv weights is kept);
+    /// `device` and `dtype` are those its weights live in.
     pub fn from_model(
         model: DepthPrompting,
         spec: InputSpec,
@@ -174,7 +203,7 @@ impl DepthCompleter {
     ) -> Result<Self, ApiError> {
         check_dtype(dtype)?;
         spec.validate()?;
-        let model = model.prepare_for_inference()?;
+        let model = model.prepare_for_inference()?.release_plain_weights()?;
         Ok(Self {
             model,
             spec,

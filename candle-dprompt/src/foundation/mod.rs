@@ -32,6 +32,12 @@ pub trait Foundation: Send + Sync {
         Ok(())
     }
 
+    /// Every conv layer it holds (for [`crate::model::DepthPrompting::release_plain_weights`]);
+    /// foundations without such layers have none.
+    fn conv_layers_mut(&mut self) -> Vec<&mut crate::nn::conv_bn::ConvBn> {
+        Vec::new()
+    }
+
     /// Channels of the five feature maps, finest first.
     fn feature_channels(&self) -> [usize; 5];
 

@@ -11,6 +11,8 @@
 //! For few tokens the output features are split into one band per thread, each a
 //! single-threaded gemm call (gemm's own threading left the cores a quarter idle there).
 
+use std::borrow::Cow;
+
 use rayon::prelude::*;
 
 /// Up to this many rows the product runs as `W @ x^T` (see the module doc).
@@ -25,7 +27,7 @@ pub(crate) fn linear<T: candle_core::WithDType>(
     k: usize,
 ) -> Vec<T> {
     let n = bias.len();
-    let (mi, ni, ki) = (m as isize, n as isize, k as isize);
+    let (ni, ki) = (n as isize, k as isize);
     if m == 0 || n == 0 || k == 0 {
         // An empty product: every row is the bias.
         return (0..m).flat_map(|_| bias.iter().copied()).collect();
@@ -72,6 +74,50 @@ pub(crate) fn linear<T: candle_core::WithDType>(
         };
         return dst;
     }
+    linear_transposed(x, bias, m, k, usize::MAX, |rows| {
+        Cow::Borrowed(&w[rows.start * k..rows.end * k])
+    })
+}
+
+/// [`linear`] with a half-precision weight (f16 or bf16, `widen` converting a slice to f32):
+/// for many tokens the whole weight is widened once for the call; for few tokens (the
+/// orientation that streams the weight) each thread widens its band 64 rows at a time right
+/// before the gemm that reads them, so the f32 rows are read back from cache.
+pub(crate) fn linear_half<H: Sync>(
+    x: &[f32],
+    w: &[H],
+    bias: &[f32],
+    m: usize,
+    k: usize,
+    widen: fn(&[H]) -> Vec<f32>,
+) -> Vec<f32> {
+    if m > TRANSPOSED_MAX_ROWS || k == 0 {
+        return linear(x, &widen(w), bias, m, k);
+    }
+    linear_transposed(x, bias, m, k, HALF_ROWS, |rows| {
+        Cow::Owned(widen(&w[rows.start * k..rows.end * k]))
+    })
+}
+
+/// Rows of the weight widened at a time by [`linear_half`].
+const HALF_ROWS: usize = 64;
+
+/// `y = bias + x @ w^T` for few tokens, as `y^T = w @ x^T`; `rows_of(r)` gives rows `r` of `w`
+/// (borrowed, or widened for the call), taken `sub_rows` at a time within a thread's band.
+fn linear_transposed<'w, T: candle_core::WithDType>(
+    x: &[T],
+    bias: &[T],
+    m: usize,
+    k: usize,
+    sub_rows: usize,
+    rows_of: impl Fn(std::ops::Range<usize>) -> Cow<'w, [T]> + Sync,
+) -> Vec<T> {
+    let n = bias.len();
+    let (mi, ki) = (m as isize, k as isize);
+    if m == 0 || n == 0 || k == 0 {
+        return (0..m).flat_map(|_| bias.iter().copied()).collect();
+    }
+    let threads = candle_core::utils::get_num_threads().max(1);
     // y^T (n x m) = w (n x k) @ x^T (k x m); the bias is added in the transpose. The output
     // features are split into one band per thread, each a single-threaded gemm: with so few
     // tokens gemm's own threading leaves the cores partly idle.
@@ -79,35 +125,42 @@ pub(crate) fn linear<T: candle_core::WithDType>(
     let mut yt: Vec<T> = Vec::with_capacity(n * m);
     yt.spare_capacity_mut()[..n * m]
         .par_chunks_mut(band * m)
-        .zip(w.par_chunks(band * k))
-        .for_each(|(yt, w)| {
+        .enumerate()
+        .for_each(|(bi, yt)| {
+            let first = bi * band;
             let rows = yt.len() / m;
-            // SAFETY: yt is rows x m (row stride m), w is rows x k (row stride k), x is m x k
-            // read as x^T (k x m: row stride 1, column stride k); every access stays inside
-            // them. With `read_dst = false` gemm never reads dst and writes each of its
-            // elements, so the uninitialised memory is never read.
-            unsafe {
-                gemm::gemm(
-                    rows,
-                    m,
-                    k,
-                    yt.as_mut_ptr().cast::<T>(),
-                    1,
-                    mi,
-                    false,
-                    w.as_ptr(),
-                    1,
-                    ki,
-                    x.as_ptr(),
-                    ki,
-                    1,
-                    T::zero(),
-                    T::one(),
-                    false,
-                    false,
-                    false,
-                    gemm::Parallelism::None,
-                )
+            let step = sub_rows.min(rows).max(1);
+            for r0 in (0..rows).step_by(step) {
+                let r1 = (r0 + step).min(rows);
+                let w = rows_of(first + r0..first + r1);
+                let yt = &mut yt[r0 * m..r1 * m];
+                // SAFETY: yt is (r1 - r0) x m (row stride m), w is (r1 - r0) x k (row stride
+                // k), x is m x k read as x^T (k x m: row stride 1, column stride k); every
+                // access stays inside them. With `read_dst = false` gemm never reads dst and
+                // writes each of its elements, so the uninitialised memory is never read.
+                unsafe {
+                    gemm::gemm(
+                        r1 - r0,
+                        m,
+                        k,
+                        yt.as_mut_ptr().cast::<T>(),
+                        1,
+                        mi,
+                        false,
+                        w.as_ptr(),
+                        1,
+                        ki,
+                        x.as_ptr(),
+                        ki,
+                        1,
+                        T::zero(),
+                        T::one(),
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    )
+                }
             }
         });
     // SAFETY: every one of the n x m elements was written by the gemm calls above.

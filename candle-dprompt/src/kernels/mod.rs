@@ -40,6 +40,7 @@
 //! - [`float`]: [`float::Float`], the element types (f32, f64) and their scalar math.
 //! - One folder or file per family: [`conv`], [`propagation`], [`deform_sampling`],
 //!   [`attention`], [`norms`], [`elementwise`], [`linear`], [`bilinear`].
+//! - [`widen`]: half-precision resident weights to f32, per call.
 
 pub(crate) mod attention;
 pub(crate) mod bilinear;
@@ -51,3 +52,4 @@ pub(crate) mod linear;
 pub(crate) mod norms;
 pub(crate) mod propagation;
 pub mod simd;
+pub(crate) mod widen;

@@ -88,6 +88,15 @@ pub struct ForwardTimes {
 }
 
 impl ForwardTimes {
+    /// The stages' names, in order, as [`DepthPrompting::forward_observed`] reports them.
+    pub const STAGES: [&'static str; 5] = [
+        "foundation",
+        "least-squares init",
+        "prompt encoder",
+        "prompt decoder",
+        "propagation",
+    ];
+
     /// The sum of the stages.
     pub fn total(&self) -> Duration {
         self.foundation + self.align + self.prompt_encoder + self.prompt_decoder + self.propagation
@@ -196,6 +205,24 @@ impl DepthPrompting {
         Ok(self)
     }
 
+    /// Drops the plain weight of every prepared conv layer
+    /// ([`crate::nn::conv_bn::ConvBn::release_plain_weight`]): their prepared forms hold the
+    /// values, so an inference-only model keeps one copy of its conv weights instead of two.
+    /// Call it after [`Self::prepare_for_inference`] (an error before); the model can then
+    /// neither be prepared again nor train. [`crate::DepthCompleter`] does this.
+    pub fn release_plain_weights(mut self) -> Result<Self> {
+        for layer in self.foundation.conv_layers_mut() {
+            layer.release_plain_weight()?;
+        }
+        for layer in self.prompt.encoder.layers_mut() {
+            layer.release_plain_weight()?;
+        }
+        for layer in self.prompt.decoder.layers_mut() {
+            layer.release_plain_weight()?;
+        }
+        Ok(self)
+    }
+
     /// Inference: [`Self::forward_t`] with `train = false`.
     pub fn forward(&self, rgb: &Tensor, dep: &Tensor) -> Result<DepthPromptingOutput> {
         self.forward_t(rgb, dep, false)
@@ -228,12 +255,26 @@ impl DepthPrompting {
         dep: &Tensor,
         train: bool,
     ) -> Result<(DepthPromptingOutput, ForwardTimes)> {
+        self.forward_observed(rgb, dep, train, &mut |_| {})
+    }
+
+    /// [`Self::forward_timed`] calling `after_stage` with each stage's name
+    /// ([`ForwardTimes::STAGES`]) as it ends, before the next one starts: e.g. to read the
+    /// process's memory per stage (`dprompt bench model`). The output is the same, bit for bit.
+    pub fn forward_observed(
+        &self,
+        rgb: &Tensor,
+        dep: &Tensor,
+        train: bool,
+        after_stage: &mut dyn FnMut(&'static str),
+    ) -> Result<(DepthPromptingOutput, ForwardTimes)> {
         let mut times = ForwardTimes::default();
         let mut clock = Instant::now();
-        let mut lap = |slot: &mut Duration| {
+        let mut lap = |slot: &mut Duration, stage: &'static str| {
             let now = Instant::now();
             *slot = now - clock;
-            clock = now;
+            after_stage(stage);
+            clock = Instant::now();
         };
         let info = validate::check_inputs(rgb, dep)?;
         let dep = dep.to_dtype(rgb.dtype())?;
@@ -245,7 +286,7 @@ impl DepthPrompting {
             ))));
         }
         let out = self.foundation_to_input(&depth, (info.height, info.width))?;
-        lap(&mut times.foundation);
+        lap(&mut times.foundation, "foundation");
 
         if info.nonzero == 0 {
             return Ok((
@@ -273,14 +314,14 @@ impl DepthPrompting {
             }
             None => (out.clone(), None),
         };
-        lap(&mut times.align);
+        lap(&mut times.align, "least-squares init");
 
         // DepthPrompt::forward_t, its two halves timed apart (its shape check is implied by
         // check_inputs above).
         let encoder = self.prompt.encoder.forward_t(&dep, train)?;
-        lap(&mut times.prompt_encoder);
+        lap(&mut times.prompt_encoder, "prompt encoder");
         let decoder = self.prompt.decoder.forward_t(&features, &encoder, train)?;
-        lap(&mut times.prompt_decoder);
+        lap(&mut times.prompt_decoder, "prompt decoder");
         let prompt = PromptOutput { encoder, decoder };
         let guide_raw = prompt.decoder.guide.clone();
         let confidence = prompt.decoder.confidence.clone();
@@ -288,7 +329,7 @@ impl DepthPrompting {
             .cfg
             .propagation
             .forward(&guide_raw, confidence.as_ref(), &dep, &depth0)?;
-        lap(&mut times.propagation);
+        lap(&mut times.propagation, "propagation");
 
         Ok((
             DepthPromptingOutput {

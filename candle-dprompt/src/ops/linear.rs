@@ -8,16 +8,18 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::contiguous_slice;
 use crate::kernels::linear as kernel;
+use crate::kernels::widen;
 
 /// `x @ w^T + bias`: `x` `(M, K)`, `w` `(N, K)`, `bias` `(N,)` -> `(M, N)`, f32 or f64.
-/// Differentiable in all three (inputs that track no op, such as frozen weights, get no
+/// With f32 `x` and `bias`, `w` may be f16 or bf16 (a half-precision resident weight): it is
+/// widened for this call only. Differentiable in all three (inputs that track no op, such as frozen weights, get no
 /// gradient, which skips their product in the backward pass).
 pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let (_, k) = x.dims2()?;
     let (n, k2) = w.dims2()?;
     let bias = match bias {
         Some(b) => b.clone(),
-        None => Tensor::zeros(n, w.dtype(), w.device())?,
+        None => Tensor::zeros(n, x.dtype(), w.device())?,
     };
     if k != k2 || bias.dims() != [n] {
         bail!(
@@ -60,8 +62,29 @@ impl CustomOp3 for LinearOp {
             (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => CpuStorage::F64(
                 kernel::linear(slice(x, l1)?, slice(w, l2)?, slice(b, l3)?, m, k),
             ),
+            (CpuStorage::F32(x), CpuStorage::F16(w), CpuStorage::F32(b)) => {
+                CpuStorage::F32(kernel::linear_half(
+                    slice(x, l1)?,
+                    slice(w, l2)?,
+                    slice(b, l3)?,
+                    m,
+                    k,
+                    widen::f16_to_f32,
+                ))
+            }
+            (CpuStorage::F32(x), CpuStorage::BF16(w), CpuStorage::F32(b)) => {
+                CpuStorage::F32(kernel::linear_half(
+                    slice(x, l1)?,
+                    slice(w, l2)?,
+                    slice(b, l3)?,
+                    m,
+                    k,
+                    widen::bf16_to_f32,
+                ))
+            }
             _ => bail!(
-                "linear: unsupported dtypes ({:?}, {:?}, {:?}); expected all f32 or all f64",
+                "linear: unsupported dtypes ({:?}, {:?}, {:?}); expected all f32, all f64, or \
+                 f32 with an f16 / bf16 weight",
                 s1.dtype(),
                 s2.dtype(),
                 s3.dtype()
@@ -81,7 +104,8 @@ impl CustomOp3 for LinearOp {
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let dx = if x.track_op() {
-            Some(g.matmul(w)?)
+            // A half-precision resident weight is widened for the product.
+            Some(g.matmul(&w.to_dtype(g.dtype())?)?)
         } else {
             None
         };

@@ -21,6 +21,7 @@ use candle_dprompt::model::{DepthPrompting, ForwardTimes};
 use candle_dprompt::sampling::random_points;
 use candle_dprompt::weights::procedural::ProceduralWeights;
 use candle_dprompt::weights::recording::RecordingBackend;
+use candle_dprompt::weights::resident::{Resident, ResidentBackend};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -176,24 +177,48 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         // Keep the completer (it owns the model) alive for the f16/bf16 path.
         let completer;
         let built;
+        let resident = args.resident;
+        if resident.is_half() && dtype != DType::F32 {
+            bail!("--resident {resident} needs the f32 compute dtype (--dtype f32)");
+        }
         let model: &DepthPrompting = match std::env::var_os(WEIGHTS_ENV) {
             Some(path) => {
                 starting(&format!(
-                    "{h}x{w}: loading the weights file through DepthCompleter::load"
+                    "{h}x{w}: loading the weights file through DepthCompleter::load_resident \
+                     ({resident} resident)"
                 ));
-                completer = DepthCompleter::load(Some(Path::new(&path)), preset, &dev, dtype)
-                    .context("loading the weights file")?;
+                completer = DepthCompleter::load_resident(
+                    Some(Path::new(&path)),
+                    preset,
+                    &dev,
+                    dtype,
+                    resident,
+                )
+                .context("loading the weights file")?;
                 completer.model()
             }
             None => {
                 starting(&format!(
-                    "{h}x{w}: building the {preset:?} model on procedural weights"
+                    "{h}x{w}: building the {preset:?} model on procedural weights ({resident} \
+                     resident)"
                 ));
-                let vb = ProceduralWeights::fixtures(SEED).into_var_builder(dtype, &dev);
-                built = DepthPrompting::new(&preset.config(), vb)?.prepare_for_inference()?;
+                let vb = match resident {
+                    Resident::F32 => {
+                        ProceduralWeights::fixtures(SEED).into_var_builder(dtype, &dev)
+                    }
+                    half => {
+                        ResidentBackend::var_builder(ProceduralWeights::fixtures(SEED), half, &dev)
+                    }
+                };
+                // As DepthCompleter holds it: prepared, one copy of the conv weights.
+                built = DepthPrompting::new(&preset.config(), vb)?
+                    .prepare_for_inference()?
+                    .release_plain_weights()?;
                 &built
             }
         };
+        // The build's transients (f32 values narrowed, BatchNorm folds) go back to the OS.
+        dprompt_tools::memory::release_free_memory();
         let build_s = t0.elapsed().as_secs_f64();
         let (rss_built, peak_built) = (rss::current_rss(), rss::peak_rss());
         let rgb = Tensor::randn(0f32, 1.0, (1, 3, h, w), &dev)?.to_dtype(dtype)?;
@@ -206,6 +231,20 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         starting(&format!("{h}x{w}: warm-up forward"));
         model.forward_timed(&rgb, &dep, false)?;
         let rss_warm = rss::current_rss();
+        // One more forward, observed: the peak resident memory of each stage (the high-water
+        // mark reset as each stage starts, where the kernel allows it).
+        let peak_before = rss::peak_rss();
+        let mut stage_peaks: Vec<(&'static str, Option<u64>)> = Vec::new();
+        dprompt_tools::memory::release_free_memory();
+        let resets = rss::reset_peak();
+        starting(&format!("{h}x{w}: forward with a peak per stage"));
+        model.forward_observed(&rgb, &dep, false, &mut |stage| {
+            stage_peaks.push((stage, rss::peak_rss()));
+            // What the stage freed goes back, so the next stage's peak is its own (live
+            // memory when it starts plus what it adds).
+            dprompt_tools::memory::release_free_memory();
+            rss::reset_peak();
+        })?;
         let mut runs: Vec<ForwardTimes> = Vec::new();
         let mut walls = Vec::new();
         starting(&format!("{h}x{w}: {} timed forwards", args.reps.max(1)));
@@ -224,7 +263,12 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             col(|t| t.propagation.as_secs_f64()),
             median(walls),
         ];
-        let peak = rss::peak_rss();
+        // The whole run's peak: building and the warm-up (before the resets) included.
+        let peak = [peak_before, rss::peak_rss()]
+            .into_iter()
+            .chain(stage_peaks.iter().map(|s| s.1))
+            .flatten()
+            .max();
         println!(
             "\n{h}x{w} ({preset:?} preset, {points} sparse points): model ready in {build_s:.1} \
              s; load average {load0} (start) / {} (end)",
@@ -237,9 +281,25 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             rss::gb(peak_built),
             rss::gb(rss_warm)
         );
+        if resets {
+            let stages: Vec<String> = stage_peaks
+                .iter()
+                .map(|(s, p)| format!("{s} {}", rss::gb(*p)))
+                .collect();
+            println!("  peak during each stage: {}", stages.join(", "));
+        } else {
+            println!("  peak during each stage: n/a (this kernel cannot reset VmHWM)");
+        }
         let mut key = Key::new("model", size.as_str()).preset(preset.name());
+        let mut variant = Vec::new();
         if args.weights_dtype != WeightsDtype::F32 {
-            key = key.variant(format!("{} weights on disk", args.weights_dtype.name()));
+            variant.push(format!("{} weights on disk", args.weights_dtype.name()));
+        }
+        if resident.is_half() {
+            variant.push(format!("{resident} resident"));
+        }
+        if !variant.is_empty() {
+            key = key.variant(variant.join(", "));
         }
         let comparing = report.comparing();
         if comparing {

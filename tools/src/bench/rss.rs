@@ -33,6 +33,12 @@ pub fn peak_rss() -> Option<u64> {
     status_bytes("VmHWM:")
 }
 
+/// Resets this process's `VmHWM` to its current resident memory (writing `5` to
+/// `/proc/self/clear_refs`, Linux 4.0 and later); `false` where that is not possible.
+pub fn reset_peak() -> bool {
+    std::fs::write("/proc/self/clear_refs", "5").is_ok()
+}
+
 /// Resident memory of this process now (`VmRSS`), in bytes.
 pub fn current_rss() -> Option<u64> {
     status_bytes("VmRSS:")

@@ -27,6 +27,7 @@ use crate::eval::{
 use crate::io::clash::{ensure_writable_dir, InputSet};
 use crate::io::velodyne::PixelRounding;
 use crate::predictor::{make_predictors, Method, Predictor, PredictorOptions, Preset};
+use candle_dprompt::weights::resident::Resident;
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
@@ -124,6 +125,11 @@ pub struct EvalArgs {
     /// range (nyu, tiny 20 m, kitti 160 m). `inf` keeps every point.
     #[arg(long, value_name = "METRES")]
     pub max_sparse_depth: Option<f32>,
+    /// The precision the model keeps its weight matrices in: f32, or f16 / bf16 (half the
+    /// memory; each layer's matrix is widened for the call that reads it). f16 predicts
+    /// within 1e-3 relative RMS of f32 on the test fixtures, bf16 within 8e-3.
+    #[arg(long, default_value = "f32", value_parser = crate::predictor::parse_resident)]
+    pub resident: Resident,
     #[command(flatten)]
     pub checks: super::InputCheckArgs,
     /// Hide the progress display (bar, spinners).
@@ -330,6 +336,7 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, CommandError> {
         preset,
         weights: args.weights.clone(),
         progress: !args.quiet,
+        resident: args.resident,
     };
     let (predictors, load) = timed(|| make_predictors(&methods, &opts));
     let predictors: Vec<Box<dyn Predictor>> = predictors?;

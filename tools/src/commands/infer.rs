@@ -9,6 +9,7 @@ use crate::infer::{check_outputs, run_infer, InferJob, InferRun};
 use crate::io::calib::KittiCamera;
 use crate::predictor::{make_predictor, Method, PredictorOptions, Preset};
 use candle_dprompt::frame::Intrinsics;
+use candle_dprompt::weights::resident::Resident;
 use std::path::PathBuf;
 
 /// Dense metric depth from an RGB image and sparse depth (or two folders of them).
@@ -33,6 +34,11 @@ pub struct InferArgs {
     /// 20 m, kitti 160 m). `inf` keeps every point.
     #[arg(long, value_name = "METRES")]
     pub max_sparse_depth: Option<f32>,
+    /// The precision the model keeps its weight matrices in: f32, or f16 / bf16 (half the
+    /// memory; each layer's matrix is widened for the call that reads it). f16 predicts
+    /// within 1e-3 relative RMS of f32 on the test fixtures, bf16 within 8e-3.
+    #[arg(long, default_value = "f32", value_parser = crate::predictor::parse_resident)]
+    pub resident: Resident,
     /// KITTI raw calibration folder (calib_cam_to_cam.txt, calib_velo_to_cam.txt) for .bin scans.
     #[arg(long)]
     pub calib: Option<PathBuf>,
@@ -141,6 +147,7 @@ pub fn run(args: &InferArgs) -> Result<InferSummary, CommandError> {
                 preset: args.preset,
                 weights: args.weights.clone(),
                 progress: !args.quiet,
+                resident: args.resident,
             },
         )
     });

@@ -167,16 +167,23 @@ pub struct DenseDepthHead {
 impl DenseDepthHead {
     /// The inference form of every conv ([`ConvBn::prepare_for_inference`]).
     pub fn prepare_for_inference(&mut self) -> Result<()> {
+        for c in self.conv_layers_mut() {
+            c.prepare_for_inference()?;
+        }
+        Ok(())
+    }
+
+    /// Every conv of the head, `conv_list` in order, then `conv_depth`.
+    pub fn conv_layers_mut(&mut self) -> Vec<&mut ConvBn> {
+        let mut out = Vec::new();
         for entry in &mut self.conv_list {
             match entry {
-                ConvListEntry::Conv(c) => c.prepare_for_inference()?,
-                ConvListEntry::UpSample(u) => {
-                    u.convA.prepare_for_inference()?;
-                    u.convB.prepare_for_inference()?;
-                }
+                ConvListEntry::Conv(c) => out.push(c),
+                ConvListEntry::UpSample(u) => out.extend([&mut u.convA, &mut u.convB]),
             }
         }
-        self.conv_depth.prepare_for_inference()
+        out.push(&mut self.conv_depth);
+        out
     }
 
     /// Loads (or, from a `VarMap`, creates with PyTorch's default init) the head from `vb`

@@ -192,6 +192,13 @@ impl Foundation for DepthFormer {
         })
     }
 
+    fn conv_layers_mut(&mut self) -> Vec<&mut crate::nn::conv_bn::ConvBn> {
+        let mut out = vec![self.backbone.stem.conv_layer_mut()];
+        out.extend(self.neck.conv_layers_mut());
+        out.extend(self.decode_head.conv_layers_mut());
+        out
+    }
+
     fn prepare_for_inference(&mut self) -> Result<()> {
         self.backbone.prepare_for_inference()?;
         self.neck.prepare_for_inference()?;

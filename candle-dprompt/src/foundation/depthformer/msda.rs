@@ -23,6 +23,8 @@ use crate::ops::deform_sampling::{ms_deform_attn_softmax, SpatialShapes};
 use candle_core::{bail, DType, Device, Result, Tensor, D};
 use candle_nn::{Init, Linear, Module, VarBuilder};
 
+use crate::weights::resident::widened;
+
 /// The sizes of one attention module (mmcv's constructor arguments).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct MsdaConfig {
@@ -129,7 +131,8 @@ fn dropout(stream: &RandomStream, x: &Tensor, p: f32) -> Result<Tensor> {
 
 /// A linear layer `in -> out` from `vb` with the given init hints.
 fn linear(inp: usize, out: usize, weight: Init, bias: Init, vb: &VarBuilder) -> Result<Linear> {
-    let w = vb.get_with_hints((out, inp), "weight", weight)?;
+    // candle's Linear computes in the compute dtype: a half resident matrix is widened.
+    let w = widened(vb.get_with_hints((out, inp), "weight", weight)?, vb.dtype())?;
     let b = vb.get_with_hints(out, "bias", bias)?;
     Ok(Linear::new(w, Some(b)))
 }

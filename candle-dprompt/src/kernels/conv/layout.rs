@@ -1,5 +1,6 @@
 //! The weight relayout to the conv kernels' (out, kh, kw, in): a cache-friendly copy (one
-//! output channel per rayon task) instead of candle's strided element-by-element one.
+//! output channel per rayon task) instead of candle's strided element-by-element one; any
+//! element type (f32, and the f16 / bf16 of half-precision resident weights).
 
 use rayon::prelude::*;
 
@@ -14,18 +15,18 @@ pub(crate) enum WeightLayout {
 
 /// `w` of shape `(a, b, kh, kw)` in `layout`, as (cout, kh, kw, cin); returns it and
 /// `(cout, cin)`.
-pub(crate) fn to_ohwi(
-    w: &[f32],
+pub(crate) fn to_ohwi<T: Copy + Default + Send + Sync>(
+    w: &[T],
     (a, b, kh, kw): (usize, usize, usize, usize),
     layout: WeightLayout,
-) -> (Vec<f32>, (usize, usize)) {
+) -> (Vec<T>, (usize, usize)) {
     let kk = kh * kw;
     // Conv: a = out, b = in; transposed: a = in, b = out.
     let (cout, cin) = match layout {
         WeightLayout::Conv => (a, b),
         WeightLayout::Transposed => (b, a),
     };
-    let mut out = vec![0f32; w.len()];
+    let mut out = vec![T::default(); w.len()];
     out.par_chunks_mut(kk * cin)
         .enumerate()
         .for_each(|(co, dst)| {

@@ -42,8 +42,9 @@ use inference::InferenceConv;
 #[derive(Debug, Clone)]
 pub struct ConvBn {
     cfg: ConvBnConfig,
-    /// The conv weight as stored: (out, in, k, k), or (in, out, k, k) when transposed.
-    weight: Tensor,
+    /// The conv weight as stored: (out, in, k, k), or (in, out, k, k) when transposed. `None`
+    /// once [`ConvBn::release_plain_weight`] dropped it (its prepared form holds the values).
+    weight: Option<Tensor>,
     bias: Option<Tensor>,
     bn: Option<BatchNorm>,
     imp: ConvImpl,
@@ -149,7 +150,7 @@ impl ConvBn {
         }
         Ok(Self {
             cfg,
-            weight,
+            weight: Some(weight),
             bias,
             bn,
             imp: ConvImpl::default(),
@@ -162,9 +163,38 @@ impl ConvBn {
         &self.cfg
     }
 
-    /// The raw conv weight as stored.
-    pub fn weight(&self) -> &Tensor {
-        &self.weight
+    /// The raw conv weight as stored; `None` once released
+    /// ([`Self::release_plain_weight`]).
+    pub fn weight(&self) -> Option<&Tensor> {
+        self.weight.as_ref()
+    }
+
+    /// The raw weight, or an error naming the layer once it was released.
+    fn plain_weight(&self) -> Result<&Tensor> {
+        match &self.weight {
+            Some(w) => Ok(w),
+            None => bail!(
+                "conv {:?}: its plain weight was released after preparing it for inference \
+                 (only the prepared form is left)",
+                self.cfg
+            ),
+        }
+    }
+
+    /// Drops the plain weight of a prepared layer, whose inference form holds its values
+    /// (folded and relaid out): half the memory of the conv weights for an inference-only
+    /// model ([`crate::model::DepthPrompting::release_plain_weights`]). Afterwards the layer
+    /// cannot be prepared again, trained or folded ([`Self::eval_params`]). An error on a
+    /// layer that is not prepared.
+    pub fn release_plain_weight(&mut self) -> Result<()> {
+        if self.inference.is_none() {
+            bail!(
+                "conv {:?}: release_plain_weight before prepare_for_inference",
+                self.cfg
+            )
+        }
+        self.weight = None;
+        Ok(())
     }
 
     /// The raw conv bias.
@@ -180,7 +210,7 @@ impl ConvBn {
     /// The parameters a fine-tuning optimizer trains: conv weight, conv bias, BN weight and
     /// bias (those that are `Var`s, i.e. all of them when built from a `VarMap`).
     pub fn trainable(&self) -> Vec<Var> {
-        let mut out: Vec<&Tensor> = vec![&self.weight];
+        let mut out: Vec<&Tensor> = self.weight.iter().collect();
         out.extend(self.bias.as_ref());
         if let Some((w, b)) = self.bn.as_ref().and_then(|bn| bn.weight_and_bias()) {
             out.extend([w, b]);
@@ -234,7 +264,7 @@ impl ConvBn {
     /// layers.
     pub fn eval_params(&self) -> Result<(Tensor, Option<Tensor>)> {
         Ok(match self.bn {
-            None => (self.weight.clone(), self.bias.clone()),
+            None => (self.plain_weight()?.clone(), self.bias.clone()),
             Some(_) => {
                 let (w, b) = self.fold()?;
                 (w, Some(b))
@@ -261,7 +291,10 @@ impl ConvBn {
         let Some(bn) = &self.bn else {
             bail!("fold: no batch norm")
         };
-        let dtype = self.weight.dtype();
+        let plain = self.plain_weight()?;
+        // A half-precision resident weight folds into its own dtype; the bias stays in the
+        // compute dtype (the BN statistics').
+        let (dtype, bias_dtype) = (plain.dtype(), bn.running_mean().dtype());
         let work = DType::F64;
         let c = self.cfg.out_channels;
         let (gamma, beta) = w_and_b(bn)?;
@@ -272,8 +305,7 @@ impl ConvBn {
             ConvKind::Conv => &[c, 1, 1, 1],
             ConvKind::Transposed { .. } => &[1, c, 1, 1],
         };
-        let weight = self
-            .weight
+        let weight = plain
             .to_dtype(work)?
             .broadcast_mul(&scale.reshape(axis_shape)?)?
             .to_dtype(dtype)?;
@@ -284,7 +316,7 @@ impl ConvBn {
         let bias = beta
             .to_dtype(work)?
             .add(&centred.mul(&scale)?)?
-            .to_dtype(dtype)?;
+            .to_dtype(bias_dtype)?;
         Ok((weight, bias))
     }
 
@@ -381,7 +413,7 @@ impl ModuleT for ConvBn {
         }
         match (&self.bn, train) {
             (Some(bn), true) => {
-                let y = self.plain_conv(x, (&self.weight, self.bias.as_ref()), None)?;
+                let y = self.plain_conv(x, (self.plain_weight()?, self.bias.as_ref()), None)?;
                 let y = bn.forward_t(&y, true)?;
                 match act {
                     Some(a) => a.forward(&y),

@@ -20,10 +20,20 @@ fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
 fn unfolded_eval(layer: &ConvBn, x: &Tensor) -> Result<Tensor> {
     let c = layer.config();
     let y = match c.kind {
-        ConvKind::Conv => x.conv2d(layer.weight(), c.padding, c.stride, 1, 1)?,
-        ConvKind::Transposed { output_padding } => {
-            x.conv_transpose2d(layer.weight(), c.padding, output_padding, c.stride, 1)?
-        }
+        ConvKind::Conv => x.conv2d(
+            layer.weight().expect("plain weight"),
+            c.padding,
+            c.stride,
+            1,
+            1,
+        )?,
+        ConvKind::Transposed { output_padding } => x.conv_transpose2d(
+            layer.weight().expect("plain weight"),
+            c.padding,
+            output_padding,
+            c.stride,
+            1,
+        )?,
     };
     let y = match layer.bias() {
         Some(b) => y.broadcast_add(&b.reshape((1, (), 1, 1))?)?,
@@ -143,7 +153,7 @@ fn train_mode_uses_batch_statistics_updates_running_stats_and_has_gradients() ->
     );
     let x = Tensor::randn(0f32, 1.0, (2, 3, 5, 6), &dev)?;
     // Train mode: pre-activation is normalised per channel over (B, H, W).
-    let pre = x.conv2d(layer.weight(), 1, 1, 1, 1)?;
+    let pre = x.conv2d(layer.weight().expect("plain weight"), 1, 1, 1, 1)?;
     let mean = pre.mean_keepdim(0)?.mean_keepdim(2)?.mean_keepdim(3)?;
     let centred = pre.broadcast_sub(&mean)?;
     let var = centred
@@ -248,7 +258,7 @@ fn prepared_layer_matches_the_plain_one_refuses_train_mode_and_is_a_snapshot() -
     };
     assert!(msg.contains("prepared for inference"), "{msg}");
     // Changing a Var afterwards changes the plain layer's output, not the prepared one's.
-    let w = plain.weight();
+    let w = plain.weight().expect("plain weight");
     Var::from_tensor(w)?.set(&w.affine(2.0, 0.0)?)?;
     let plain_after = plain.forward_t(&x, false)?;
     assert!(max_abs_diff(&plain_after, &want) > 1e-3);

@@ -5,10 +5,10 @@
 
 use candle_core::{CpuStorage, Layout, Result, Shape, Tensor};
 
-use super::f32_slice;
 use crate::kernels::conv::layout as kernel;
 pub(crate) use crate::kernels::conv::layout::WeightLayout;
 use crate::ops::c_order;
+use candle_core::backend::BackendStorage;
 
 /// A weight in the kernels' (out, kh, kw, in) layout (differentiable like `permute` +
 /// `contiguous`).
@@ -24,10 +24,25 @@ impl candle_core::CustomOp1 for ToOhwi {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let w = c_order(f32_slice(s, "weight")?, l);
-        let (a, b, kh, kw) = l.shape().dims4()?;
-        let (out, (cout, cin)) = kernel::to_ohwi(&w, (a, b, kh, kw), self.0);
-        Ok((CpuStorage::F32(out), Shape::from((cout, kh, kw, cin))))
+        let dims = l.shape().dims4()?;
+        let (a, b, kh, kw) = dims;
+        let (cout, cin) = match self.0 {
+            WeightLayout::Conv => (a, b),
+            WeightLayout::Transposed => (b, a),
+        };
+        // f32, or a half-precision resident weight kept in its own dtype.
+        let out = match s {
+            CpuStorage::F32(w) => CpuStorage::F32(kernel::to_ohwi(&c_order(w, l), dims, self.0).0),
+            CpuStorage::F16(w) => CpuStorage::F16(kernel::to_ohwi(&c_order(w, l), dims, self.0).0),
+            CpuStorage::BF16(w) => {
+                CpuStorage::BF16(kernel::to_ohwi(&c_order(w, l), dims, self.0).0)
+            }
+            other => candle_core::bail!(
+                "weight relayout: the weight must be f32, f16 or bf16, got {:?}",
+                other.dtype()
+            ),
+        };
+        Ok((out, Shape::from((cout, kh, kw, cin))))
     }
 
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {

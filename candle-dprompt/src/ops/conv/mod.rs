@@ -26,6 +26,7 @@ pub use dispatch::{
 pub use policy::{Winograd, F4_MAX_CIN};
 pub use prepared::PreparedConv;
 
+use std::borrow::Cow;
 use std::mem::MaybeUninit;
 use std::sync::Arc;
 
@@ -47,6 +48,15 @@ fn add_bias(y: Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     }
 }
 
+/// A half-precision resident weight widened to `x`'s dtype for candle's ops (a copy for this
+/// call); any other weight as it is.
+fn widened(w: &Tensor, x: &Tensor) -> Result<Tensor> {
+    match crate::ops::is_half(w) && w.dtype() != x.dtype() {
+        true => w.to_dtype(x.dtype()),
+        false => Ok(w.clone()),
+    }
+}
+
 /// `nn.Conv2d` with candle's op: x (B, Cin, H, W), w (Cout, Cin, k, k), b (Cout,).
 pub fn conv2d_reference(
     x: &Tensor,
@@ -55,7 +65,7 @@ pub fn conv2d_reference(
     stride: usize,
     padding: usize,
 ) -> Result<Tensor> {
-    add_bias(x.conv2d(w, padding, stride, 1, 1)?, b)
+    add_bias(x.conv2d(&widened(w, x)?, padding, stride, 1, 1)?, b)
 }
 
 /// `nn.ConvTranspose2d` with candle's op: x (B, Cin, H, W), w (Cin, Cout, k, k), b (Cout,).
@@ -68,7 +78,7 @@ pub fn conv_transpose2d_reference(
     output_padding: usize,
 ) -> Result<Tensor> {
     add_bias(
-        x.conv_transpose2d(w, padding, output_padding, stride, 1)?,
+        x.conv_transpose2d(&widened(w, x)?, padding, output_padding, stride, 1)?,
         b,
     )
 }
@@ -91,33 +101,62 @@ pub(crate) enum Geom {
 /// direct kernels: the transformed weight is 1.8x (F2), 4x (F4) or 2.8x (phases) the size of
 /// the weight, so for the low-resolution layers (few tiles, weight-bound) it would cost
 /// memory and time, and at the NYU size several of the largest layers never need it.
+///
+/// A conv whose weight is resident in half precision (`weights::Resident`) builds its
+/// transformed weight per call instead and drops it after (`cached = false`): kept, the
+/// transforms would be several times the half-precision weights they came from.
 #[derive(Debug)]
 pub(crate) struct LazyTransform {
     min_tiles: usize,
+    cached: bool,
     pub(crate) weight: std::sync::OnceLock<Vec<f32>>,
 }
 
 impl LazyTransform {
-    pub(crate) fn new(min_tiles: usize) -> Self {
+    /// `cached = false`: built per call (see the type's doc).
+    pub(crate) fn with_cache(min_tiles: usize, cached: bool) -> Self {
         Self {
             min_tiles,
+            cached,
             weight: std::sync::OnceLock::new(),
         }
     }
 
-    /// The transformed weight for an input of `tiles` tiles (`make` builds it on first use),
-    /// or `None` when the direct kernels should run.
+    /// The transformed weight for an input of `tiles` tiles (`make` builds it on first use,
+    /// or on every call when not cached), or `None` when the direct kernels should run.
     pub(crate) fn for_tiles(
         &self,
         tiles: usize,
         make: impl FnOnce() -> Vec<f32>,
-    ) -> Option<&[f32]> {
-        (tiles >= self.min_tiles).then(|| self.weight.get_or_init(make).as_slice())
+    ) -> Option<Cow<'_, [f32]>> {
+        if tiles < self.min_tiles {
+            return None;
+        }
+        Some(match self.cached {
+            true => Cow::Borrowed(self.weight.get_or_init(make).as_slice()),
+            false => Cow::Owned(make()),
+        })
     }
 
-    /// Whether the transformed weight has been built.
+    /// Whether the transformed weight has been built (and kept).
     pub(crate) fn is_built(&self) -> bool {
         self.weight.get().is_some()
+    }
+}
+
+/// A conv weight operand as f32: borrowed when the storage is f32, widened for this call when
+/// it is a half-precision resident weight (f16 / bf16).
+pub(crate) fn weight_slice<'a>(s: &'a Storage, l: &Layout) -> Result<Cow<'a, [f32]>> {
+    let found = match s {
+        Storage::Cpu(c) => crate::ops::weight_f32(c, l),
+        _ => None,
+    };
+    match found {
+        Some(w) => Ok(w),
+        None => bail!(
+            "fast conv: the weight must be f32, f16 or bf16 on the CPU, got {:?}",
+            s.dtype()
+        ),
     }
 }
 
@@ -209,13 +248,13 @@ impl ConvOp {
             _ => None,
         };
         match (self.geom, wino, strided) {
-            (Geom::Conv { .. }, Some((v, u)), _) => winograd::conv3x3(v, x, u, cout, epi, ys),
-            (Geom::Conv { .. }, None, Some(u)) => strided::conv3x3_s2(x, u, cout, epi, ys),
+            (Geom::Conv { .. }, Some((v, u)), _) => winograd::conv3x3(v, x, &u, cout, epi, ys),
+            (Geom::Conv { .. }, None, Some(u)) => strided::conv3x3_s2(x, &u, cout, epi, ys),
             (Geom::Conv { stride, padding }, None, None) => {
                 kernels::conv(x, w, cout, k, stride, padding, epi, ys)
             }
             (Geom::TransposedS2K3 { output_padding }, _, _) => match phases {
-                Some(u) => transposed::conv_transpose(x, u, cout, output_padding, epi, ys),
+                Some(u) => transposed::conv_transpose(x, &u, cout, output_padding, epi, ys),
                 None => kernels::conv_transpose_s2k3(x, w, cout, output_padding, epi, ys),
             },
         }
@@ -237,7 +276,12 @@ impl CustomOp3 for ConvOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let x = c_order(f32_slice(s1, "input")?, l1);
-        let w = c_order(f32_slice(s2, "weight")?, l2);
+        let w = crate::ops::weight_f32(s2, l2).ok_or_else(|| {
+            candle_core::Error::Msg(format!(
+                "fast conv: the weight must be f32, f16 or bf16, got {:?}",
+                s2.dtype()
+            ))
+        })?;
         let b = c_order(f32_slice(s3, "bias")?, l3);
         let (bsz, cin, h, wd) = l1.shape().dims4()?;
         let (cout, k, _, cin_w) = l2.shape().dims4()?;

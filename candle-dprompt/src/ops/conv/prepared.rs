@@ -12,6 +12,7 @@ use super::{activate, is_cpu_f32, WinogradVariant};
 use crate::nn::activation::Activation;
 use crate::ops::conv::layout::{to_ohwi, WeightLayout};
 use crate::ops::conv::{fusable, ConvOp, Geom, LazyTransform};
+use crate::ops::is_half;
 
 /// A weight (and bias) in the layout of the fast kernels, `(Cout, k, k, Cin)`, built once
 /// and applied to any number of inputs. It is made of tensor ops on the given weight, so
@@ -32,6 +33,9 @@ pub struct PreparedConv {
     transposed: Option<Arc<LazyTransform>>,
     /// For the 3x3 / stride 2 / padding 1 convs: the F(2, 2) phase weights (25, Cout, Cin).
     strided: Option<Arc<LazyTransform>>,
+    /// Whether the transformed weights are kept once built: yes for an f32 weight; a
+    /// half-precision resident weight builds them per call (see `LazyTransform`).
+    cache_transforms: bool,
 }
 
 impl PreparedConv {
@@ -112,8 +116,10 @@ impl PreparedConv {
         Ok(None)
     }
 
+    /// An f32 weight, or a half-precision resident one (f16 / bf16, widened per call); the
+    /// bias f32.
     fn usable(w: &Tensor, b: Option<&Tensor>, cout: usize) -> Result<bool> {
-        Ok(is_cpu_f32(w)
+        Ok((is_cpu_f32(w) || (w.device().is_cpu() && is_half(w)))
             && w.elem_count() > 0
             && b.is_none_or(|b| is_cpu_f32(b) && b.dims() == [cout]))
     }
@@ -131,6 +137,8 @@ impl PreparedConv {
             Some(b) => b.clone(),
             None => Tensor::zeros(cout, DType::F32, weight.device())?,
         };
+        let cache_transforms = !is_half(&weight);
+        let lazy = |min_tiles| Arc::new(LazyTransform::with_cache(min_tiles, cache_transforms));
         let mut out = Self {
             geom,
             weight,
@@ -140,19 +148,20 @@ impl PreparedConv {
             winograd: None,
             transposed: None,
             strided: None,
+            cache_transforms,
         };
         out.set_winograd(winograd.variant(cin, cout), WINOGRAD_MIN_TILES);
         // Exact-coefficient transforms: used under every policy but Off.
         let phases = winograd != Winograd::Off && cin * cout >= WINOGRAD_MIN_CHANNELS;
         match geom {
             Geom::TransposedS2K3 { .. } if phases => {
-                out.transposed = Some(Arc::new(LazyTransform::new(TRANSPOSED_MIN_TILES)));
+                out.transposed = Some(lazy(TRANSPOSED_MIN_TILES));
             }
             Geom::Conv {
                 stride: 2,
                 padding: 1,
             } if phases && k == 3 => {
-                out.strided = Some(Arc::new(LazyTransform::new(STRIDED_MIN_TILES)));
+                out.strided = Some(lazy(STRIDED_MIN_TILES));
             }
             _ => {}
         }
@@ -186,7 +195,7 @@ impl PreparedConv {
     /// The same stride-2 conv with F(2, 2) whatever the input size (where it has it).
     pub fn always_strided_winograd(mut self) -> Self {
         if self.strided.is_some() {
-            self.strided = Some(Arc::new(LazyTransform::new(0)));
+            self.strided = Some(self.lazy(0));
         }
         self
     }
@@ -194,7 +203,7 @@ impl PreparedConv {
     /// The same transposed conv with F(2, 2) whatever the input size (where it has it).
     pub fn always_transposed_winograd(mut self) -> Self {
         if self.transposed.is_some() {
-            self.transposed = Some(Arc::new(LazyTransform::new(0)));
+            self.transposed = Some(self.lazy(0));
         }
         self
     }
@@ -214,9 +223,26 @@ impl PreparedConv {
                 padding: 1,
             })
             && self.k == 3;
+        let cached = self.cache_transforms;
         self.winograd = variant
             .filter(|_| eligible)
-            .map(|v| Arc::new((v, LazyTransform::new(min_tiles))));
+            .map(|v| Arc::new((v, LazyTransform::with_cache(min_tiles, cached))));
+    }
+
+    fn lazy(&self, min_tiles: usize) -> Arc<LazyTransform> {
+        Arc::new(LazyTransform::with_cache(min_tiles, self.cache_transforms))
+    }
+
+    /// The dtype the weight is held in: f32, or f16 / bf16 for a half-precision resident one.
+    pub fn weight_dtype(&self) -> DType {
+        self.weight.dtype()
+    }
+
+    /// Bytes held by the weight and bias in their layout (the transformed weights aside,
+    /// [`Self::transformed_floats`]).
+    pub fn resident_bytes(&self) -> usize {
+        self.weight.elem_count() * self.weight.dtype().size_in_bytes()
+            + self.bias.elem_count() * self.bias.dtype().size_in_bytes()
     }
 
     /// The Winograd variant this conv runs as (for inputs of enough tiles), if any.

@@ -160,7 +160,28 @@ impl SafetensorsFile {
                     self.path.display()
                 ))
             })?;
-        Tensor::from_raw_buffer(data, e.dtype, &e.shape, device)?.to_dtype(dtype)
+        let t = Tensor::from_raw_buffer(data, e.dtype, &e.shape, device)?;
+        self.release_pages(self.data_start + e.start, e.end - e.start);
+        t.to_dtype(dtype)
+    }
+
+    /// Tells the kernel it may drop the mapped pages of a tensor that has been copied out:
+    /// mapped file pages count in the process's resident memory for as long as they stay
+    /// mapped, so without this, loading a model would hold the file's size on top of the
+    /// model's. Pages read again later fault back in from the file.
+    fn release_pages(&self, offset: usize, len: usize) {
+        #[cfg(unix)]
+        if let Some(map) = &self.map {
+            // SAFETY: the map is read-only and no reference into this range outlives the copy
+            // above (`from_raw_buffer` copied it); MADV_DONTNEED on a file mapping only drops
+            // the page table entries, and a later read sees the file's bytes again. A failure
+            // leaves the pages mapped, which costs memory and nothing else.
+            let _ = unsafe {
+                map.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, offset, len)
+            };
+        }
+        #[cfg(not(unix))]
+        let _ = (offset, len);
     }
 
     /// A `VarBuilder` over this file (no key check; see [`load`]).

@@ -36,6 +36,11 @@ impl ConvModule {
         })
     }
 
+    /// Its one layer.
+    pub fn conv_layer_mut(&mut self) -> &mut ConvBn {
+        &mut self.inner
+    }
+
     /// Its inference form ([`ConvBn::prepare_for_inference`]).
     pub fn prepare_for_inference(&mut self) -> Result<()> {
         self.inner.prepare_for_inference()

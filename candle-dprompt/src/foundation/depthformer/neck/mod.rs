@@ -158,16 +158,21 @@ pub struct HahiNeck {
 impl HahiNeck {
     /// The inference form of every conv module ([`ConvModule::prepare_for_inference`]).
     pub fn prepare_for_inference(&mut self) -> Result<()> {
-        let modules = self
-            .lateral_convs
-            .iter_mut()
-            .chain(self.trans_proj.iter_mut())
-            .chain(self.trans_fusion.iter_mut())
-            .chain([&mut self.conv_proj, &mut self.conv_fusion]);
-        for m in modules {
+        for m in self.conv_layers_mut() {
             m.prepare_for_inference()?;
         }
         Ok(())
+    }
+
+    /// The layer of every conv module.
+    pub fn conv_layers_mut(&mut self) -> Vec<&mut crate::nn::conv_bn::ConvBn> {
+        self.lateral_convs
+            .iter_mut()
+            .chain(self.trans_proj.iter_mut())
+            .chain(self.trans_fusion.iter_mut())
+            .chain([&mut self.conv_proj, &mut self.conv_fusion])
+            .map(ConvModule::conv_layer_mut)
+            .collect()
     }
 
     /// Builds the neck from `vb` (already at the `neck` prefix).
@@ -188,15 +193,17 @@ impl HahiNeck {
         // init_weights (never called by depthprompting): xavier weight, zero bias.
         let bound = (6.0 / (e + 2) as f64).sqrt();
         let rp = vb.pp("reference_points");
+        let rp_weight = rp.get_with_hints(
+            (2, e),
+            "weight",
+            Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
         let reference_points = Linear::new(
-            rp.get_with_hints(
-                (2, e),
-                "weight",
-                Init::Uniform {
-                    lo: -bound,
-                    up: bound,
-                },
-            )?,
+            // candle's Linear: a half resident matrix is widened.
+            crate::weights::resident::widened(rp_weight, vb.dtype())?,
             Some(rp.get_with_hints(2, "bias", Init::Const(0.0))?),
         );
         let level_embed = vb.get_with_hints(

@@ -5,6 +5,8 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
+use crate::weights::resident::widened;
+
 use super::layer_norm::{layer_norm, LayerNorm};
 
 #[derive(Debug, Clone)]
@@ -27,14 +29,12 @@ impl PatchEmbed {
             stride: patch,
             ..Default::default()
         };
+        let projection =
+            candle_nn::conv2d(in_channels, embed_dims, patch, cfg, vb.pp("projection"))?;
+        // candle's conv computes in the compute dtype: a half resident matrix is widened.
+        let weight = widened(projection.weight().clone(), vb.dtype())?;
         Ok(Self {
-            projection: candle_nn::conv2d(
-                in_channels,
-                embed_dims,
-                patch,
-                cfg,
-                vb.pp("projection"),
-            )?,
+            projection: Conv2d::new(weight, projection.bias().cloned(), cfg),
             norm: layer_norm(embed_dims, eps, vb.pp("norm"))?,
             patch,
         })

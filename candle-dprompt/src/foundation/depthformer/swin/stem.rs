@@ -39,6 +39,11 @@ impl ConvStem {
         })
     }
 
+    /// Its one layer.
+    pub fn conv_layer_mut(&mut self) -> &mut ConvBn {
+        &mut self.conv1_bn1
+    }
+
     /// Its inference form ([`ConvBn::prepare_for_inference`]).
     pub fn prepare_for_inference(&mut self) -> Result<()> {
         self.conv1_bn1.prepare_for_inference()
