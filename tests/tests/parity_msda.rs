@@ -93,6 +93,7 @@ fn run_both(
             query: &value,
             value: None,
             query_pos: Some(&self_pos),
+            identity: None,
             reference_points: &ref_self,
             spatial_shapes: shapes,
         })
@@ -103,6 +104,7 @@ fn run_both(
             query: &query,
             value: Some(&value),
             query_pos: Some(&pos),
+            identity: None,
             reference_points: &ref_cross,
             spatial_shapes: shapes,
         })
@@ -213,6 +215,7 @@ fn every_weight_and_input_gets_a_gradient_on(fx: &Fixture) {
             query: query.as_tensor(),
             value: Some(value.as_tensor()),
             query_pos: Some(&pos),
+            identity: None,
             reference_points: &ref_cross,
             spatial_shapes: &shapes,
         })
@@ -308,6 +311,7 @@ fn bad_shapes_are_errors_on(fx: &Fixture) {
         query: &query,
         value: Some(&value),
         query_pos: Some(&pos),
+        identity: None,
         reference_points: &refs,
         spatial_shapes: &shapes,
     };
@@ -329,6 +333,7 @@ fn bad_shapes_are_errors_on(fx: &Fixture) {
     let pos_bad = pos.narrow(1, 0, 1).expect("narrow");
     assert!(err(MsdaInput {
         query_pos: Some(&pos_bad),
+        identity: None,
         ..input
     })
     .contains("query_pos"));

@@ -24,9 +24,10 @@ fn rel_rms(a: &Tensor, reference: &Tensor) -> f64 {
 fn build(fx: &Fixture, resident: Resident) -> DepthPrompting {
     let cfg = full_model::config(fx);
     let vb = ResidentBackend::var_builder(fx.procedural_weights(), resident, &Device::Cpu);
+    // As DepthCompleter holds it (each conv's plain weight dropped once prepared); the f32
+    // model so prepared is checked against the plain one by `model_from_file`.
     DepthPrompting::new(&cfg, vb)
-        .and_then(DepthPrompting::prepare_for_inference)
-        .and_then(DepthPrompting::release_plain_weights)
+        .and_then(DepthPrompting::prepare_for_inference_lean)
         .unwrap_or_else(|e| panic!("{}: build ({resident}): {e}", fx.name()))
 }
 

@@ -102,6 +102,13 @@ fn preset_or_by_width(preset: Option<Preset>, width: usize) -> Preset {
     }
 }
 
+impl BenchArgs {
+    /// The `--resident` precision (the binary sets its allocator by it).
+    pub fn resident(&self) -> Resident {
+        self.resident
+    }
+}
+
 fn parse_resident(s: &str) -> Result<Resident, String> {
     s.parse()
         .map_err(|e: candle_dprompt::weights::resident::UnknownResident| e.to_string())

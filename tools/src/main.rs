@@ -51,18 +51,47 @@ enum Command {
 /// samples were `clear_page`). With no mmaps and no trimming the heap reaches the forward's
 /// peak once and is reused. Measured against mimalloc (which purges freed memory the same way)
 /// and glibc's defaults in docs/benchmarks.md ("Allocator").
-fn keep_freed_memory() {
+///
+/// `lean` (a half-precision `--resident`: a machine short of memory) keeps that for every block
+/// but the huge ones, from [`HUGE_BLOCK`] up, which get a mapping of their own, returned to the
+/// OS when freed: kept in the heap they fragment it, and at 352x1216 the heap then held 0.2 GB
+/// more than the forward ever had live, at the price of faulting those blocks in afresh.
+fn configure_allocator(lean: bool) {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; it is called before any thread starts.
     unsafe {
-        libc::mallopt(libc::M_MMAP_MAX, 0);
+        match lean {
+            // A fixed threshold also stops glibc from raising it by itself.
+            true => libc::mallopt(libc::M_MMAP_THRESHOLD, HUGE_BLOCK),
+            false => libc::mallopt(libc::M_MMAP_MAX, 0),
+        };
         libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX);
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    let _ = lean;
+}
+
+/// The block size from which a lean run maps blocks apart (64 MiB: at 228x304 no activation is
+/// that large, so the NYU forward keeps all of its memory).
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+const HUGE_BLOCK: libc::c_int = 64 << 20;
+
+impl Command {
+    /// Whether the command asked for the lean memory of half-precision resident weights.
+    fn lean(&self) -> bool {
+        match self {
+            Command::Bench(a) => a.resident().is_half(),
+            Command::Infer(a) => a.resident.is_half(),
+            Command::Eval(a) => a.resident.is_half(),
+            _ => false,
+        }
     }
 }
 
 fn main() -> std::process::ExitCode {
-    keep_freed_memory();
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    configure_allocator(cli.command.lean());
+    match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {}", error_chain(&e));

@@ -203,7 +203,7 @@ impl DepthCompleter {
     ) -> Result<Self, ApiError> {
         check_dtype(dtype)?;
         spec.validate()?;
-        let model = model.prepare_for_inference()?.release_plain_weights()?;
+        let model = model.prepare_for_inference_lean()?;
         Ok(Self {
             model,
             spec,

@@ -47,3 +47,32 @@ pub(crate) fn gelu<T: Float>(x: &[T]) -> Vec<T> {
         .for_each(|(o, x)| gelu_slice(o, x));
     out
 }
+
+/// `off[b, q, h, l, p, xy] += refs[b, q, l, xy]` in place: the sampling locations of the
+/// deformable attention from their offsets (`off` is `(rows, heads, levels, points, 2)` with
+/// `rows = b * q`, `refs` `(rows, levels, 2)`). One rounding per element, as the broadcast add.
+pub(crate) fn add_reference_points<T: Float>(
+    off: &mut [T],
+    refs: &[T],
+    (heads, levels, points): (usize, usize, usize),
+) {
+    let per_row = heads * levels * points * 2;
+    let rows_per = rows_per_task(per_row.max(1));
+    off.par_chunks_mut(per_row * rows_per)
+        .zip(refs.par_chunks(levels * 2 * rows_per))
+        .for_each(|(off, refs)| {
+            for (row, r) in off
+                .chunks_exact_mut(per_row)
+                .zip(refs.chunks_exact(levels * 2))
+            {
+                for head in row.chunks_exact_mut(levels * points * 2) {
+                    for (level, r) in head.chunks_exact_mut(points * 2).zip(r.chunks_exact(2)) {
+                        for xy in level.chunks_exact_mut(2) {
+                            xy[0] += r[0];
+                            xy[1] += r[1];
+                        }
+                    }
+                }
+            }
+        });
+}

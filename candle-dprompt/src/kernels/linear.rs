@@ -27,34 +27,59 @@ pub(crate) fn linear<T: candle_core::WithDType>(
     k: usize,
 ) -> Vec<T> {
     let n = bias.len();
-    let (ni, ki) = (n as isize, k as isize);
     if m == 0 || n == 0 || k == 0 {
         // An empty product: every row is the bias.
         return (0..m).flat_map(|_| bias.iter().copied()).collect();
     }
-    let threads = candle_core::utils::get_num_threads().max(1);
     if m > TRANSPOSED_MAX_ROWS {
-        // y = bias + x @ w^T: the bias prefilled in parallel, then gemm's own threading (per
-        // band of rows, each thread would repack the whole weight).
-        let mut dst = vec![T::zero(); m * n];
-        dst.par_chunks_mut(n * 64).for_each(|rows| {
-            for row in rows.chunks_exact_mut(n) {
-                row.copy_from_slice(bias);
-            }
+        return linear_rows(x, bias, m, k, usize::MAX, |rows| {
+            Cow::Borrowed(&w[rows.start * k..rows.end * k])
         });
-        let parallelism = if threads > 1 {
-            gemm::Parallelism::Rayon(threads)
-        } else {
-            gemm::Parallelism::None
-        };
-        // SAFETY: dst is m x n (row stride n), x is m x k (row stride k), w is n x k read as
-        // w^T (k x n: row stride 1, column stride k); every access stays inside them.
+    }
+    linear_transposed(x, bias, m, k, usize::MAX, |rows| {
+        Cow::Borrowed(&w[rows.start * k..rows.end * k])
+    })
+}
+
+/// `y = bias + x @ w^T` for many tokens: the bias prefilled in parallel, then gemm's own
+/// threading (per band of rows, each thread would repack the whole weight), over the output
+/// features `sub_cols` at a time, `rows_of(r)` giving rows `r` of `w` (borrowed, or widened
+/// for the call).
+fn linear_rows<'w, T: candle_core::WithDType>(
+    x: &[T],
+    bias: &[T],
+    m: usize,
+    k: usize,
+    sub_cols: usize,
+    rows_of: impl Fn(std::ops::Range<usize>) -> Cow<'w, [T]>,
+) -> Vec<T> {
+    let n = bias.len();
+    let (ni, ki) = (n as isize, k as isize);
+    let threads = candle_core::utils::get_num_threads().max(1);
+    let mut dst = vec![T::zero(); m * n];
+    dst.par_chunks_mut(n * 64).for_each(|rows| {
+        for row in rows.chunks_exact_mut(n) {
+            row.copy_from_slice(bias);
+        }
+    });
+    let parallelism = if threads > 1 {
+        gemm::Parallelism::Rayon(threads)
+    } else {
+        gemm::Parallelism::None
+    };
+    let step = sub_cols.min(n).max(1);
+    for c0 in (0..n).step_by(step) {
+        let c1 = (c0 + step).min(n);
+        let w = rows_of(c0..c1);
+        // SAFETY: dst is m x n (row stride n), its columns c0..c1 start at offset c0; x is
+        // m x k (row stride k); w holds rows c0..c1 of the weight, (c1 - c0) x k, read as
+        // w^T (k x (c1 - c0): row stride 1, column stride k); every access stays inside them.
         unsafe {
             gemm::gemm(
                 m,
-                n,
+                c1 - c0,
                 k,
-                dst.as_mut_ptr(),
+                dst.as_mut_ptr().add(c0),
                 1,
                 ni,
                 true,
@@ -72,17 +97,15 @@ pub(crate) fn linear<T: candle_core::WithDType>(
                 parallelism,
             )
         };
-        return dst;
     }
-    linear_transposed(x, bias, m, k, usize::MAX, |rows| {
-        Cow::Borrowed(&w[rows.start * k..rows.end * k])
-    })
+    dst
 }
 
-/// [`linear`] with a half-precision weight (f16 or bf16, `widen` converting a slice to f32):
-/// for many tokens the whole weight is widened once for the call; for few tokens (the
-/// orientation that streams the weight) each thread widens its band 64 rows at a time right
-/// before the gemm that reads them, so the f32 rows are read back from cache.
+/// [`linear`] with a half-precision weight (f16 or bf16, `widen` converting a slice to f32),
+/// widened a block of rows at a time right before the gemm that reads them, so that the f32
+/// rows are read back from cache and no f32 copy of the whole matrix is made: for few tokens
+/// (the orientation that streams the weight) each thread widens its band 512 rows at a time,
+/// for many tokens 1024 output features at a time.
 pub(crate) fn linear_half<H: Sync>(
     x: &[f32],
     w: &[H],
@@ -91,16 +114,26 @@ pub(crate) fn linear_half<H: Sync>(
     k: usize,
     widen: fn(&[H]) -> Vec<f32>,
 ) -> Vec<f32> {
-    if m > TRANSPOSED_MAX_ROWS || k == 0 {
+    if m == 0 || k == 0 || bias.is_empty() {
         return linear(x, &widen(w), bias, m, k);
+    }
+    if m > TRANSPOSED_MAX_ROWS {
+        return linear_rows(x, bias, m, k, HALF_COLS, |rows| {
+            Cow::Owned(widen(&w[rows.start * k..rows.end * k]))
+        });
     }
     linear_transposed(x, bias, m, k, HALF_ROWS, |rows| {
         Cow::Owned(widen(&w[rows.start * k..rows.end * k]))
     })
 }
 
-/// Rows of the weight widened at a time by [`linear_half`].
-const HALF_ROWS: usize = 64;
+/// Rows of the weight widened at a time by [`linear_half`], for few tokens (per thread) and
+/// for many (gemm threaded over the tokens). Each block is a gemm call that packs the tokens
+/// again, so a block must be large beside them (at 64 rows the packing of the tokens took
+/// more time than the product), and small enough to stay in the shared cache (512 x 3072
+/// f32 is 6 MB).
+const HALF_ROWS: usize = 512;
+const HALF_COLS: usize = 1024;
 
 /// `y = bias + x @ w^T` for few tokens, as `y^T = w @ x^T`; `rows_of(r)` gives rows `r` of `w`
 /// (borrowed, or widened for the call), taken `sub_rows` at a time within a thread's band.

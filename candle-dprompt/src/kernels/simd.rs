@@ -240,8 +240,13 @@ fn detect() -> SimdLevel {
 }
 
 /// The [`SimdLevel`] the kernels run at: this CPU's capped by [`SIMD_ENV`] (in tests: also at
-/// most the level a test forced on the calling thread).
+/// most the level a test forced on the calling thread). Off x86 only the portable builds
+/// exist, so nothing asks.
 #[inline]
+#[cfg_attr(
+    not(any(target_arch = "x86", target_arch = "x86_64")),
+    allow(dead_code)
+)]
 pub(crate) fn level() -> SimdLevel {
     let level = dispatch().level;
     #[cfg(test)]

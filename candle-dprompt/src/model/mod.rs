@@ -223,6 +223,29 @@ impl DepthPrompting {
         Ok(self)
     }
 
+    /// [`Self::prepare_for_inference`] then [`Self::release_plain_weights`], layer by layer:
+    /// each conv drops its plain weight as soon as its prepared form is built (the decoder's
+    /// once its merged heads are), so the two copies of the conv weights never coexist and
+    /// loading peaks near the inference model's own size. What [`crate::DepthCompleter`]
+    /// holds.
+    pub fn prepare_for_inference_lean(mut self) -> Result<Self> {
+        for layer in self.foundation.conv_layers_mut() {
+            layer.prepare_for_inference()?;
+            layer.release_plain_weight()?;
+        }
+        // Whatever else the foundation prepares (its conv layers are prepared already).
+        self.foundation.prepare_for_inference()?;
+        for layer in self.prompt.encoder.layers_mut() {
+            layer.prepare_for_inference()?;
+            layer.release_plain_weight()?;
+        }
+        self.prompt.decoder.prepare_for_inference()?;
+        for layer in self.prompt.decoder.layers_mut() {
+            layer.release_plain_weight()?;
+        }
+        Ok(self)
+    }
+
     /// Inference: [`Self::forward_t`] with `train = false`.
     pub fn forward(&self, rgb: &Tensor, dep: &Tensor) -> Result<DepthPromptingOutput> {
         self.forward_t(rgb, dep, false)

@@ -88,4 +88,28 @@ mod tests {
         }
         Ok(())
     }
+
+    #[test]
+    fn half_resident_weights_give_the_product_of_their_widened_f32() -> Result<()> {
+        let dev = Device::Cpu;
+        // Few tokens (per-thread bands, 64 rows widened at a time) and many (256 features at
+        // a time), with output sizes that leave partial blocks.
+        for (rows, out) in [(7, 300), (TRANSPOSED_MAX_ROWS + 5, 600)] {
+            let x = Tensor::randn(0f32, 1.0, (2, rows, 48), &dev)?;
+            let b = Tensor::randn(0f32, 1.0, out, &dev)?;
+            for half in [DType::F16, DType::BF16] {
+                let w = Tensor::randn(0f32, 0.1, (out, 48), &dev)?.to_dtype(half)?;
+                let widened = Linear::new(w.to_dtype(DType::F32)?, Some(b.clone()));
+                let want = widened.forward(&x)?;
+                let got = Linear::new(w, Some(b.clone())).forward(&x)?;
+                assert_eq!(got.dims(), want.dims());
+                let scale = max_abs(want.clone()).max(1.0);
+                assert!(
+                    max_abs((got - want)?) <= 1e-5 * scale,
+                    "{half:?} rows {rows}"
+                );
+            }
+        }
+        Ok(())
+    }
 }

@@ -23,6 +23,7 @@
 
 use super::c_order;
 use crate::kernels::deform_sampling as kernels;
+use crate::kernels::elementwise;
 use candle_core::backend::BackendStorage;
 use candle_core::{
     bail, CpuStorage, CustomOp3, DType, Layout, Result, Shape, Storage, Tensor, WithDType,
@@ -447,5 +448,113 @@ impl CustomOp3 for MsDeformAttn {
             }
             _ => bail!("ms_deform_attn backward: only the CPU is supported"),
         }
+    }
+}
+
+/// `offsets += reference_points` in place, broadcast as mmcv's sampling locations are
+/// (`offsets` `(B, Q, heads, levels, points, 2)` contiguous, `reference_points`
+/// `(B, Q, levels, 2)` in any layout): the inference path of the deformable attention, which
+/// so holds one `(Q, heads * levels * points * 2)` map where the broadcast add makes a second.
+/// No gradient: an error when `offsets` tracks one (train with the broadcast add).
+pub fn add_reference_points_in_place(offsets: &Tensor, reference_points: &Tensor) -> Result<()> {
+    let &[b, q, heads, levels, points, 2] = offsets.dims() else {
+        bail!(
+            "sampling offsets: expected (B, Q, heads, levels, points, 2), got {:?}",
+            offsets.dims()
+        )
+    };
+    if reference_points.dims() != [b, q, levels, 2] {
+        bail!(
+            "reference points {:?} for offsets {:?}: expected {:?}",
+            reference_points.dims(),
+            offsets.dims(),
+            [b, q, levels, 2]
+        )
+    }
+    if offsets.track_op() || !offsets.is_contiguous() {
+        bail!("add_reference_points_in_place: offsets must be contiguous and track no gradient")
+    }
+    let refs = reference_points.to_dtype(offsets.dtype())?;
+    offsets.inplace_op2(
+        &refs,
+        &AddReferencePoints {
+            heads,
+            levels,
+            points,
+        },
+    )
+}
+
+struct AddReferencePoints {
+    heads: usize,
+    levels: usize,
+    points: usize,
+}
+
+impl candle_core::InplaceOp2 for AddReferencePoints {
+    fn name(&self) -> &'static str {
+        "add-reference-points"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
+        let dims = (self.heads, self.levels, self.points);
+        let Some((a, z)) = l1.contiguous_offsets() else {
+            bail!("add-reference-points: offsets not contiguous")
+        };
+        match (s1, s2) {
+            (CpuStorage::F32(o), CpuStorage::F32(r)) => {
+                elementwise::add_reference_points(&mut o[a..z], &c_order(r, l2), dims)
+            }
+            (CpuStorage::F64(o), CpuStorage::F64(r)) => {
+                elementwise::add_reference_points(&mut o[a..z], &c_order(r, l2), dims)
+            }
+            (o, r) => bail!(
+                "add-reference-points: unsupported dtypes {:?} and {:?}",
+                o.dtype(),
+                r.dtype()
+            ),
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::ops::test_tensor;
+    use candle_core::Var;
+
+    #[test]
+    fn reference_points_added_in_place_equal_the_broadcast_add() -> Result<()> {
+        let (b, q, heads, levels, points) = (2, 7, 3, 4, 5);
+        for dtype in [DType::F32, DType::F64] {
+            let off =
+                test_tensor(&[b, q, heads, levels, points, 2], 1, -1.0, 1.0).to_dtype(dtype)?;
+            // A broadcast (non-contiguous) view, as the neck passes them.
+            let refs = test_tensor(&[1, q, levels, 2], 2, 0.0, 1.0)
+                .to_dtype(dtype)?
+                .broadcast_as((b, q, levels, 2))?;
+            let want = refs.reshape((b, q, 1, levels, 1, 2))?.broadcast_add(&off)?;
+            let got = off.copy()?;
+            add_reference_points_in_place(&got, &refs)?;
+            let diff = (got - want)?
+                .abs()?
+                .flatten_all()?
+                .max(0)?
+                .to_dtype(DType::F64)?;
+            assert_eq!(diff.to_scalar::<f64>()?, 0.0, "{dtype:?}");
+        }
+        let off = test_tensor(&[1, 2, 1, 1, 1, 2], 3, -1.0, 1.0);
+        let refs = test_tensor(&[1, 2, 1, 2], 4, 0.0, 1.0);
+        let tracked = Var::from_tensor(&off)?;
+        assert!(add_reference_points_in_place(tracked.as_tensor(), &refs).is_err());
+        assert!(add_reference_points_in_place(&off, &refs.narrow(1, 0, 1)?).is_err());
+        Ok(())
     }
 }

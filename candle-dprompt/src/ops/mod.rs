@@ -40,23 +40,6 @@ pub(crate) fn c_order<'a, T: Copy>(data: &'a [T], layout: &Layout) -> Cow<'a, [T
     Cow::Owned(out)
 }
 
-/// A weight operand as f32 in C order: borrowed for f32 storage (gathered if not
-/// contiguous), widened into a fresh buffer for f16 / bf16 (half-precision resident weights,
-/// `weights::Resident`); `None` for any other dtype.
-pub(crate) fn weight_f32<'a>(
-    s: &'a candle_core::CpuStorage,
-    layout: &Layout,
-) -> Option<Cow<'a, [f32]>> {
-    use crate::kernels::widen;
-    use candle_core::CpuStorage;
-    Some(match s {
-        CpuStorage::F32(v) => c_order(v, layout),
-        CpuStorage::F16(v) => Cow::Owned(widen::f16_to_f32(&c_order(v, layout))),
-        CpuStorage::BF16(v) => Cow::Owned(widen::bf16_to_f32(&c_order(v, layout))),
-        _ => return None,
-    })
-}
-
 /// Whether `t` is a half-precision (f16 / bf16) tensor.
 pub(crate) fn is_half(t: &candle_core::Tensor) -> bool {
     matches!(

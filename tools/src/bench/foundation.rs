@@ -94,6 +94,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             query: &src,
             value: None,
             query_pos: Some(&pos),
+            identity: None,
             reference_points: &refs,
             spatial_shapes: &shapes,
         };
@@ -106,6 +107,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             query: &query,
             value: Some(&src),
             query_pos: Some(&qpos),
+            identity: None,
             reference_points: &qrefs,
             spatial_shapes: &shapes,
         };

@@ -211,9 +211,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
                     }
                 };
                 // As DepthCompleter holds it: prepared, one copy of the conv weights.
-                built = DepthPrompting::new(&preset.config(), vb)?
-                    .prepare_for_inference()?
-                    .release_plain_weights()?;
+                built = DepthPrompting::new(&preset.config(), vb)?.prepare_for_inference_lean()?;
                 &built
             }
         };

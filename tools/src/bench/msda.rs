@@ -68,6 +68,7 @@ pub(super) fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             query: &query,
             value: Some(&src),
             query_pos: Some(&query_pos),
+            identity: None,
             reference_points: &refs,
             spatial_shapes: &shapes,
         };

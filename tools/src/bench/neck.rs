@@ -62,6 +62,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
                 query: &src,
                 value: None,
                 query_pos: Some(&pos),
+                identity: None,
                 reference_points: &refs,
                 spatial_shapes: &shapes,
             })?;
@@ -77,6 +78,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
                 query: &query,
                 value: Some(&src),
                 query_pos: Some(&qpos),
+                identity: None,
                 reference_points: &qrefs,
                 spatial_shapes: &shapes,
             })?;

@@ -23,6 +23,7 @@ use crate::ops::deform_sampling::{ms_deform_attn_softmax, SpatialShapes};
 use candle_core::{bail, DType, Device, Result, Tensor, D};
 use candle_nn::{Init, Linear, Module, VarBuilder};
 
+use crate::ops::deform_sampling::add_reference_points_in_place;
 use crate::weights::resident::widened;
 
 /// The sizes of one attention module (mmcv's constructor arguments).
@@ -91,13 +92,18 @@ impl MsdaConfig {
 /// The inputs of one call, in mmcv's names.
 #[derive(Debug, Clone, Copy)]
 pub struct MsdaInput<'a> {
-    /// (bs, num_query, embed_dims); also the residual (mmcv's `identity`).
+    /// (bs, num_query, embed_dims); also the residual (mmcv's `identity`) unless `identity`
+    /// is given.
     pub query: &'a Tensor,
     /// (bs, num_value, embed_dims) with `num_value = spatial_shapes.num_keys()`; `None` uses the
     /// query (self-attention), without `query_pos`.
     pub value: Option<&'a Tensor>,
     /// (bs, num_query, embed_dims), added to the query for the offsets and weights only.
     pub query_pos: Option<&'a Tensor>,
+    /// The residual when it is not `query`: a caller that has added the positional
+    /// embedding to the query itself (and dropped the embedding, to hold one map fewer)
+    /// passes that sum as `query`, `query_pos: None`, and the query without it here.
+    pub identity: Option<&'a Tensor>,
     /// (bs, num_query, num_levels, 2), normalised `(x, y)` per level.
     pub reference_points: &'a Tensor,
     pub spatial_shapes: &'a SpatialShapes,
@@ -213,7 +219,7 @@ impl MultiScaleDeformableAttention {
     /// With `train`, the dropout of the config is applied before the residual.
     pub fn forward_t(&self, input: &MsdaInput, train: bool) -> Result<Tensor> {
         let (bs, num_value) = self.check(input)?;
-        let identity = input.query;
+        let identity = input.identity.unwrap_or(input.query);
         let value = input.value.unwrap_or(input.query);
         let query = match input.query_pos {
             Some(pos) => input.query.add(pos)?,
@@ -228,8 +234,13 @@ impl MultiScaleDeformableAttention {
         let loc = self.sampling_locations(&query, input.reference_points, shapes)?;
         // The softmax over levels * points runs inside the sampling op (with its backward).
         let logits = self.attention_logits(&query)?;
-        let out = ms_deform_attn_softmax(&value, shapes, &loc, &logits)?;
-        let out = self.output_proj.forward(&out)?;
+        // Each intermediate is dropped once its last reader is done (in eval mode nothing
+        // else holds it), so the cross-attention's (queries x 512) maps do not pile up.
+        drop(query);
+        let sampled = ms_deform_attn_softmax(&value, shapes, &loc, &logits)?;
+        drop((value, loc, logits));
+        let out = self.output_proj.forward(&sampled)?;
+        drop(sampled);
         let out = if train && c.dropout > 0.0 {
             dropout(&self.dropout_rng, &out, c.dropout)?
         } else {
@@ -276,9 +287,14 @@ impl MultiScaleDeformableAttention {
                 .transpose()?,
         );
         let offsets = layer.forward(query)?.reshape((bs, nq, nh, nl, np, 2))?;
-        reference_points
-            .reshape((bs, nq, 1, nl, 1, 2))?
-            .broadcast_add(&offsets)
+        if offsets.track_op() || !offsets.device().is_cpu() {
+            return reference_points
+                .reshape((bs, nq, 1, nl, 1, 2))?
+                .broadcast_add(&offsets);
+        }
+        // Inference: the reference points are added in place (one map of offsets, not two).
+        add_reference_points_in_place(&offsets, reference_points)?;
+        Ok(offsets)
     }
 
     /// The attention logits (bs, num_query, heads, levels, points) for `query` (query_pos

@@ -27,6 +27,7 @@ pub(crate) mod strided;
 mod tile_gemms;
 pub(crate) mod transposed;
 mod weight_grad;
+pub(crate) mod weight_transform;
 pub(crate) mod winograd;
 
 pub(crate) use direct::{conv, conv_transpose_s2k3};

@@ -8,6 +8,12 @@ use std::cell::RefCell;
 
 /// Buffers kept per thread at most.
 const KEEP: usize = 4;
+/// Largest buffer kept (in floats, 32 MB): a larger one is freed after use. At 228x304 every
+/// buffer fits; at 352x1216 the full-resolution convs' padded inputs (110 MB each) would
+/// otherwise stay reserved per thread between forwards, half a gigabyte that the rest of the
+/// model cannot use (a process that keeps freed memory in its heap, as `dprompt` does, reuses
+/// the freed pages without faulting them in again).
+const KEEP_MAX_FLOATS: usize = 1 << 23;
 
 thread_local! {
     static POOL: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
@@ -31,6 +37,9 @@ pub(crate) fn with_buffer<R>(n: usize, f: impl FnOnce(&mut [f32]) -> R) -> R {
     #[cfg(test)]
     buf[..n].fill(f32::NAN);
     let out = f(&mut buf[..n]);
+    if buf.len() > KEEP_MAX_FLOATS {
+        return out;
+    }
     POOL.with(|p| {
         let mut p = p.borrow_mut();
         p.push(buf);

@@ -21,14 +21,16 @@ use std::mem::MaybeUninit;
 
 use super::planes::Planes;
 use super::tile_gemms::{load_rows, v_slice, TileGemms, Tiling};
-use super::transposed::{g2, phase_weight, COMPS};
+use super::transposed::{g2, COMPS};
+use super::weight_transform::{transform, WeightSource};
 use super::{Epilogue, OutPtr};
 use crate::kernels::simd::multiversion;
 
 /// The transformed weight (25, cout, cin) from the conv's OHWI weight (cout, 3, 3, cin), in
 /// f64.
-pub(crate) fn transform_weight(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
-    phase_weight(w, cout, cin, "strided winograd", |g| {
+pub(crate) fn transform_weight(w: WeightSource, cout: usize, cin: usize) -> Vec<f32> {
+    transform::<COMPS>(w, cout, cin, "strided winograd", |taps| {
+        let g = |ky: usize, kx: usize| taps[ky * 3 + kx];
         let mut vals = [0f64; COMPS];
         // Rows transformed: taps ky = 0, 2 of column kx.
         let col = |kx: usize| g2(g(0, kx), g(2, kx));

@@ -12,12 +12,12 @@
 //! (columns transformed); 10..16 phase (1,0) `[s][c]` (rows transformed); 16..25 phase (1,1)
 //! `[s][t]` (both).
 
-use rayon::prelude::*;
-
 use std::mem::MaybeUninit;
 
 use super::planes::Planes;
 use super::tile_gemms::TileGemms;
+use super::weight_transform::transform;
+pub(crate) use super::weight_transform::WeightSource;
 use super::{Epilogue, OutPtr};
 use crate::kernels::simd::multiversion;
 
@@ -29,36 +29,11 @@ pub(crate) fn g2(k0: f64, k1: f64) -> [f64; 3] {
     [k0, k0 + k1, k1]
 }
 
-/// The transformed weight (25, cout, cin) of an F(2, 2)-on-four-phases conv (this one or
-/// `strided`'s) from its weight laid out (cout, 3, 3, cin), in f64: `components(g)` gives the
-/// 25 values of one (cout, cin) pair from its taps `g(ky, kx)`.
-pub(crate) fn phase_weight(
-    w: &[f32],
-    cout: usize,
-    cin: usize,
-    what: &str,
-    components: impl Fn(&dyn Fn(usize, usize) -> f64) -> [f64; COMPS] + Sync,
-) -> Vec<f32> {
-    assert_eq!(w.len(), cout * 9 * cin, "{what}: weight size");
-    let mut u = vec![0f32; COMPS * cout * cin];
-    let plane = cout * cin;
-    let ptr = OutPtr(u.as_mut_ptr());
-    (0..cout).into_par_iter().for_each(|co| {
-        for ci in 0..cin {
-            let g = |ky: usize, kx: usize| f64::from(w[((co * 3 + ky) * 3 + kx) * cin + ci]);
-            for (xi, v) in components(&g).into_iter().enumerate() {
-                // SAFETY: element (xi, co, ci) of u; each co is written by one task.
-                unsafe { *ptr.get().add(xi * plane + co * cin + ci) = v as f32 };
-            }
-        }
-    });
-    u
-}
-
 /// The transformed weight (25, cout, cin) from the transposed conv's weight laid out
 /// (cout, 3, 3, cin), in f64.
-pub(crate) fn transform_weight(w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
-    phase_weight(w, cout, cin, "transposed winograd", |g| {
+pub(crate) fn transform_weight(w: WeightSource, cout: usize, cin: usize) -> Vec<f32> {
+    transform::<COMPS>(w, cout, cin, "transposed winograd", |taps| {
+        let g = |ky: usize, kx: usize| taps[ky * 3 + kx];
         let mut vals = [0f64; COMPS];
         vals[..4].fill(g(1, 1));
         let col = g2(g(1, 2), g(1, 0));

@@ -18,12 +18,11 @@
 //! bottom/right) and split by column modulo `m`, so both transforms run on unit-stride slices;
 //! no padded copy of the input is made.
 
-use rayon::prelude::*;
-
 use std::mem::MaybeUninit;
 
 use super::planes::Planes;
 use super::tile_gemms::{load_rows, v_slice, TileGemms, Tiling};
+use super::weight_transform::{transform, WeightSource};
 use super::{Epilogue, OutPtr};
 use crate::kernels::simd::multiversion;
 
@@ -75,31 +74,29 @@ const G4: [[f64; 3]; 6] = [
 
 /// `U = G g G^T` for every (cout, cin) pair of an OHWI weight (cout, 3, 3, cin):
 /// (a^2, cout, cin), row-major per component, computed in f64.
-pub(crate) fn transform_weight(variant: Variant, w: &[f32], cout: usize, cin: usize) -> Vec<f32> {
-    assert_eq!(w.len(), cout * 9 * cin, "winograd: weight size");
-    let a = variant.alpha();
-    let g_rows: &[[f64; 3]] = match variant {
-        Variant::F2 => &G2,
-        Variant::F4 => &G4,
-    };
-    let mut u = vec![0f32; a * a * cout * cin];
-    let plane = cout * cin;
-    let ptr = OutPtr(u.as_mut_ptr());
-    (0..cout).into_par_iter().for_each(|co| {
-        for ci in 0..cin {
-            let g = |ky: usize, kx: usize| f64::from(w[((co * 3 + ky) * 3 + kx) * cin + ci]);
-            for (r, gr) in g_rows.iter().enumerate() {
-                // t[kx] = (G g)[r][kx]
-                let t: [f64; 3] =
-                    std::array::from_fn(|kx| (0..3).map(|ky| gr[ky] * g(ky, kx)).sum());
-                for (c, gc) in g_rows.iter().enumerate() {
-                    let v: f64 = (0..3).map(|kx| t[kx] * gc[kx]).sum();
-                    // SAFETY: element (xi, co, ci) of u; each co is written by one task.
-                    unsafe { *ptr.get().add((r * a + c) * plane + co * cin + ci) = v as f32 };
-                }
-            }
+pub(crate) fn transform_weight(
+    variant: Variant,
+    w: WeightSource,
+    cout: usize,
+    cin: usize,
+) -> Vec<f32> {
+    match variant {
+        Variant::F2 => transform(w, cout, cin, "winograd", |g| g_g_gt::<4, 16>(&G2, g)),
+        Variant::F4 => transform(w, cout, cin, "winograd", |g| g_g_gt::<6, 36>(&G4, g)),
+    }
+}
+
+/// `G g G^T` of one pair (`A x A`, row-major), taps `g[ky * 3 + kx]`.
+#[inline(always)]
+fn g_g_gt<const A: usize, const AA: usize>(g_rows: &[[f64; 3]; A], g: &[f64; 9]) -> [f64; AA] {
+    let mut u = [0f64; AA];
+    for (r, gr) in g_rows.iter().enumerate() {
+        // t[kx] = (G g)[r][kx]
+        let t: [f64; 3] = std::array::from_fn(|kx| (0..3).map(|ky| gr[ky] * g[ky * 3 + kx]).sum());
+        for (c, gc) in g_rows.iter().enumerate() {
+            u[r * A + c] = (0..3).map(|kx| t[kx] * gc[kx]).sum();
         }
-    });
+    }
     u
 }
 

@@ -305,9 +305,15 @@ impl ConvBn {
             ConvKind::Conv => &[c, 1, 1, 1],
             ConvKind::Transposed { .. } => &[1, c, 1, 1],
         };
+        // A half weight is folded in f32 (exact for its values, and half the transient memory
+        // of f64 for the largest layers); its result is rounded to half precision anyway.
+        let weight_work = match dtype {
+            DType::F16 | DType::BF16 => DType::F32,
+            _ => work,
+        };
         let weight = plain
-            .to_dtype(work)?
-            .broadcast_mul(&scale.reshape(axis_shape)?)?
+            .to_dtype(weight_work)?
+            .broadcast_mul(&scale.reshape(axis_shape)?.to_dtype(weight_work)?)?
             .to_dtype(dtype)?;
         let centred = match &self.bias {
             Some(b) => b.to_dtype(work)?.sub(&mean)?,

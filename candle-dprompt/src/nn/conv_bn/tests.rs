@@ -265,3 +265,31 @@ fn prepared_layer_matches_the_plain_one_refuses_train_mode_and_is_a_snapshot() -
     assert!(max_abs_diff(&prepared.forward_t(&x, false)?, &got) == 0.0);
     Ok(())
 }
+
+/// Releasing the plain weight keeps the prepared layer's outputs, needs the layer prepared,
+/// and leaves the layer unable to fold or be prepared again, with errors that say why.
+#[test]
+fn a_released_layer_runs_as_before_and_refuses_what_needs_its_plain_weight() -> Result<()> {
+    let dev = Device::Cpu;
+    let vb = ProceduralWeights::bare(5).into_var_builder(DType::F32, &dev);
+    let cfg = ConvBnConfig::conv(6, 5, 3, 1, 1)
+        .with_bn(BnConfig::default())
+        .with_activation(Activation::Relu);
+    let mut layer = ConvBn::sequential(cfg, vb.pp("l"))?;
+    let e = layer.release_plain_weight().err().map(|e| e.to_string());
+    assert!(e.is_some_and(|e| e.contains("before prepare_for_inference")));
+    layer.prepare_for_inference()?;
+    let x = Tensor::randn(0f32, 1.0, (1, 6, 7, 9), &dev)?;
+    let before = layer.forward_t(&x, false)?;
+    layer.release_plain_weight()?;
+    assert!(layer.weight().is_none());
+    assert_eq!(max_abs_diff(&layer.forward_t(&x, false)?, &before), 0.0);
+    let e = layer
+        .eval_params()
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    assert!(e.contains("plain weight was released"), "{e}");
+    assert!(layer.set_impl(ConvImpl::Candle).is_err());
+    Ok(())
+}

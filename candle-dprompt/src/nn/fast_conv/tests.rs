@@ -634,3 +634,115 @@ fn strided_winograd_matches_candle_and_the_direct_path() -> Result<()> {
     assert!(!some(PreparedConv::conv2d(&narrow, None, 2, 1)?));
     Ok(())
 }
+
+/// A half-precision resident weight (f16, bf16) gives exactly the output of the f32 weight it
+/// widens to, on every path (direct, Winograd F4 and F2, stride-2 phases, transposed phases, a
+/// concatenation read in place, the fused residual), and keeps no transformed weight.
+#[test]
+fn half_resident_weights_match_their_widened_f32_exactly() -> Result<()> {
+    let dev = Device::Cpu;
+    let act = Some(Activation::LeakyRelu(0.2));
+    let b = randn(0f32, 0.5, 40, &dev)?;
+    for half in [DType::F16, DType::BF16] {
+        // (weight shape, stride, transposed, input)
+        let cases: [(&[usize], usize, bool, &[usize]); 5] = [
+            (&[40, 24, 3, 3], 1, false, &[1, 24, 40, 36]),
+            (&[40, 160, 3, 3], 1, false, &[1, 160, 20, 24]),
+            (&[40, 24, 3, 3], 2, false, &[1, 24, 40, 36]),
+            (&[24, 40, 3, 3], 2, true, &[1, 24, 20, 18]),
+            (&[40, 24, 1, 1], 1, false, &[1, 24, 9, 7]),
+        ];
+        for (shape, stride, transposed, input) in cases {
+            let w = randn(0f32, 0.05, shape, &dev)?.to_dtype(half)?;
+            let w32 = w.to_dtype(DType::F32)?;
+            let pad = shape[2] / 2;
+            let build = |w: &Tensor| -> Result<PreparedConv> {
+                let p = match transposed {
+                    true => PreparedConv::conv_transpose2d(w, Some(&b), stride, pad, 1)?,
+                    false => PreparedConv::conv2d(w, Some(&b), stride, pad)?,
+                };
+                // Every transform whatever the input size, so that each path runs.
+                let p = fast_path(p)?
+                    .always_strided_winograd()
+                    .always_transposed_winograd();
+                match p.winograd() {
+                    Some(v) => p.with_winograd(Some(v)),
+                    None => Ok(p),
+                }
+            };
+            let (ph, pf) = (build(&w)?, build(&w32)?);
+            assert_eq!(ph.weight_dtype(), half);
+            let x = randn(0f32, 1.0, input, &dev)?;
+            let (yh, yf) = (ph.forward(&x, act)?, pf.forward(&x, act)?);
+            assert_eq!(max_rel_err(&yh, &yf), 0.0, "{half:?} {shape:?} s{stride}");
+            assert_eq!(ph.transformed_floats(), 0, "{half:?}: no transform kept");
+            if !transposed && stride == 1 {
+                let parts = [
+                    x.narrow(1, 0, 10)?.contiguous()?,
+                    x.narrow(1, 10, shape[1] - 10)?.contiguous()?,
+                ];
+                let parts: Vec<&Tensor> = parts.iter().collect();
+                let (ch, cf) = (ph.forward_cat(&parts, act)?, pf.forward_cat(&parts, act)?);
+                let (Some(ch), Some(cf)) = (ch, cf) else {
+                    bail!("{half:?} {shape:?}: the in-place concatenation did not run")
+                };
+                assert_eq!(max_rel_err(&ch, &cf), 0.0, "{half:?} {shape:?}: cat");
+                let r = randn(0f32, 1.0, yf.dims(), &dev)?;
+                let (ah, af) = (ph.forward_add_relu(&x, &r)?, pf.forward_add_relu(&x, &r)?);
+                let (Some(ah), Some(af)) = (ah, af) else {
+                    bail!("{half:?} {shape:?}: the fused residual did not run")
+                };
+                assert_eq!(max_rel_err(&ah, &af), 0.0, "{half:?} {shape:?}: residual");
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A half-precision weight larger than one widening block runs the direct path block by
+/// block of output channels, with the bias, the activation and a residual per block: exactly
+/// the f32 result.
+#[test]
+fn half_resident_direct_convs_widen_by_blocks_of_output_channels() -> Result<()> {
+    let dev = Device::Cpu;
+    // 1000 x 512 x 3 x 3 = 4.6 M values: two blocks (910 + 90 channels).
+    let (cout, cin) = (1000, 512);
+    let w = randn(0f32, 0.02, (cout, cin, 3, 3), &dev)?.to_dtype(DType::F16)?;
+    let b = randn(0f32, 0.5, cout, &dev)?;
+    let ph = fast_path(PreparedConv::conv2d(&w, Some(&b), 1, 1)?)?.with_winograd(None)?;
+    let pf = fast_path(PreparedConv::conv2d(
+        &w.to_dtype(DType::F32)?,
+        Some(&b),
+        1,
+        1,
+    )?)?
+    .with_winograd(None)?;
+    let x = randn(0f32, 1.0, (2, cin, 6, 5), &dev)?;
+    let act = Some(Activation::Relu);
+    assert_eq!(
+        max_rel_err(&ph.forward(&x, act)?, &pf.forward(&x, act)?),
+        0.0
+    );
+    let r = randn(0f32, 1.0, (2, cout, 6, 5), &dev)?;
+    let (Some(ah), Some(af)) = (ph.forward_add_relu(&x, &r)?, pf.forward_add_relu(&x, &r)?) else {
+        bail!("the fused residual did not run")
+    };
+    assert_eq!(max_rel_err(&ah, &af), 0.0);
+    // A stride-2 transposed conv of the same size without its phases.
+    let wt = randn(0f32, 0.02, (cin, cout, 3, 3), &dev)?.to_dtype(DType::BF16)?;
+    let th = fast_path(PreparedConv::conv_transpose2d(&wt, Some(&b), 2, 1, 1)?)?
+        .without_transposed_winograd();
+    let tf = fast_path(PreparedConv::conv_transpose2d(
+        &wt.to_dtype(DType::F32)?,
+        Some(&b),
+        2,
+        1,
+        1,
+    )?)?
+    .without_transposed_winograd();
+    assert_eq!(
+        max_rel_err(&th.forward(&x, act)?, &tf.forward(&x, act)?),
+        0.0
+    );
+    Ok(())
+}

@@ -5,7 +5,7 @@
 
 use candle_core::{Result, Tensor};
 
-use super::{cpu_f32_contiguous, weight_slice, ConvOp};
+use super::{cpu_f32_contiguous, CallWeight, ConvOp};
 use crate::kernels::conv::planes::{Part, Planes};
 use crate::kernels::conv::{new_output, Epilogue};
 use crate::nn::activation::Activation;
@@ -28,7 +28,10 @@ pub(crate) fn conv_cat(
         .collect::<Result<Vec<_>>>()?;
     let (wg, wl) = weight.storage_and_layout();
     let (bg, bl) = bias.storage_and_layout();
-    let (wts, bias_v) = (weight_slice(&wg, wl)?, cpu_f32_contiguous(&bg, bl)?);
+    let (wts, bias_v) = (
+        CallWeight::from_storage(&wg, wl)?,
+        cpu_f32_contiguous(&bg, bl)?,
+    );
     let cout = bias.dim(0)?;
     let (ho, wo) = op.output_hw(k, h, w);
     let out_n = cout * ho * wo;
@@ -93,7 +96,10 @@ pub(crate) fn conv_add_relu(
     let (bg, bl) = bias.storage_and_layout();
     let xs = cpu_f32_contiguous(&xg, xl)?;
     let res = cpu_f32_contiguous(&rg, rl)?;
-    let (wts, bias_v) = (weight_slice(&wg, wl)?, cpu_f32_contiguous(&bg, bl)?);
+    let (wts, bias_v) = (
+        CallWeight::from_storage(&wg, wl)?,
+        cpu_f32_contiguous(&bg, bl)?,
+    );
     let (in_n, out_n) = (cin * h * w, cout * ho * wo);
     // SAFETY: `sample` writes every element of each sample's output.
     let out = unsafe {

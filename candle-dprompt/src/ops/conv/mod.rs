@@ -35,6 +35,7 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Storage, T
 
 use super::c_order;
 use crate::kernels::conv::planes::Planes;
+use crate::kernels::conv::weight_transform::WeightSource;
 use crate::kernels::conv::winograd::Variant as WinogradVariant;
 use crate::kernels::conv::{self as kernels, new_output, strided, transposed, winograd, Epilogue};
 use crate::nn::activation::Activation;
@@ -144,19 +145,108 @@ impl LazyTransform {
     }
 }
 
-/// A conv weight operand as f32: borrowed when the storage is f32, widened for this call when
-/// it is a half-precision resident weight (f16 / bf16).
-pub(crate) fn weight_slice<'a>(s: &'a Storage, l: &Layout) -> Result<Cow<'a, [f32]>> {
-    let found = match s {
-        Storage::Cpu(c) => crate::ops::weight_f32(c, l),
-        _ => None,
-    };
-    match found {
-        Some(w) => Ok(w),
-        None => bail!(
-            "fast conv: the weight must be f32, f16 or bf16 on the CPU, got {:?}",
-            s.dtype()
-        ),
+/// Weight values a half-precision conv widens at a time on its direct path (16 MB of f32).
+const HALF_BLOCK_VALUES: usize = 1 << 22;
+
+/// A conv's weight for one call, in the kernels' layout: as stored (f32, or a half-precision
+/// resident weight, f16 / bf16), and as f32 when a direct kernel needs it, widened at most once
+/// per call. The transforms read the stored form directly (`weight_transform`), so a half
+/// weight that runs a transformed path is never widened whole.
+pub(crate) struct CallWeight<'a> {
+    stored: Stored<'a>,
+    widened: std::cell::OnceCell<Vec<f32>>,
+}
+
+enum Stored<'a> {
+    F32(Cow<'a, [f32]>),
+    F16(Cow<'a, [half::f16]>),
+    Bf16(Cow<'a, [half::bf16]>),
+}
+
+impl<'a> CallWeight<'a> {
+    pub(crate) fn new(s: &'a CpuStorage, l: &Layout) -> Result<Self> {
+        let stored = match s {
+            CpuStorage::F32(v) => Stored::F32(c_order(v, l)),
+            CpuStorage::F16(v) => Stored::F16(c_order(v, l)),
+            CpuStorage::BF16(v) => Stored::Bf16(c_order(v, l)),
+            other => bail!(
+                "fast conv: the weight must be f32, f16 or bf16, got {:?}",
+                other.dtype()
+            ),
+        };
+        Ok(Self {
+            stored,
+            widened: std::cell::OnceCell::new(),
+        })
+    }
+
+    /// From a tensor's storage (CPU only).
+    pub(crate) fn from_storage(s: &'a Storage, l: &Layout) -> Result<Self> {
+        match s {
+            Storage::Cpu(c) => Self::new(c, l),
+            _ => bail!("fast conv: the weight must be on the CPU"),
+        }
+    }
+
+    pub(crate) fn len(&self) -> usize {
+        self.source().len()
+    }
+
+    /// The weight as stored.
+    pub(crate) fn source(&self) -> WeightSource<'_> {
+        match &self.stored {
+            Stored::F32(w) => WeightSource::F32(w),
+            Stored::F16(w) => WeightSource::F16(w),
+            Stored::Bf16(w) => WeightSource::Bf16(w),
+        }
+    }
+
+    /// `run(weight, channels, epilogue, out)` over blocks of output channels that together
+    /// make the conv of `cout` channels (`plane` outputs each) into `ys`: one block with the
+    /// whole f32 weight, or, for a half weight, blocks of about [`HALF_BLOCK_VALUES`] weight
+    /// values widened one at a time (a direct conv reads each output channel's weights apart,
+    /// so no f32 copy of the whole weight is needed).
+    pub(crate) fn by_output_blocks(
+        &self,
+        cout: usize,
+        plane: usize,
+        epi: Epilogue,
+        ys: &mut [MaybeUninit<f32>],
+        mut run: impl FnMut(&[f32], usize, Epilogue, &mut [MaybeUninit<f32>]),
+    ) {
+        let per_channel = self.len() / cout.max(1);
+        let block = match &self.stored {
+            Stored::F32(_) => cout,
+            _ => (HALF_BLOCK_VALUES / per_channel.max(1)).clamp(1, cout.max(1)),
+        };
+        if block >= cout {
+            return run(self.f32(), cout, epi, ys);
+        }
+        let mut wide = vec![0f32; block * per_channel];
+        for c0 in (0..cout).step_by(block) {
+            let c1 = (c0 + block).min(cout);
+            let wb = &mut wide[..(c1 - c0) * per_channel];
+            self.source().widen_into(c0 * per_channel, wb);
+            let epi_b = Epilogue {
+                bias: epi.bias.map(|b| &b[c0..c1]),
+                act: epi.act,
+                residual: epi.residual.map(|r| &r[c0 * plane..c1 * plane]),
+            };
+            run(wb, c1 - c0, epi_b, &mut ys[c0 * plane..c1 * plane]);
+        }
+    }
+
+    /// The weight as f32 (a half weight widened on the first call).
+    pub(crate) fn f32(&self) -> &[f32] {
+        match &self.stored {
+            Stored::F32(w) => w,
+            Stored::F16(w) => self
+                .widened
+                .get_or_init(|| crate::kernels::widen::f16_to_f32(w)),
+            Stored::Bf16(w) => self
+                .widened
+                .get_or_init(|| crate::kernels::widen::bf16_to_f32(w)),
+        }
     }
 }
 
@@ -215,7 +305,7 @@ impl ConvOp {
     pub(crate) fn sample(
         &self,
         x: &Planes,
-        w: &[f32],
+        w: &CallWeight,
         cout: usize,
         k: usize,
         epi: Epilogue,
@@ -228,7 +318,7 @@ impl ConvOp {
             (Geom::Conv { .. }, Some((v, lazy))) if k == 3 => {
                 let m = v.output_tile();
                 lazy.for_tiles(ho.div_ceil(m) * wo.div_ceil(m), || {
-                    winograd::transform_weight(*v, w, cout, cin)
+                    winograd::transform_weight(*v, w.source(), cout, cin)
                 })
                 .map(|u| (*v, u))
             }
@@ -236,14 +326,14 @@ impl ConvOp {
         };
         let phases = match self.transposed.as_deref() {
             Some(lazy) => lazy.for_tiles(h.div_ceil(2) * wd.div_ceil(2), || {
-                transposed::transform_weight(w, cout, cin)
+                transposed::transform_weight(w.source(), cout, cin)
             }),
             None => None,
         };
         let strided = match (self.geom, self.strided.as_deref()) {
             (Geom::Conv { .. }, Some(lazy)) if k == 3 => lazy
                 .for_tiles(ho.div_ceil(2) * wo.div_ceil(2), || {
-                    strided::transform_weight(w, cout, cin)
+                    strided::transform_weight(w.source(), cout, cin)
                 }),
             _ => None,
         };
@@ -251,11 +341,15 @@ impl ConvOp {
             (Geom::Conv { .. }, Some((v, u)), _) => winograd::conv3x3(v, x, &u, cout, epi, ys),
             (Geom::Conv { .. }, None, Some(u)) => strided::conv3x3_s2(x, &u, cout, epi, ys),
             (Geom::Conv { stride, padding }, None, None) => {
-                kernels::conv(x, w, cout, k, stride, padding, epi, ys)
+                w.by_output_blocks(cout, ho * wo, epi, ys, |wb, cb, epi, ys| {
+                    kernels::conv(x, wb, cb, k, stride, padding, epi, ys)
+                })
             }
             (Geom::TransposedS2K3 { output_padding }, _, _) => match phases {
                 Some(u) => transposed::conv_transpose(x, &u, cout, output_padding, epi, ys),
-                None => kernels::conv_transpose_s2k3(x, w, cout, output_padding, epi, ys),
+                None => w.by_output_blocks(cout, ho * wo, epi, ys, |wb, cb, epi, ys| {
+                    kernels::conv_transpose_s2k3(x, wb, cb, output_padding, epi, ys)
+                }),
             },
         }
     }
@@ -276,12 +370,7 @@ impl CustomOp3 for ConvOp {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let x = c_order(f32_slice(s1, "input")?, l1);
-        let w = crate::ops::weight_f32(s2, l2).ok_or_else(|| {
-            candle_core::Error::Msg(format!(
-                "fast conv: the weight must be f32, f16 or bf16, got {:?}",
-                s2.dtype()
-            ))
-        })?;
+        let w = CallWeight::new(s2, l2)?;
         let b = c_order(f32_slice(s3, "bias")?, l3);
         let (bsz, cin, h, wd) = l1.shape().dims4()?;
         let (cout, k, _, cin_w) = l2.shape().dims4()?;

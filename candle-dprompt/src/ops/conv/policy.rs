@@ -22,6 +22,12 @@ pub(super) const WINOGRAD_MIN_TILES: usize = 16;
 /// dec6 at 228x304 (80 and 20 tiles, 1792 and 2048 channels in) gain from it, at the cost of
 /// 0.2 GB more memory for their transformed weights (docs/benchmarks.md, "Tuning decisions").
 pub(super) const TRANSPOSED_MIN_TILES: usize = 16;
+/// Fewest tiles for which a conv with a half-precision resident weight takes any transformed
+/// path: it builds the transformed weight on every call (1.8x to 4x its weight in f32), which
+/// pays only over many tiles. At 228x304 this sends `neck.trans_fusion.3` and `dec6` (20 tiles
+/// each, 201 MB and 94 MB of transformed weight) to the direct path, one block of output
+/// channels at a time.
+pub(super) const PER_CALL_MIN_TILES: usize = 64;
 /// Fewest 2x2 output tiles for which a 3x3 stride-2 conv runs as F(2, 2) (as above; conv7 at
 /// 228x304, 20 tiles, is slower with it).
 pub(super) const STRIDED_MIN_TILES: usize = 128;

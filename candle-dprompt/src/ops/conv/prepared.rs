@@ -6,7 +6,8 @@ use std::sync::Arc;
 use candle_core::{bail, DType, Result, Tensor};
 
 use super::policy::{
-    Winograd, STRIDED_MIN_TILES, TRANSPOSED_MIN_TILES, WINOGRAD_MIN_CHANNELS, WINOGRAD_MIN_TILES,
+    Winograd, PER_CALL_MIN_TILES, STRIDED_MIN_TILES, TRANSPOSED_MIN_TILES, WINOGRAD_MIN_CHANNELS,
+    WINOGRAD_MIN_TILES,
 };
 use super::{activate, is_cpu_f32, WinogradVariant};
 use crate::nn::activation::Activation;
@@ -138,7 +139,13 @@ impl PreparedConv {
             None => Tensor::zeros(cout, DType::F32, weight.device())?,
         };
         let cache_transforms = !is_half(&weight);
-        let lazy = |min_tiles| Arc::new(LazyTransform::with_cache(min_tiles, cache_transforms));
+        let lazy = |min_tiles: usize| {
+            let min_tiles = match cache_transforms {
+                true => min_tiles,
+                false => min_tiles.max(PER_CALL_MIN_TILES),
+            };
+            Arc::new(LazyTransform::with_cache(min_tiles, cache_transforms))
+        };
         let mut out = Self {
             geom,
             weight,
@@ -150,7 +157,11 @@ impl PreparedConv {
             strided: None,
             cache_transforms,
         };
-        out.set_winograd(winograd.variant(cin, cout), WINOGRAD_MIN_TILES);
+        let wino_min = match cache_transforms {
+            true => WINOGRAD_MIN_TILES,
+            false => WINOGRAD_MIN_TILES.max(PER_CALL_MIN_TILES),
+        };
+        out.set_winograd(winograd.variant(cin, cout), wino_min);
         // Exact-coefficient transforms: used under every policy but Off.
         let phases = winograd != Winograd::Off && cin * cout >= WINOGRAD_MIN_CHANNELS;
         match geom {

@@ -15,7 +15,8 @@ impl PreparedConv {
     /// `act(conv(cat_cropped(parts)) + b)` for inference, reading the parts in place: no
     /// concatenated copy is made (see [`super::cat_cropped`] for the crop rule). There is no
     /// backward: `None` (the caller then concatenates) where a part or the weight tracks
-    /// gradients, a part is not a contiguous f32 CPU tensor, or the input does not fit.
+    /// gradients, a part is not a contiguous f32 CPU tensor, or the input does not fit. The
+    /// weight may be a half-precision resident one.
     pub fn forward_cat(
         &self,
         parts: &[&Tensor],
@@ -31,7 +32,7 @@ impl PreparedConv {
             && fits
             && !self.weight.track_op()
             && !self.bias.track_op()
-            && is_cpu_f32(&self.weight)
+            && self.weight.device().is_cpu()
             && is_cpu_f32(&self.bias)
             && parts
                 .iter()
@@ -70,7 +71,7 @@ impl PreparedConv {
             && x.is_contiguous()
             && is_cpu_f32(residual)
             && residual.is_contiguous()
-            && is_cpu_f32(&self.weight)
+            && self.weight.device().is_cpu()
             && is_cpu_f32(&self.bias);
         if !in_place {
             return Ok(None);

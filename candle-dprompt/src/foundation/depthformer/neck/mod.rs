@@ -269,36 +269,47 @@ impl HahiNeck {
                 query: &src_flatten,
                 value: None,
                 query_pos: Some(&pos),
+                identity: None,
                 reference_points: &refs,
                 spatial_shapes: &shapes,
             },
             train,
         )?;
+        drop((src_flatten, pos, refs));
 
         // HA: deformable cross-attention from the conv level.
         let (h, w) = sizes[0];
         let conv_skip = self.conv_proj.forward_t(feat_conv, train)?;
         let query = conv_skip.flatten_from(2)?.transpose(1, 2)?.contiguous()?;
+        // Intermediates are dropped once their last reader is done (the conv level's maps
+        // are the largest of the foundation).
+        drop(conv_skip);
         let query_embed = self.conv_positional_encoding.tokens(h, w, dtype, &dev)?;
         let cross_refs = candle_nn::ops::sigmoid(&self.reference_points.forward(&query_embed)?)?;
         let cross_refs = cross_refs
             .unsqueeze(2)?
             .broadcast_as((bs, h * w, TRANS_LEVELS, 2))?;
-        let query_embed = query_embed.broadcast_as((bs, h * w, e))?;
+        // The embedding added here, once, so that it is dropped before the attention runs
+        // (the attention adds `query_pos` into a map of its own otherwise).
+        let query_with_pos = query.broadcast_add(&query_embed)?;
+        drop(query_embed);
         let fused = self.multi_att.forward_t(
             &MsdaInput {
-                query: &query,
+                query: &query_with_pos,
                 value: Some(&src),
-                query_pos: Some(&query_embed),
+                query_pos: None,
+                identity: Some(&query),
                 reference_points: &cross_refs,
                 spatial_shapes: &shapes,
             },
             train,
         )?;
+        drop((query, query_with_pos, cross_refs));
         let fused = fused.transpose(1, 2)?.reshape((bs, e, h, w))?;
         let out0 = self
             .conv_fusion
             .forward_cat_t(&[&fused, feat_conv], train)?;
+        drop(fused);
 
         // Back to maps; 3x3 fusion of [lateral, attention] per transformer level.
         let mut outs = Vec::with_capacity(5);
