@@ -193,7 +193,7 @@ impl DepthCompleter {
 
     /// Wraps a built model, in its inference form
     /// ([`DepthPrompting::prepare_for_inference`], then
-    /// [`DepthPrompting::release_plain_weights`]: one copy of the conv weights is kept);
+    /// [`DepthPrompting::prepare_for_inference_lean`]: one copy of the conv weights is kept);
     /// `device` and `dtype` are those its weights live in.
     pub fn from_model(
         model: DepthPrompting,

@@ -32,7 +32,7 @@ pub trait Foundation: Send + Sync {
         Ok(())
     }
 
-    /// Every conv layer it holds (for [`crate::model::DepthPrompting::release_plain_weights`]);
+    /// Every conv layer it holds (for [`crate::model::DepthPrompting::prepare_for_inference_lean`]);
     /// foundations without such layers have none.
     fn conv_layers_mut(&mut self) -> Vec<&mut crate::nn::conv_bn::ConvBn> {
         Vec::new()

@@ -101,19 +101,16 @@ fn linear_rows<'w, T: candle_core::WithDType>(
     dst
 }
 
-/// [`linear`] with a half-precision weight (f16 or bf16, `widen` converting a slice to f32),
+/// [`linear`] with a half-precision weight (f16 or bf16),
 /// widened a block of rows at a time right before the gemm that reads them, so that the f32
 /// rows are read back from cache and no f32 copy of the whole matrix is made: for few tokens
 /// (the orientation that streams the weight) each thread widens its band 512 rows at a time,
 /// for many tokens 1024 output features at a time.
-pub(crate) fn linear_half<H: Sync>(
-    x: &[f32],
-    w: &[H],
-    bias: &[f32],
-    m: usize,
-    k: usize,
-    widen: fn(&[H]) -> Vec<f32>,
-) -> Vec<f32> {
+pub(crate) fn linear_half<H: Sync>(x: &[f32], w: &[H], bias: &[f32], m: usize, k: usize) -> Vec<f32>
+where
+    [H]: half::slice::HalfFloatSliceExt,
+{
+    let widen = crate::kernels::widen::to_f32::<H>;
     if m == 0 || k == 0 || bias.is_empty() {
         return linear(x, &widen(w), bias, m, k);
     }
@@ -145,11 +142,9 @@ fn linear_transposed<'w, T: candle_core::WithDType>(
     sub_rows: usize,
     rows_of: impl Fn(std::ops::Range<usize>) -> Cow<'w, [T]> + Sync,
 ) -> Vec<T> {
+    // The callers handle the empty products.
     let n = bias.len();
     let (mi, ki) = (m as isize, k as isize);
-    if m == 0 || n == 0 || k == 0 {
-        return (0..m).flat_map(|_| bias.iter().copied()).collect();
-    }
     let threads = candle_core::utils::get_num_threads().max(1);
     // y^T (n x m) = w (n x k) @ x^T (k x m); the bias is added in the transpose. The output
     // features are split into one band per thread, each a single-threaded gemm: with so few

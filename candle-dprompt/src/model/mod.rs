@@ -205,26 +205,8 @@ impl DepthPrompting {
         Ok(self)
     }
 
-    /// Drops the plain weight of every prepared conv layer
-    /// ([`crate::nn::conv_bn::ConvBn::release_plain_weight`]): their prepared forms hold the
-    /// values, so an inference-only model keeps one copy of its conv weights instead of two.
-    /// Call it after [`Self::prepare_for_inference`] (an error before); the model can then
-    /// neither be prepared again nor train. [`crate::DepthCompleter`] does this.
-    pub fn release_plain_weights(mut self) -> Result<Self> {
-        for layer in self.foundation.conv_layers_mut() {
-            layer.release_plain_weight()?;
-        }
-        for layer in self.prompt.encoder.layers_mut() {
-            layer.release_plain_weight()?;
-        }
-        for layer in self.prompt.decoder.layers_mut() {
-            layer.release_plain_weight()?;
-        }
-        Ok(self)
-    }
-
-    /// [`Self::prepare_for_inference`] then [`Self::release_plain_weights`], layer by layer:
-    /// each conv drops its plain weight as soon as its prepared form is built (the decoder's
+    /// [`Self::prepare_for_inference`] with the plain weights released, layer by layer
+    /// ([`crate::nn::conv_bn::ConvBn::release_plain_weight`]): each conv drops its plain weight as soon as its prepared form is built (the decoder's
     /// once its merged heads are), so the two copies of the conv weights never coexist and
     /// loading peaks near the inference model's own size. What [`crate::DepthCompleter`]
     /// holds.

@@ -8,7 +8,6 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::contiguous_slice;
 use crate::kernels::linear as kernel;
-use crate::kernels::widen;
 
 /// `x @ w^T + bias`: `x` `(M, K)`, `w` `(N, K)`, `bias` `(N,)` -> `(M, N)`, f32 or f64.
 /// With f32 `x` and `bias`, `w` may be f16 or bf16 (a half-precision resident weight): it is
@@ -62,26 +61,12 @@ impl CustomOp3 for LinearOp {
             (CpuStorage::F64(x), CpuStorage::F64(w), CpuStorage::F64(b)) => CpuStorage::F64(
                 kernel::linear(slice(x, l1)?, slice(w, l2)?, slice(b, l3)?, m, k),
             ),
-            (CpuStorage::F32(x), CpuStorage::F16(w), CpuStorage::F32(b)) => {
-                CpuStorage::F32(kernel::linear_half(
-                    slice(x, l1)?,
-                    slice(w, l2)?,
-                    slice(b, l3)?,
-                    m,
-                    k,
-                    widen::f16_to_f32,
-                ))
-            }
-            (CpuStorage::F32(x), CpuStorage::BF16(w), CpuStorage::F32(b)) => {
-                CpuStorage::F32(kernel::linear_half(
-                    slice(x, l1)?,
-                    slice(w, l2)?,
-                    slice(b, l3)?,
-                    m,
-                    k,
-                    widen::bf16_to_f32,
-                ))
-            }
+            (CpuStorage::F32(x), CpuStorage::F16(w), CpuStorage::F32(b)) => CpuStorage::F32(
+                kernel::linear_half(slice(x, l1)?, slice(w, l2)?, slice(b, l3)?, m, k),
+            ),
+            (CpuStorage::F32(x), CpuStorage::BF16(w), CpuStorage::F32(b)) => CpuStorage::F32(
+                kernel::linear_half(slice(x, l1)?, slice(w, l2)?, slice(b, l3)?, m, k),
+            ),
             _ => bail!(
                 "linear: unsupported dtypes ({:?}, {:?}, {:?}); expected all f32, all f64, or \
                  f32 with an f16 / bf16 weight",

@@ -33,8 +33,6 @@ pub enum Resident {
 }
 
 impl Resident {
-    pub const NAMES: [&'static str; 3] = ["f32", "f16", "bf16"];
-
     /// The dtype of the weight matrices.
     pub fn dtype(self) -> DType {
         match self {
@@ -64,7 +62,7 @@ impl std::fmt::Display for Resident {
     }
 }
 
-/// A resident precision that is none of [`Resident::NAMES`].
+/// A resident precision that is none of f32, f16, bf16.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[error("resident weight precision '{0}' is not one of f32, f16, bf16")]
 pub struct UnknownResident(pub String);

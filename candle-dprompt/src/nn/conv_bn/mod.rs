@@ -183,7 +183,7 @@ impl ConvBn {
 
     /// Drops the plain weight of a prepared layer, whose inference form holds its values
     /// (folded and relaid out): half the memory of the conv weights for an inference-only
-    /// model ([`crate::model::DepthPrompting::release_plain_weights`]). Afterwards the layer
+    /// model ([`crate::model::DepthPrompting::prepare_for_inference_lean`]). Afterwards the layer
     /// cannot be prepared again, trained or folded ([`Self::eval_params`]). An error on a
     /// layer that is not prepared.
     pub fn release_plain_weight(&mut self) -> Result<()> {

@@ -242,10 +242,10 @@ impl<'a> CallWeight<'a> {
             Stored::F32(w) => w,
             Stored::F16(w) => self
                 .widened
-                .get_or_init(|| crate::kernels::widen::f16_to_f32(w)),
+                .get_or_init(|| crate::kernels::widen::to_f32(w)),
             Stored::Bf16(w) => self
                 .widened
-                .get_or_init(|| crate::kernels::widen::bf16_to_f32(w)),
+                .get_or_init(|| crate::kernels::widen::to_f32(w)),
         }
     }
 }

@@ -249,13 +249,6 @@ impl PreparedConv {
         self.weight.dtype()
     }
 
-    /// Bytes held by the weight and bias in their layout (the transformed weights aside,
-    /// [`Self::transformed_floats`]).
-    pub fn resident_bytes(&self) -> usize {
-        self.weight.elem_count() * self.weight.dtype().size_in_bytes()
-            + self.bias.elem_count() * self.bias.dtype().size_in_bytes()
-    }
-
     /// The Winograd variant this conv runs as (for inputs of enough tiles), if any.
     pub fn winograd(&self) -> Option<WinogradVariant> {
         self.winograd.as_ref().map(|w| w.0)
