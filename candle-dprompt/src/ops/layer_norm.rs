@@ -96,33 +96,48 @@ impl CustomOp3 for LayerNormOp {
 
     /// With `xhat = (x - mean) * rstd` and `gw = grad * weight`:
     /// `dx = rstd * (gw - mean(gw) - xhat * mean(gw * xhat))`, `dweight = sum(grad * xhat)`,
-    /// `dbias = sum(grad)`, the sums over every leading dim.
+    /// `dbias = sum(grad)`, the sums over every leading dim; an input that tracks no op (a
+    /// frozen weight) gets no gradient.
     fn bwd(
         &self,
         x: &Tensor,
         weight: &Tensor,
-        _bias: &Tensor,
+        bias: &Tensor,
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let c = weight.dim(0)?;
-        let x2 = x.reshape(((), c))?;
         let g2 = grad.reshape(((), c))?;
+        let dbias = match bias.track_op() {
+            true => Some(g2.sum(0)?),
+            false => None,
+        };
+        if !x.track_op() && !weight.track_op() {
+            return Ok((None, None, dbias));
+        }
+        let x2 = x.reshape(((), c))?;
         let mean = x2.mean_keepdim(1)?;
         let xc = x2.broadcast_sub(&mean)?;
         let rstd = (xc.sqr()?.mean_keepdim(1)? + self.eps)?.sqrt()?.recip()?;
         let xhat = xc.broadcast_mul(&rstd)?;
-        let gw = g2.broadcast_mul(weight)?;
-        let a = gw.mean_keepdim(1)?;
-        let bb = (&gw * &xhat)?.mean_keepdim(1)?;
-        let dx = gw
-            .broadcast_sub(&a)?
-            .sub(&xhat.broadcast_mul(&bb)?)?
-            .broadcast_mul(&rstd)?
-            .reshape(x.shape())?;
-        let dweight = (&g2 * &xhat)?.sum(0)?;
-        let dbias = g2.sum(0)?;
-        Ok((Some(dx), Some(dweight), Some(dbias)))
+        let dweight = match weight.track_op() {
+            true => Some((&g2 * &xhat)?.sum(0)?),
+            false => None,
+        };
+        let dx = match x.track_op() {
+            true => {
+                let gw = g2.broadcast_mul(weight)?;
+                let a = gw.mean_keepdim(1)?;
+                let bb = (&gw * &xhat)?.mean_keepdim(1)?;
+                let dx = gw
+                    .broadcast_sub(&a)?
+                    .sub(&xhat.broadcast_mul(&bb)?)?
+                    .broadcast_mul(&rstd)?;
+                Some(dx.reshape(x.shape())?)
+            }
+            false => None,
+        };
+        Ok((dx, dweight, dbias))
     }
 }
 

@@ -3,6 +3,7 @@
 //! the reference off the CPU) over the loops of [`crate::kernels`].
 
 pub mod attention;
+pub mod batch_norm;
 pub mod bilinear;
 pub(crate) mod conv;
 pub mod deform_sampling;

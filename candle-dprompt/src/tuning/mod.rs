@@ -9,7 +9,8 @@
 //! Everything here works on a [`candle_nn::VarMap`] whose names are the model's state_dict
 //! keys, so it applies unchanged to the prompt branch alone or to the whole model.
 //!
-//! Files: `select` (trainable sets), `adam` (optimizer + schedule), `checkpoint` (safetensors
+//! Files: `select` (trainable sets), `frozen` (frozen parameters handed to the model as plain
+//! tensors), `adam` (optimizer + schedule), `checkpoint` (safetensors
 //! state), `safetensors_file` (files whose bytes are a function of their content), `trainer`
 //! (step API with accumulation), `log` (CSV lines, loss-curve raster),
 //! `augment` (training transforms, over [`crate::frame::resample`]).
@@ -17,6 +18,7 @@
 mod adam;
 mod augment;
 mod checkpoint;
+mod frozen;
 mod log;
 mod safetensors_file;
 mod select;
@@ -29,6 +31,7 @@ pub use augment::{
     JitterOrder, ResizeBase, Rgb,
 };
 pub use checkpoint::{Checkpoint, SaveWeights, CHECKPOINT_FORMAT};
+pub use frozen::{as_model_tensor, FrozenAware};
 pub use log::CsvLog;
 pub use safetensors_file::{canonical_header, write_safetensors};
 pub use select::{is_buffer, is_foundation_key, TrainableSet, VarRole, FOUNDATION_PREFIXES};

@@ -154,6 +154,17 @@ impl Trainer {
         self.pending_count
     }
 
+    /// The gradients summed over the pending micro-batches, by trained name (`None`: no
+    /// gradient reached that variable yet); empty right after a step.
+    pub fn accumulated(&self) -> Vec<(&str, Option<&Tensor>)> {
+        self.adam
+            .params()
+            .iter()
+            .zip(&self.pending)
+            .map(|(p, g)| (p.name.as_str(), g.as_ref()))
+            .collect()
+    }
+
     /// Runs backward on one micro-batch loss (a scalar) and accumulates its gradients; after
     /// `accumulate` micro-batches, steps Adam and returns the report.
     pub fn micro_step(&mut self, loss: &Tensor) -> Result<Option<StepReport>> {

@@ -187,7 +187,7 @@ mod tests {
             assert_eq!(r.name().parse::<Resident>(), Ok(r));
         }
         assert_eq!("BF16".parse::<Resident>(), Ok(Resident::Bf16));
-        let e = "f8".parse::<Resident>().unwrap_err();
+        let e = "f8".parse::<Resident>().expect_err("f8 is no precision");
         assert!(e.to_string().contains("'f8'"), "{e}");
     }
 }

@@ -78,9 +78,16 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             seed: SEED,
             constants: vec![(DEPTH_HEAD_BIAS.to_string(), 3.0)],
         };
-        let built = build_trainable(&preset.config(), &init, &device, DepthPrompting::new)
-            .context("building the model")?;
-        let mut trainer = Trainer::new(&built.varmap, TrainerConfig::default())?;
+        let tcfg = TrainerConfig::default();
+        let built = build_trainable(
+            &preset.config(),
+            &init,
+            tcfg.trainable,
+            &device,
+            DepthPrompting::new,
+        )
+        .context("building the model")?;
+        let mut trainer = Trainer::new(&built.varmap, tcfg)?;
         let trainable: usize = trainer
             .adam()
             .params()
@@ -126,6 +133,43 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
                 bwd.push(t_bwd);
             }
         }
+        // One more step, observed: what the autodiff graph holds after each stage of the
+        // forward, the peak of each half (the heap trimmed and the kernel's mark reset between
+        // them).
+        let memory = {
+            let mb = micro_batch(&frames, &[0], &recipe, 0, 0, &device)?;
+            built.model.seed_dropout(SEED);
+            dprompt_tools::memory::release_free_memory();
+            let before = rss::current_rss();
+            rss::reset_peak();
+            // The graph grows stage by stage (nothing is freed before the backward).
+            let mut stages = Vec::new();
+            let (out, _) =
+                built
+                    .model
+                    .forward_observed(&mb.rgb, &mb.sparse, true, &mut |stage| {
+                        stages.push((stage, rss::current_rss()));
+                    })?;
+            let l = loss(&out.pred, &out.pred_init, &mb.gt, &loss_cfg)?;
+            drop(out);
+            let (graph, peak_fwd) = (rss::current_rss(), rss::peak_rss());
+            rss::reset_peak();
+            trainer.micro_step(&l)?;
+            drop(l);
+            let peak_bwd = rss::peak_rss();
+            let mut rows = vec![("before the forward".to_string(), before)];
+            rows.extend(
+                stages
+                    .into_iter()
+                    .map(|(s, v)| (format!("after the {s}"), v)),
+            );
+            rows.extend([
+                ("graph after the forward + loss".to_string(), graph),
+                ("peak during the forward".to_string(), peak_fwd),
+                ("peak during backward + Adam".to_string(), peak_bwd),
+            ]);
+            rows
+        };
         let (f, b) = (median(fwd), median(bwd));
         println!(
             "\n{h}x{w} ({} preset, {trainable} trainable values): model built in {build_s:.1} s; \
@@ -152,6 +196,10 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             rss::gb(peak),
             vs.unwrap_or_default()
         );
+        println!("  resident memory in one more step:");
+        for (name, v) in memory {
+            println!("    {name:<32} {:>8}", rss::gb(v));
+        }
     }
     Ok(())
 }

@@ -142,8 +142,10 @@ pub fn run_with(
         args.seed,
     )?;
     let total = args.steps.unwrap_or(plan.total_steps());
-    let TrainableModel { model, varmap } =
-        build_trainable(cfg, &args.init_from()?, &device, |c, vb| build(c, vb))?;
+    let TrainableModel { model, varmap, .. } =
+        build_trainable(cfg, &args.init_from()?, tcfg.trainable, &device, |c, vb| {
+            build(c, vb)
+        })?;
     let mut trainer = match &args.resume {
         None => Trainer::new(&varmap, tcfg)?,
         Some(path) => {

@@ -16,6 +16,7 @@ use candle_core::{DType, Device, Shape, Tensor, Var};
 use candle_dprompt::api::{build_checked, KeyAudit};
 use candle_dprompt::config::DepthPromptConfig;
 use candle_dprompt::model::DepthPrompting;
+use candle_dprompt::tuning::{as_model_tensor, TrainableSet};
 use candle_dprompt::weights::loader::{LoadError, SafetensorsFile};
 use candle_nn::init::{FanInOut, NormalOrUniform};
 use candle_nn::var_builder::SimpleBackend;
@@ -34,6 +35,8 @@ pub struct VarSource {
     seen: Arc<Mutex<KeyAudit>>,
     /// Seeded mode: variables that start at a constant instead of their layer's hint.
     constants: BTreeMap<String, f64>,
+    /// The parameters this set freezes reach the model as plain tensors (no gradient).
+    trainable: TrainableSet,
 }
 
 impl VarSource {
@@ -45,7 +48,16 @@ impl VarSource {
             file: None,
             seen: Arc::default(),
             constants: BTreeMap::new(),
+            trainable: TrainableSet::Everything,
         }
+    }
+
+    /// The model gets the parameters `set` freezes detached from their `Var`s (see
+    /// [`candle_dprompt::tuning::FrozenAware`]); the default, `Everything`, gives every
+    /// parameter as a `Var`.
+    pub fn freezing(mut self, set: TrainableSet) -> Self {
+        self.trainable = set;
+        self
     }
 
     /// Seeded mode: `name` starts at `value` everywhere (e.g. a depth head's bias).
@@ -63,6 +75,7 @@ impl VarSource {
             file: Some(Arc::new(SafetensorsFile::open(path)?)),
             seen: Arc::default(),
             constants: BTreeMap::new(),
+            trainable: TrainableSet::Everything,
         })
     }
 
@@ -120,10 +133,10 @@ impl SimpleBackend for VarSource {
                     t.dims()
                 );
             }
-            return Ok(t);
+            return Ok(as_model_tensor(self.trainable, name, t));
         }
         let var = Var::from_tensor(&self.value(&s, name, h, dtype, dev)?)?;
-        let t = var.as_tensor().clone();
+        let t = as_model_tensor(self.trainable, name, var.as_tensor().clone());
         self.varmap
             .data()
             .lock()
@@ -235,18 +248,23 @@ pub enum InitFrom {
 /// gradient); `--random-init` starts it at `--head-bias` metres instead.
 pub const DEPTH_HEAD_BIAS: &str = "decode_head.conv_depth.bias";
 
-/// A model whose every variable lives in a [`VarMap`] (so that it trains).
+/// A model whose every variable lives in a [`VarMap`] (so that it trains and saves whole);
+/// the parameters `trainable` freezes reach the model as plain tensors.
 pub struct TrainableModel {
     pub model: DepthPrompting,
     pub varmap: VarMap,
+    pub trainable: TrainableSet,
 }
 
 /// Builds the model of `cfg` with `build` (normally [`DepthPrompting::new`]) on a fresh
-/// [`VarMap`] filled as `init` says. Errors: the file's keys do not match the model
-/// ([`LoadError::KeyMismatch`], every problem listed), or the model cannot be built.
+/// [`VarMap`] filled as `init` says, the parameters `trainable` freezes handed to the model
+/// without gradient (train it with a `Trainer` of the same set). Errors: the file's keys do
+/// not match the model ([`LoadError::KeyMismatch`], every problem listed), or the model
+/// cannot be built.
 pub fn build_trainable(
     cfg: &DepthPromptConfig,
     init: &InitFrom,
+    trainable: TrainableSet,
     device: &Device,
     build: impl FnOnce(
         &DepthPromptConfig,
@@ -261,13 +279,15 @@ pub fn build_trainable(
             .fold(VarSource::seeded(&varmap, *seed), |s, (k, v)| {
                 s.with_constant(k, *v)
             }),
-    };
+    }
+    .freezing(trainable);
     let vb = VarBuilder::from_backend(Box::new(source.clone()), DType::F32, device.clone());
     let built = build(cfg, vb);
     source.report()?;
     Ok(TrainableModel {
         model: built?,
         varmap,
+        trainable,
     })
 }
 

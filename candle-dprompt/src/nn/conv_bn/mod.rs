@@ -13,7 +13,9 @@
 //!   conv weight and the BN affine parameters through the fold (fine-tuning's validation).
 //! - train (`train = true`): the conv with its raw weights, then BatchNorm on the batch
 //!   statistics (biased variance) with PyTorch's running-statistics update (momentum, unbiased
-//!   variance), through `candle_nn::BatchNorm`. The running statistics live in `Var`s: when the
+//!   variance): one op with the activation fused (`ops::batch_norm`, which keeps only its input
+//!   and output for the backward), or `candle_nn::BatchNorm`'s composed ops with
+//!   `ConvImpl::Candle` (the reference). The running statistics live in `Var`s: when the
 //!   layer was built from a `VarMap`, the map's entries are updated in place.
 //!
 //! [`ConvBn::prepare_for_inference`] is the explicit step that turns it into its inference
@@ -402,6 +404,31 @@ impl ConvBn {
     }
 }
 
+/// Train-mode BatchNorm with the activation fused (`ops::batch_norm`), then PyTorch's update
+/// of the running statistics: `(1 - m) * running + m * batch`, the variance unbiased.
+fn batch_norm_train(
+    bn: &BatchNorm,
+    (gamma, beta): (&Tensor, &Tensor),
+    y: &Tensor,
+    act: Option<Activation>,
+) -> Result<Tensor> {
+    let fused = crate::ops::conv::fusable(act);
+    let (out, stats) = crate::ops::batch_norm::batch_norm_train(y, gamma, beta, bn.eps(), fused)?;
+    let m = bn.momentum();
+    let n = stats.count as f64;
+    let (rm, rv) = (bn.running_mean(), bn.running_var());
+    let batch = |v: Vec<f64>| Tensor::from_vec(v, rm.dims(), rm.device())?.to_dtype(rm.dtype());
+    let mean = batch(stats.mean)?;
+    let var = (batch(stats.var)? * (n / (n - 1.0)))?;
+    // The statistics are the layer's `Var`s (the VarMap's entries): updated in place.
+    Var::from_tensor(rm)?.set(&((rm * (1.0 - m))? + (mean * m)?)?)?;
+    Var::from_tensor(rv)?.set(&((rv * (1.0 - m))? + (var * m)?)?)?;
+    match (act, fused) {
+        (Some(a), None) => a.forward(&out),
+        _ => Ok(out),
+    }
+}
+
 fn w_and_b(bn: &BatchNorm) -> Result<(Tensor, Tensor)> {
     match bn.weight_and_bias() {
         Some((w, b)) => Ok((w.clone(), b.clone())),
@@ -420,10 +447,17 @@ impl ModuleT for ConvBn {
         match (&self.bn, train) {
             (Some(bn), true) => {
                 let y = self.plain_conv(x, (self.plain_weight()?, self.bias.as_ref()), None)?;
-                let y = bn.forward_t(&y, true)?;
-                match act {
-                    Some(a) => a.forward(&y),
-                    None => Ok(y),
+                // `ConvImpl::Candle` is the reference: candle-nn's composed BatchNorm.
+                let fused = self.imp != ConvImpl::Candle && crate::ops::batch_norm::supports(&y);
+                match (bn.weight_and_bias(), fused) {
+                    (Some(wb), true) => batch_norm_train(bn, wb, &y, act),
+                    _ => {
+                        let y = bn.forward_t(&y, true)?;
+                        match act {
+                            Some(a) => a.forward(&y),
+                            None => Ok(y),
+                        }
+                    }
                 }
             }
             _ => {

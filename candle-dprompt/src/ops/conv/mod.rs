@@ -395,11 +395,13 @@ impl CustomOp3 for ConvOp {
         Ok((CpuStorage::F32(out), Shape::from((bsz, cout, ho, wo))))
     }
 
+    /// An input that tracks no op (a frozen weight or bias, the network's input) gets no
+    /// gradient: a frozen conv skips its weight-gradient product.
     fn bwd(
         &self,
         x: &Tensor,
         w: &Tensor,
-        _b: &Tensor,
+        b: &Tensor,
         res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
@@ -413,40 +415,62 @@ impl CustomOp3 for ConvOp {
                 grad.mul(&pos.affine(1.0 - s, s)?)?
             }
         };
-        let gb = g.sum((0, 2, 3))?;
+        let gb = match b.track_op() {
+            true => Some(g.sum((0, 2, 3))?),
+            false => None,
+        };
         // w is (Cout, k, k, Cin); the PyTorch layouts are permutations of it.
         let (gx, gw) = match self.geom {
             Geom::Conv { stride, padding } => {
                 let k = w.dim(1)?;
                 let (_, _, h, wd) = x.dims4()?;
                 let (_, _, ho, wo) = g.dims4()?;
-                // The rows/columns the forward's floor division dropped, per axis (candle's
-                // own conv2d backward uses the height's value for both axes and fails when
-                // they differ, e.g. a stride-2 conv on 57x76); the transposed conv with the
-                // larger one, cropped, covers both.
-                let op_h = h + 2 * padding - ((ho - 1) * stride + k);
-                let op_w = wd + 2 * padding - ((wo - 1) * stride + k);
-                // As a ConvTranspose2d weight (in = Cout, out = Cin, k, k).
-                let wt = w.permute((0, 3, 1, 2))?;
-                let gx = conv_transpose2d(&g, &wt, None, stride, padding, op_h.max(op_w))?
-                    .narrow(2, 0, h)?
-                    .narrow(3, 0, wd)?;
-                let gw = x.apply_op2_no_bwd(&g, &WeightGrad { k, stride, padding })?;
+                let gx = match x.track_op() {
+                    // The rows/columns the forward's floor division dropped, per axis
+                    // (candle's own conv2d backward uses the height's value for both axes and
+                    // fails when they differ, e.g. a stride-2 conv on 57x76); the transposed
+                    // conv with the larger one, cropped, covers both.
+                    true => {
+                        let op_h = h + 2 * padding - ((ho - 1) * stride + k);
+                        let op_w = wd + 2 * padding - ((wo - 1) * stride + k);
+                        // As a ConvTranspose2d weight (in = Cout, out = Cin, k, k).
+                        let wt = w.permute((0, 3, 1, 2))?;
+                        let gx = conv_transpose2d(&g, &wt, None, stride, padding, op_h.max(op_w))?;
+                        Some(gx.narrow(2, 0, h)?.narrow(3, 0, wd)?)
+                    }
+                    false => None,
+                };
+                let gw = match w.track_op() {
+                    true => Some(x.apply_op2_no_bwd(&g, &WeightGrad { k, stride, padding })?),
+                    false => None,
+                };
                 (gx, gw)
             }
             Geom::TransposedS2K3 { .. } => {
                 let (k, stride, padding) = (3, 2, 1);
                 // The forward's (Cin, Cout, k, k) weight is the Conv2d weight of its input
                 // gradient (out = Cin, in = Cout).
-                let wc = w.permute((3, 0, 1, 2))?;
-                let gx = conv2d(&g, &wc, None, stride, padding)?;
+                let gx = match x.track_op() {
+                    true => Some(conv2d(
+                        &g,
+                        &w.permute((3, 0, 1, 2))?,
+                        None,
+                        stride,
+                        padding,
+                    )?),
+                    false => None,
+                };
                 // (Cin, k, k, Cout) -> (Cout, k, k, Cin).
-                let gw = g
-                    .apply_op2_no_bwd(x, &WeightGrad { k, stride, padding })?
-                    .permute((3, 1, 2, 0))?;
+                let gw = match w.track_op() {
+                    true => Some(
+                        g.apply_op2_no_bwd(x, &WeightGrad { k, stride, padding })?
+                            .permute((3, 1, 2, 0))?,
+                    ),
+                    false => None,
+                };
                 (gx, gw)
             }
         };
-        Ok((Some(gx), Some(gw), Some(gb)))
+        Ok((gx, gw, gb))
     }
 }
