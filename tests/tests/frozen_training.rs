@@ -131,15 +131,18 @@ fn sorted(varmap: &VarMap) -> Vec<(String, Var)> {
     v
 }
 
-/// ||a - b|| / ||b|| over the concatenation of every tensor pair.
-fn rel_err(pairs: &[(Vec<f64>, Vec<f64>)]) -> f64 {
-    let (mut diff, mut norm) = (0.0, 0.0);
-    for (a, b) in pairs {
-        assert_eq!(a.len(), b.len());
-        diff += a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
-        norm += b.iter().map(|y| y * y).sum::<f64>();
-    }
-    (diff / norm.max(f64::MIN_POSITIVE)).sqrt()
+/// (||a - b||^2, ||b||^2) of two tensors (one tensor's values in f64 at a time).
+fn sq_diff(a: &Tensor, b: &Tensor) -> (f64, f64) {
+    let (a, b) = (to_vec_f64(a), to_vec_f64(b));
+    assert_eq!(a.len(), b.len());
+    let d = a.iter().zip(&b).map(|(x, y)| (x - y).powi(2)).sum::<f64>();
+    (d, b.iter().map(|y| y * y).sum::<f64>())
+}
+
+/// ||a - b|| / ||b|| over the concatenation of tensor pairs given as `sq_diff`s.
+fn rel_err(sq: &[(f64, f64)]) -> f64 {
+    let (d, n) = sq.iter().fold((0.0, 0.0), |s, e| (s.0 + e.0, s.1 + e.1));
+    (d / n.max(f64::MIN_POSITIVE)).sqrt()
 }
 
 /// For every set and mode: the lean graph's gradient of every trainable value against the
@@ -160,8 +163,7 @@ fn compare(cfg: &DepthPromptConfig, dtype: DType, b: &Batch, reference_ops: bool
             let g_lean = model_loss(&lean, b, train)
                 .backward()
                 .expect("lean backward");
-            let mut pairs = Vec::new();
-            let mut trained = 0;
+            let mut errs: Vec<(String, (f64, f64))> = Vec::new();
             for (key, var) in &vars {
                 let got = g_lean.get(var.as_tensor());
                 match set.role(key) {
@@ -172,8 +174,7 @@ fn compare(cfg: &DepthPromptConfig, dtype: DType, b: &Batch, reference_ops: bool
                         let got = got.unwrap_or_else(|| {
                             panic!("{key}: no gradient in the lean graph ({set:?}, train {train})")
                         });
-                        pairs.push((key.clone(), to_vec_f64(got), to_vec_f64(want)));
-                        trained += 1;
+                        errs.push((key.clone(), sq_diff(got, want)));
                     }
                     VarRole::Frozen => assert!(
                         got.is_none(),
@@ -182,32 +183,17 @@ fn compare(cfg: &DepthPromptConfig, dtype: DType, b: &Batch, reference_ops: bool
                     VarRole::Buffer => {}
                 }
             }
-            let all = rel_err(
-                &pairs
-                    .iter()
-                    .map(|p| (p.1.clone(), p.2.clone()))
-                    .collect::<Vec<_>>(),
-            );
+            let trained = errs.len();
+            let all = rel_err(&errs.iter().map(|e| e.1).collect::<Vec<_>>());
             // Per tensor, relative to its own norm, or to a millionth of the whole gradient's
             // for tensors whose gradient is zero up to roundoff (a bias in front of a
             // train-mode BatchNorm, which subtracts it again).
-            let total: f64 = pairs
+            let total = errs.iter().map(|e| e.1 .1).sum::<f64>().sqrt();
+            let worst = errs
                 .iter()
-                .flat_map(|p| &p.2)
-                .map(|y| y * y)
-                .sum::<f64>()
-                .sqrt();
-            let worst = pairs
-                .iter()
-                .map(|(k, a, b)| {
-                    let d = a
-                        .iter()
-                        .zip(b)
-                        .map(|(x, y)| (x - y).powi(2))
-                        .sum::<f64>()
-                        .sqrt();
-                    let n = b.iter().map(|y| y * y).sum::<f64>().sqrt();
-                    (d / n.max(1e-6 * total).max(f64::MIN_POSITIVE), k.clone())
+                .map(|(k, (d, n))| {
+                    let e = d.sqrt() / n.sqrt().max(1e-6 * total).max(f64::MIN_POSITIVE);
+                    (e, k.clone())
                 })
                 .fold((0.0, String::new()), |w, e| {
                     if e.0 > w.0 || e.0.is_nan() {
@@ -245,8 +231,12 @@ fn lean_graph_gradients_equal_the_full_graph_on_the_tiny_model_in_f64() {
     );
 }
 
+/// The official-width tests hold a few GB each: one at a time.
+static BIG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 #[test]
 fn lean_graph_gradients_equal_the_full_graph_on_the_official_widths_in_f32() {
+    let _one_at_a_time = BIG.lock().unwrap_or_else(|e| e.into_inner());
     let cfg = Preset::Nyu.config();
     compare(
         &cfg,
@@ -280,22 +270,108 @@ fn accumulated_gradients_equal_the_full_graph() {
             .into_iter()
             .map(|(k, g)| {
                 let g = g.unwrap_or_else(|| panic!("{k}: nothing accumulated"));
-                (k.to_string(), to_vec_f64(g))
+                (k.to_string(), g.clone())
             })
             .collect::<Vec<_>>()
     };
     let full = accumulate(&full_model(&cfg, &varmap, dtype, true));
     let lean = accumulate(&lean_model(&cfg, &varmap, dtype, tcfg.trainable));
     assert_eq!(full.len(), lean.len());
-    let pairs: Vec<(Vec<f64>, Vec<f64>)> = lean
-        .into_iter()
-        .zip(full)
+    let errs: Vec<(f64, f64)> = lean
+        .iter()
+        .zip(&full)
         .map(|((kl, l), (kf, f))| {
             assert_eq!(kl, kf);
-            (l, f)
+            sq_diff(l, f)
         })
         .collect();
-    let e = rel_err(&pairs);
+    let e = rel_err(&errs);
     println!("accumulated over 2 micro-batches: relative error {e:.2e}");
     assert!(e <= 1e-9, "accumulated gradients differ by {e:e}");
+}
+
+/// The step that recomputes the foundation for its backward (`tuning::recomputed_step`) gives
+/// the single graph's loss and gradients, and moves the BatchNorm running statistics exactly as
+/// one train-mode forward does; for the sets that train the foundation, in both modes, f64 on
+/// the tiny model and f32 on the official widths.
+#[test]
+fn recomputing_the_foundation_gives_the_single_graph_gradients() {
+    use candle_dprompt::tuning::recomputed_step;
+    let _one_at_a_time = BIG.lock().unwrap_or_else(|e| e.into_inner());
+    for (cfg, dtype, b, tol) in [
+        (
+            DepthPromptConfig::tiny(),
+            DType::F64,
+            batch(2, (32, 64), DType::F64, 31),
+            1e-12,
+        ),
+        (
+            Preset::Nyu.config(),
+            DType::F32,
+            batch(1, (64, 96), DType::F32, 32),
+            1e-5,
+        ),
+    ] {
+        let varmap = procedural_varmap(&cfg, dtype);
+        let vars = sorted(&varmap);
+        // Only the BatchNorm running statistics move (no optimizer step is taken).
+        let buffers: Vec<&Var> = vars
+            .iter()
+            .filter(|(k, _)| candle_dprompt::tuning::is_buffer(k))
+            .map(|(_, v)| v)
+            .collect();
+        let snapshot =
+            || -> Vec<Vec<f64>> { buffers.iter().map(|v| to_vec_f64(v.as_tensor())).collect() };
+        let restore = |values: &[Vec<f64>]| {
+            for (v, x) in buffers.iter().zip(values) {
+                let t = Tensor::from_vec(x.clone(), v.shape(), &Device::Cpu)
+                    .and_then(|t| t.to_dtype(v.dtype()))
+                    .expect("value");
+                v.set(&t).expect("set");
+            }
+        };
+        let start = snapshot();
+        for set in [TrainableSet::Reference, TrainableSet::Everything] {
+            let model = lean_model(&cfg, &varmap, dtype, set);
+            for train in [false, true] {
+                restore(&start);
+                let l = model_loss(&model, &b, train);
+                let whole = l.backward().expect("backward");
+                let after_whole = snapshot();
+                restore(&start);
+                let step =
+                    recomputed_step(&model, &varmap, (&b.rgb, &b.dep), train, 3, &mut |out| {
+                        loss(&out.pred, &out.pred_init, &b.gt, &LossConfig::nyu())
+                    })
+                    .expect("recomputed step");
+                assert_eq!(
+                    to_vec_f64(&step.loss),
+                    to_vec_f64(&l),
+                    "{set:?} train {train}: loss"
+                );
+                assert_eq!(
+                    snapshot(),
+                    after_whole,
+                    "{set:?} train {train}: buffers moved differently"
+                );
+                let mut errs = Vec::new();
+                for (key, var) in &vars {
+                    if set.role(key) != VarRole::Trainable {
+                        continue;
+                    }
+                    let want = whole
+                        .get(var.as_tensor())
+                        .unwrap_or_else(|| panic!("{key}: none"));
+                    let got = step
+                        .grads
+                        .get(var.as_tensor())
+                        .unwrap_or_else(|| panic!("{key}: no gradient from the recomputed step"));
+                    errs.push(sq_diff(got, want));
+                }
+                let e = rel_err(&errs);
+                println!("{dtype:?} {set:?} train {train}: recomputed vs single graph {e:.2e}");
+                assert!(e <= tol, "{set:?} train {train}: {e:e}");
+            }
+        }
+    }
 }

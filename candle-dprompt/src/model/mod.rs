@@ -273,6 +273,26 @@ impl DepthPrompting {
         train: bool,
         after_stage: &mut dyn FnMut(&'static str),
     ) -> Result<(DepthPromptingOutput, ForwardTimes)> {
+        self.forward_with_foundation(
+            rgb,
+            dep,
+            train,
+            &mut |rgb, train| self.foundation.forward_t(rgb, train),
+            after_stage,
+        )
+    }
+
+    /// [`Self::forward_observed`] with the foundation's forward given (`foundation(rgb,
+    /// train)`): fine-tuning's recomputing step runs the rest of the model on the foundation's
+    /// outputs held as leaves (`tuning::recompute`).
+    pub fn forward_with_foundation(
+        &self,
+        rgb: &Tensor,
+        dep: &Tensor,
+        train: bool,
+        foundation: &mut dyn FnMut(&Tensor, bool) -> candle_core::Result<FoundationOutput>,
+        after_stage: &mut dyn FnMut(&'static str),
+    ) -> Result<(DepthPromptingOutput, ForwardTimes)> {
         let mut times = ForwardTimes::default();
         let mut clock = Instant::now();
         let mut lap = |slot: &mut Duration, stage: &'static str| {
@@ -283,7 +303,7 @@ impl DepthPrompting {
         };
         let info = validate::check_inputs(rgb, dep)?;
         let dep = dep.to_dtype(rgb.dtype())?;
-        let FoundationOutput { depth, features } = self.foundation.forward_t(rgb, train)?;
+        let FoundationOutput { depth, features } = foundation(rgb, train)?;
         if features.len() != 5 {
             return Err(Error::Candle(candle_core::Error::Msg(format!(
                 "the foundation returned {} feature maps, expected 5",

@@ -174,11 +174,28 @@ impl Trainer {
                 loss.dims()
             )));
         }
+        let grads = loss.backward()?;
+        self.micro_step_with(loss, &grads)
+    }
+
+    /// [`Self::micro_step`] with the gradients computed by the caller (e.g.
+    /// [`super::recomputed_step`]): `loss` is the micro-batch's scalar loss (its value is
+    /// logged), `grads` the gradients of its trainable variables.
+    pub fn micro_step_with(
+        &mut self,
+        loss: &Tensor,
+        grads: &candle_core::backprop::GradStore,
+    ) -> Result<Option<StepReport>> {
+        if !loss.dims().is_empty() && loss.elem_count() != 1 {
+            return Err(TuningError::BadInput(format!(
+                "loss must be a scalar, got shape {:?}",
+                loss.dims()
+            )));
+        }
         let value = loss
             .to_dtype(candle_core::DType::F64)?
             .flatten_all()?
             .to_vec1::<f64>()?;
-        let grads = loss.backward()?;
         for (acc, p) in self.pending.iter_mut().zip(self.adam.params()) {
             if let Some(g) = grads.get(p.var.as_tensor()) {
                 let g = g.detach();

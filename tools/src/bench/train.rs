@@ -23,6 +23,7 @@ use candle_dprompt::tuning::{AugmentConfig, Crop, Trainer, TrainerConfig};
 use candle_dprompt::Preset;
 use dprompt_tools::finetune::batch::{micro_batch, BatchRecipe, Sparsity};
 use dprompt_tools::finetune::data::synthetic_frame;
+use dprompt_tools::finetune::step::{train_micro_batch, Graph};
 use dprompt_tools::finetune::vars::{build_trainable, InitFrom, DEPTH_HEAD_BIAS};
 
 use super::baseline::{Key, Report, Unit};
@@ -114,60 +115,49 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         let loss_cfg = LossConfig::up_to(preset.max_depth());
         let build_s = t0.elapsed().as_secs_f64();
         let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
+        let graph = Graph::choose(args.keep_foundation_graph, trainer.config().trainable);
+        let model = (&built.model, &built.varmap);
         for step in 0..=args.reps.max(1) as u64 {
             let mb = micro_batch(&frames, &[0], &recipe, step, 0, &device)?;
-            built.model.seed_dropout(SEED ^ step);
-            let t = Instant::now();
-            let out = built.model.forward_t(&mb.rgb, &mb.sparse, true)?;
-            let l = loss(&out.pred, &out.pred_init, &mb.gt, &loss_cfg)?;
-            let t_fwd = t.elapsed().as_secs_f64();
-            let t = Instant::now();
-            let report = trainer
-                .micro_step(&l)?
-                .context("no optimizer step was taken")?;
-            let t_bwd = t.elapsed().as_secs_f64();
+            let s = train_micro_batch(model, &mut trainer, &mb, SEED ^ step, &loss_cfg, graph)?;
+            let report = s.report.context("no optimizer step was taken")?;
             anyhow::ensure!(report.loss.is_finite(), "non-finite loss {}", report.loss);
             // Step 0 is the warm-up (first-touch allocations, lazily built weights).
             if step > 0 {
-                fwd.push(t_fwd);
-                bwd.push(t_bwd);
+                fwd.push(s.forward_s);
+                bwd.push(s.backward_s);
             }
         }
-        // One more step, observed: what the autodiff graph holds after each stage of the
-        // forward, the peak of each half (the heap trimmed and the kernel's mark reset between
-        // them).
+        // One more step, observed: the peak of the step from a trimmed heap and, with one
+        // graph, what it holds after each stage of the forward (it only grows until the
+        // backward).
         let memory = {
             let mb = micro_batch(&frames, &[0], &recipe, 0, 0, &device)?;
-            built.model.seed_dropout(SEED);
             dprompt_tools::memory::release_free_memory();
             let before = rss::current_rss();
             rss::reset_peak();
-            // The graph grows stage by stage (nothing is freed before the backward).
-            let mut stages = Vec::new();
-            let (out, _) =
-                built
-                    .model
-                    .forward_observed(&mb.rgb, &mb.sparse, true, &mut |stage| {
-                        stages.push((stage, rss::current_rss()));
-                    })?;
-            let l = loss(&out.pred, &out.pred_init, &mb.gt, &loss_cfg)?;
-            drop(out);
-            let (graph, peak_fwd) = (rss::current_rss(), rss::peak_rss());
-            rss::reset_peak();
-            trainer.micro_step(&l)?;
-            drop(l);
-            let peak_bwd = rss::peak_rss();
-            let mut rows = vec![("before the forward".to_string(), before)];
-            rows.extend(
-                stages
-                    .into_iter()
-                    .map(|(s, v)| (format!("after the {s}"), v)),
-            );
-            rows.extend([
-                ("graph after the forward + loss".to_string(), graph),
-                ("peak during the forward".to_string(), peak_fwd),
-                ("peak during backward + Adam".to_string(), peak_bwd),
-            ]);
+            let mut rows = vec![("before the step".to_string(), before)];
+            if graph == Graph::Whole {
+                built.model.seed_dropout(SEED);
+                let mut stages = Vec::new();
+                let (out, _) =
+                    built
+                        .model
+                        .forward_observed(&mb.rgb, &mb.sparse, true, &mut |stage| {
+                            stages.push((stage, rss::current_rss()));
+                        })?;
+                let l = loss(&out.pred, &out.pred_init, &mb.gt, &loss_cfg)?;
+                drop(out);
+                rows.extend(
+                    stages
+                        .into_iter()
+                        .map(|(s, v)| (format!("graph after the {s}"), v)),
+                );
+                trainer.micro_step(&l)?;
+            } else {
+                train_micro_batch(model, &mut trainer, &mb, SEED, &loss_cfg, graph)?;
+            }
+            rows.push(("peak during the step".to_string(), rss::peak_rss()));
             rows
         };
         let (f, b) = (median(fwd), median(bwd));
@@ -196,7 +186,13 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             rss::gb(peak),
             vs.unwrap_or_default()
         );
-        println!("  resident memory in one more step:");
+        println!(
+            "  resident memory in one more step ({}):",
+            match graph {
+                Graph::Whole => "one graph",
+                Graph::RecomputeFoundation => "foundation recomputed for its backward",
+            }
+        );
         for (name, v) in memory {
             println!("    {name:<32} {:>8}", rss::gb(v));
         }

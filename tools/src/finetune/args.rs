@@ -120,6 +120,11 @@ pub struct FinetuneArgs {
     /// Micro-batches per optimizer step (gradient accumulation).
     #[arg(long, default_value_t = 1)]
     pub accumulate: usize,
+    /// Keep the foundation's autodiff graph through the whole step instead of recomputing the
+    /// foundation for its backward: about 15 % faster per step at the NYU size, about 2 GB
+    /// more memory (the gradients are the same).
+    #[arg(long)]
+    pub keep_foundation_graph: bool,
     /// Which variables train.
     #[arg(long, value_enum, default_value = "reference")]
     pub trainable: TrainableArg,

@@ -5,7 +5,7 @@
 //! [`candle_dprompt::Preset`]: config, size, augmentation, ranges), [`data`] (training frames and the seeded few-shot choice),
 //! [`schedule`] (which frames each step takes), [`batch`] (augmentation, random sparsity,
 //! tensors), [`vars`] (seeded or file initialisation, saving and loading weights), [`log`]
-//! (CSV and loss plot), [`run`] (the loop), [`error`].
+//! (CSV and loss plot), [`step`] (one micro-batch's forward, loss and gradients), [`run`] (the loop), [`error`].
 
 pub mod args;
 pub mod batch;
@@ -14,6 +14,7 @@ pub mod error;
 pub mod log;
 pub mod run;
 pub mod schedule;
+pub mod step;
 pub mod vars;
 
 pub use args::FinetuneArgs;

@@ -13,7 +13,6 @@ use std::time::Instant;
 
 use candle_core::{DType, Device};
 use candle_dprompt::config::DepthPromptConfig;
-use candle_dprompt::loss::loss;
 use candle_dprompt::model::DepthPrompting;
 use candle_dprompt::tuning::{AugmentConfig, Checkpoint, Crop, SaveWeights, Trainer};
 use candle_nn::VarBuilder;
@@ -25,6 +24,7 @@ use super::data::load_training_set;
 use super::error::{FinetuneError, Result};
 use super::log::{write_loss_png, RunLog};
 use super::schedule::StepPlan;
+use super::step::{train_micro_batch, Graph};
 use super::vars::{build_trainable, save_weights, TrainableModel};
 use crate::io::clash::{ensure_writable_dir, parent_dir, InputSet};
 
@@ -197,6 +197,7 @@ pub fn run_with(
             "--checkpoint-every must be >= 1".into(),
         ));
     }
+    let graph = Graph::choose(args.keep_foundation_graph, trainer.config().trainable);
     let bar = progress(total, start, args.quiet);
     let mut checkpoints = Vec::new();
     for step in start..total {
@@ -205,14 +206,18 @@ pub fn run_with(
         for (m, indices) in plan.frames_of_step(step).iter().enumerate() {
             let mb = micro_batch(&frames, indices, &recipe, step, m, &device)?;
             // Dropout masks from (seed, step, micro-batch): a resumed run draws the same ones.
-            model.seed_dropout(
-                args.seed
-                    ^ (step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
-                    ^ (m as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f),
-            );
-            let out = model.forward_t(&mb.rgb, &mb.sparse, true)?;
-            let l = loss(&out.pred, &out.pred_init, &mb.gt, &loss_cfg)?;
-            report = trainer.micro_step(&l)?;
+            let dropout_seed = args.seed
+                ^ (step as u64).wrapping_mul(0x9e37_79b9_7f4a_7c15)
+                ^ (m as u64).wrapping_mul(0xc2b2_ae3d_27d4_eb4f);
+            report = train_micro_batch(
+                (&model, &varmap),
+                &mut trainer,
+                &mb,
+                dropout_seed,
+                &loss_cfg,
+                graph,
+            )?
+            .report;
         }
         let r = report.ok_or_else(|| {
             FinetuneError::InvalidArgument("the accumulation did not complete a step".into())
