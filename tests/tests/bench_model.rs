@@ -69,7 +69,8 @@ fn forward_timed_equals_forward_bit_for_bit() {
 }
 
 /// `dprompt bench train` on the tiny preset runs real training steps through the binary and
-/// reports a finite, positive time per step and the child's peak memory.
+/// reports a finite, positive time per step, the child's peak memory and the step's ratio to
+/// an inference forward.
 #[test]
 fn bench_train_reports_a_step_time_and_peak_memory_on_the_tiny_preset() {
     use dprompt_tests::dprompt_cli::{output_text, run_dprompt};
@@ -98,4 +99,12 @@ fn bench_train_reports_a_step_time_and_peak_memory_on_the_tiny_preset() {
         .find(|l| l.trim_start().starts_with("peak RSS"))
         .unwrap_or_else(|| panic!("no peak RSS in:\n{text}"));
     assert!(peak.contains("GB"), "{peak}");
+    // The step's ratio to the prepared model's inference forward, measured in the same child.
+    let ratio: f64 = text
+        .lines()
+        .find(|l| l.trim_start().starts_with("inference forward"))
+        .and_then(|l| l.split("step / forward").nth(1))
+        .and_then(|v| v.trim().trim_end_matches('x').parse().ok())
+        .unwrap_or_else(|| panic!("no step / forward ratio in:\n{text}"));
+    assert!(ratio.is_finite() && ratio > 0.0, "{ratio}");
 }

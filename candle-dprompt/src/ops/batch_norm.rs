@@ -107,6 +107,36 @@ struct BatchNormOp {
     act: Option<Activation>,
 }
 
+impl BatchNormOp {
+    /// The backward on one element type: `[grad, x, y, gamma]` with their layouts; the input
+    /// gradient as a tensor of `shape` on `dev`, the per-channel sums in f64.
+    #[allow(clippy::type_complexity)]
+    fn backward_of<T: crate::kernels::float::Float>(
+        &self,
+        data: [&[T]; 4],
+        layouts: [&Layout; 4],
+        want: Wanted,
+        (shape, dev): (&Shape, &candle_core::Device),
+    ) -> Result<(Option<Tensor>, Vec<f64>, Vec<f64>)> {
+        let what = "batch_norm_train backward";
+        let [g, x, y, w] = [0, 1, 2, 3].map(|i| slice(data[i], layouts[i], what));
+        let saved = Saved {
+            x: x?,
+            y: y?,
+            dims: self.dims,
+            mean: &self.mean,
+            rstd: &self.rstd,
+            gamma: w?,
+            act: self.act,
+        };
+        let (dx, dg, db) = kernel::backward(g?, &saved, want);
+        let dx = dx
+            .map(|v| Tensor::from_vec(v, shape.clone(), dev))
+            .transpose()?;
+        Ok((dx, dg, db))
+    }
+}
+
 impl CustomOp3 for BatchNormOp {
     fn name(&self) -> &'static str {
         "batch-norm-train"
@@ -174,45 +204,20 @@ impl CustomOp3 for BatchNormOp {
         let (ws, wl) = gamma.storage_and_layout();
         let what = "batch_norm_train backward";
         use candle_core::Storage::Cpu;
+        let layouts = [gl, xl, yl, wl];
         let (dx, dgamma, dbeta) = match (&*gs, &*xs, &*ys, &*ws) {
             (
                 Cpu(CpuStorage::F32(g)),
                 Cpu(CpuStorage::F32(x)),
                 Cpu(CpuStorage::F32(y)),
                 Cpu(CpuStorage::F32(w)),
-            ) => {
-                let saved = Saved {
-                    x: slice(x, xl, what)?,
-                    y: slice(y, yl, what)?,
-                    dims: self.dims,
-                    mean: &self.mean,
-                    rstd: &self.rstd,
-                    gamma: slice(w, wl, what)?,
-                    act: self.act,
-                };
-                let (dx, dg, db) = kernel::backward(slice(g, gl, what)?, &saved, want);
-                let dx = dx.map(|v| Tensor::from_vec(v, shape.clone(), &dev));
-                (dx.transpose()?, dg, db)
-            }
+            ) => self.backward_of([g, x, y, w], layouts, want, (&shape, &dev))?,
             (
                 Cpu(CpuStorage::F64(g)),
                 Cpu(CpuStorage::F64(x)),
                 Cpu(CpuStorage::F64(y)),
                 Cpu(CpuStorage::F64(w)),
-            ) => {
-                let saved = Saved {
-                    x: slice(x, xl, what)?,
-                    y: slice(y, yl, what)?,
-                    dims: self.dims,
-                    mean: &self.mean,
-                    rstd: &self.rstd,
-                    gamma: slice(w, wl, what)?,
-                    act: self.act,
-                };
-                let (dx, dg, db) = kernel::backward(slice(g, gl, what)?, &saved, want);
-                let dx = dx.map(|v| Tensor::from_vec(v, shape.clone(), &dev));
-                (dx.transpose()?, dg, db)
-            }
+            ) => self.backward_of([g, x, y, w], layouts, want, (&shape, &dev))?,
             _ => bail!("{what}: expected f32 or f64 CPU tensors"),
         };
         drop((gs, xs, ys, ws));

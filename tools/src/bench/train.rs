@@ -196,6 +196,43 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         for (name, v) in memory {
             println!("    {name:<32} {:>8}", rss::gb(v));
         }
+        // The inference forward at this size, in this process (after the peak was read: the
+        // prepared model's folded weights are extra memory).
+        let forward = inference_forward(&built.varmap, preset, &frames, &recipe, args.reps)?;
+        let note = report.note(
+            &key,
+            "inference forward (prepared, eval)",
+            forward,
+            Unit::Seconds,
+        );
+        println!(
+            "  inference forward (prepared)  {forward:>8.3} s{note}   step / forward {:.1}x",
+            (f + b) / forward
+        );
     }
     Ok(())
+}
+
+/// Median seconds of the prepared model's eval forward over the training frame, with the
+/// trained variables' current values (one warm-up forward first).
+fn inference_forward(
+    varmap: &candle_nn::VarMap,
+    preset: Preset,
+    frames: &[dprompt_tools::finetune::data::TrainFrame],
+    recipe: &BatchRecipe,
+    reps: usize,
+) -> Result<f64> {
+    let device = Device::Cpu;
+    let vb = candle_nn::VarBuilder::from_varmap(varmap, candle_core::DType::F32, &device);
+    let model = DepthPrompting::new(&preset.config(), vb)?.prepare_for_inference_lean()?;
+    let mb = micro_batch(frames, &[0], recipe, 0, 0, &device)?;
+    let mut times = Vec::new();
+    for rep in 0..=reps.max(1) {
+        let t = Instant::now();
+        model.forward(&mb.rgb, &mb.sparse)?;
+        if rep > 0 {
+            times.push(t.elapsed().as_secs_f64());
+        }
+    }
+    Ok(median(times))
 }
