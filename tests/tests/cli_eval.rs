@@ -637,8 +637,7 @@ fn resident_f16_scores_as_f32_and_unknown_precisions_are_refused() {
     let weights = workspace_root().join("weights/tiny.safetensors");
     let (h5, weights) = (nyu_h5(), weights.to_str().expect("utf-8").to_string());
     let h5 = h5.to_str().expect("utf-8").to_string();
-    let rmse = |resident: &str| -> f64 {
-        let out = tempfile::tempdir().expect("tmp");
+    let run_in = |resident: &str, out: &std::path::Path| {
         let args = [
             "eval",
             "--dataset",
@@ -657,10 +656,14 @@ fn resident_f16_scores_as_f32_and_unknown_precisions_are_refused() {
             "--resident",
             resident,
             "--out",
-            out.path().to_str().expect("utf-8"),
+            out.to_str().expect("utf-8"),
         ];
-        let o = run(&args);
-        assert!(o.status.success(), "{args:?}: {}", text(&o.stderr));
+        run(&args)
+    };
+    let rmse = |resident: &str| -> f64 {
+        let out = tempfile::tempdir().expect("tmp");
+        let o = run_in(resident, out.path());
+        assert!(o.status.success(), "{resident}: {}", text(&o.stderr));
         let report: serde_json::Value = serde_json::from_str(
             &std::fs::read_to_string(out.path().join("eval.json")).expect("eval.json"),
         )
@@ -675,6 +678,16 @@ fn resident_f16_scores_as_f32_and_unknown_precisions_are_refused() {
         (half - full).abs() <= 1e-2 * full,
         "f16 {half} vs f32 {full}"
     );
+    // The run directory records the precision: a restart with another one is refused.
+    let dir = tempfile::tempdir().expect("tmp");
+    assert!(run_in("f16", dir.path()).status.success());
+    let o = run_in("f32", dir.path());
+    assert!(
+        !o.status.success(),
+        "an f32 restart of an f16 run was accepted"
+    );
+    let err = text(&o.stderr);
+    assert!(err.contains("--resident") && err.contains("f16"), "{err}");
     let o = run(&[
         "eval",
         "--dataset",

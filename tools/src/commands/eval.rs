@@ -380,6 +380,8 @@ pub fn run(args: &EvalArgs) -> Result<EvalSummary, CommandError> {
         }),
         depth_scale: (dataset == EvalDataset::Folder).then_some(args.depth_scale),
         limit: args.limit,
+        resident: (weights.is_some() && args.resident.is_half())
+            .then(|| args.resident.name().to_string()),
         weights,
         frames: plan
             .frames

@@ -17,6 +17,7 @@ pub(super) fn flag_of(key: &str) -> &'static str {
         "depth_scale" => "--depth-scale",
         "limit" => "--limit",
         "weights" => "the content of --weights",
+        "resident" => "--resident",
         "frames" => "the frames of --root/--split/--limit",
         "shard" => "--shard",
         _ => "",

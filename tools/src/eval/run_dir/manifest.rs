@@ -25,6 +25,10 @@ pub struct RunSettings {
     pub limit: Option<usize>,
     /// The checkpoint's content (`--weights`).
     pub weights: Option<WeightsId>,
+    /// `--resident` when the weights stay half precision (`f16`, `bf16`); absent for f32 (so
+    /// that the manifests written before the flag existed still match an f32 run).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub resident: Option<String>,
     /// The ids of the frames evaluated (after `--split` and `--limit`), in order.
     pub frames: Vec<String>,
 }
