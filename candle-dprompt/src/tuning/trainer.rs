@@ -168,12 +168,7 @@ impl Trainer {
     /// Runs backward on one micro-batch loss (a scalar) and accumulates its gradients; after
     /// `accumulate` micro-batches, steps Adam and returns the report.
     pub fn micro_step(&mut self, loss: &Tensor) -> Result<Option<StepReport>> {
-        if !loss.dims().is_empty() && loss.elem_count() != 1 {
-            return Err(TuningError::BadInput(format!(
-                "loss must be a scalar, got shape {:?}",
-                loss.dims()
-            )));
-        }
+        check_scalar(loss)?;
         let grads = loss.backward()?;
         self.micro_step_with(loss, &grads)
     }
@@ -186,12 +181,7 @@ impl Trainer {
         loss: &Tensor,
         grads: &candle_core::backprop::GradStore,
     ) -> Result<Option<StepReport>> {
-        if !loss.dims().is_empty() && loss.elem_count() != 1 {
-            return Err(TuningError::BadInput(format!(
-                "loss must be a scalar, got shape {:?}",
-                loss.dims()
-            )));
-        }
+        check_scalar(loss)?;
         let value = loss
             .to_dtype(candle_core::DType::F64)?
             .flatten_all()?
@@ -260,5 +250,16 @@ impl Trainer {
         self.pending_count = 0;
         self.pending_loss = 0.0;
         Ok(report)
+    }
+}
+
+/// A loss must be a scalar (0-d or one element).
+fn check_scalar(loss: &Tensor) -> Result<()> {
+    match loss.dims().is_empty() || loss.elem_count() == 1 {
+        true => Ok(()),
+        false => Err(TuningError::BadInput(format!(
+            "loss must be a scalar, got shape {:?}",
+            loss.dims()
+        ))),
     }
 }
