@@ -107,4 +107,37 @@ fn bench_train_reports_a_step_time_and_peak_memory_on_the_tiny_preset() {
         .and_then(|v| v.trim().trim_end_matches('x').parse().ok())
         .unwrap_or_else(|| panic!("no step / forward ratio in:\n{text}"));
     assert!(ratio.is_finite() && ratio > 0.0, "{ratio}");
+    assert!(
+        text.contains("(foundation recomputed for the backward)"),
+        "the default recomputes the foundation:\n{text}"
+    );
+}
+
+/// `bench train --recompute-encoder` says what it recomputes; with `--one-graph` it is refused.
+#[test]
+fn bench_train_recomputes_the_encoder_on_request_and_refuses_it_with_one_graph() {
+    use dprompt_tests::dprompt_cli::{output_text, run_dprompt};
+    let args = [
+        "bench",
+        "train",
+        "--preset",
+        "tiny",
+        "--reps",
+        "1",
+        "--threads",
+        "1",
+    ];
+    let out = run_dprompt(&[&args[..], &["--recompute-encoder"]].concat());
+    let text = output_text(&out.stdout);
+    assert!(out.status.success(), "{text}{}", output_text(&out.stderr));
+    assert!(
+        text.contains("(foundation and prompt encoder recomputed for the backward)"),
+        "{text}"
+    );
+    let out = run_dprompt(&[&args[..], &["--recompute-encoder", "--one-graph"]].concat());
+    let err = output_text(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("--one-graph"),
+        "{err}"
+    );
 }

@@ -296,7 +296,7 @@ fn accumulated_gradients_equal_the_full_graph() {
 /// the tiny model and f32 on the official widths.
 #[test]
 fn recomputing_the_foundation_gives_the_single_graph_gradients() {
-    use candle_dprompt::tuning::recomputed_step;
+    use candle_dprompt::tuning::{recomputed_step, Recomputed};
     let _one_at_a_time = BIG.lock().unwrap_or_else(|e| e.into_inner());
     for (cfg, dtype, b, tol) in [
         (
@@ -333,17 +333,26 @@ fn recomputing_the_foundation_gives_the_single_graph_gradients() {
         let start = snapshot();
         for set in [TrainableSet::Reference, TrainableSet::Everything] {
             let model = lean_model(&cfg, &varmap, dtype, set);
-            for train in [false, true] {
+            let parts = [Recomputed::Foundation, Recomputed::FoundationAndEncoder];
+            for (train, parts) in [false, true]
+                .into_iter()
+                .flat_map(|t| parts.map(|p| (t, p)))
+            {
                 restore(&start);
                 let l = model_loss(&model, &b, train);
                 let whole = l.backward().expect("backward");
                 let after_whole = snapshot();
                 restore(&start);
-                let step =
-                    recomputed_step(&model, &varmap, (&b.rgb, &b.dep), train, 3, &mut |out| {
-                        loss(&out.pred, &out.pred_init, &b.gt, &LossConfig::nyu())
-                    })
-                    .expect("recomputed step");
+                let step = recomputed_step(
+                    &model,
+                    &varmap,
+                    (&b.rgb, &b.dep),
+                    train,
+                    3,
+                    parts,
+                    &mut |out| loss(&out.pred, &out.pred_init, &b.gt, &LossConfig::nyu()),
+                )
+                .expect("recomputed step");
                 assert_eq!(
                     to_vec_f64(&step.loss),
                     to_vec_f64(&l),
@@ -369,8 +378,16 @@ fn recomputing_the_foundation_gives_the_single_graph_gradients() {
                     errs.push(sq_diff(got, want));
                 }
                 let e = rel_err(&errs);
-                println!("{dtype:?} {set:?} train {train}: recomputed vs single graph {e:.2e}");
-                assert!(e <= tol, "{set:?} train {train}: {e:e}");
+                println!(
+                    "{dtype:?} {set:?} train {train} {parts:?}: recomputed vs single graph {e:.2e}"
+                );
+                // Recomputing the foundation alone sums every gradient in the single graph's
+                // order; with the encoder, a map several segments read sums in another.
+                let tol = match parts {
+                    Recomputed::Foundation => 0.0,
+                    Recomputed::FoundationAndEncoder => tol,
+                };
+                assert!(e <= tol, "{set:?} train {train} {parts:?}: {e:e}");
             }
         }
     }

@@ -13,7 +13,11 @@
 //! - bias tuning (`TrainableSet::Reference`): a few `Trainer` steps decrease the loss on a
 //!   fixed batch, the foundation's non-bias weights stay bit-identical, its biases change;
 //! - `Foundation::seed_dropout` reseeds the backbone's stochastic depth: in train mode the
-//!   backbone maps repeat for a seed and change with it; eval mode ignores the seed.
+//!   backbone maps repeat for a seed and change with it; eval mode ignores the seed;
+//! - `Foundation::forward_segment`: DepthFormer's segments, chained, give `forward_t`'s
+//!   outputs bit for bit in both modes, each segment run again on its carry (reseeded, as
+//!   fine-tuning's recomputation does) repeats its outputs, and a wrong segment or carry is
+//!   an error; likewise `PromptEncoder::forward_segment`.
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_dprompt::config::DepthPromptConfig;
@@ -450,4 +454,90 @@ fn seed_dropout_reseeds_the_backbone_stochastic_depth() {
     let eval = backbone(None);
     model.seed_dropout(9);
     assert_eq!(eval, backbone(None), "eval mode ignores the seed");
+}
+
+#[test]
+fn depthformer_segments_chain_to_its_forward_and_repeat_when_reseeded() {
+    let dev = Device::Cpu;
+    let mut cfg = DepthFormerConfig::tiny();
+    cfg.backbone.drop_path_rate = 0.5;
+    let vb = VarBuilder::from_backend(
+        Box::new(ProceduralWeights::fixtures(SEED)),
+        DType::F32,
+        dev.clone(),
+    );
+    let model = DepthFormer::new(&cfg, vb).expect("tiny depthformer");
+    let rgb = SeededRng::new(4).uniform(-2.0, 2.0, &[B, 3, H, W]);
+    let n = model.segment_count();
+    assert_eq!(n, 1 + 4 + 3 + 1, "stem, 4 stages, 3 neck parts, head");
+    let bits = |ts: &[Tensor]| -> Vec<Vec<f64>> { ts.iter().map(to_vec_f64).collect() };
+    for train in [true, false] {
+        model.seed_dropout(5);
+        let whole = model.forward_t(&rgb, train).expect("forward").into_carry();
+        model.seed_dropout(5);
+        let mut carries = vec![Vec::new()];
+        for i in 0..n {
+            let next = model
+                .forward_segment(i, &rgb, &carries[i], train)
+                .expect("segment");
+            carries.push(next);
+        }
+        assert_eq!(
+            bits(&carries[n]),
+            bits(&whole),
+            "train {train}: the chained segments give the forward's outputs"
+        );
+        for i in (0..n).rev() {
+            model.seed_dropout(5);
+            let again = model
+                .forward_segment(i, &rgb, &carries[i], train)
+                .expect("segment again");
+            assert_eq!(
+                bits(&again),
+                bits(&carries[i + 1]),
+                "train {train}: segment {i} repeats on its carry when reseeded"
+            );
+        }
+    }
+    let err = model
+        .forward_segment(n, &rgb, &[], true)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(&format!("segment {n}")), "{err}");
+    let err = model
+        .forward_segment(2, &rgb, std::slice::from_ref(&rgb), true)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("tensors carried"), "{err}");
+}
+
+#[test]
+fn prompt_encoder_segments_chain_to_its_forward() {
+    let t = tiny(DType::F32, true);
+    let enc = &t.model.prompt.encoder;
+    let dep = batch(DType::F32, 11).dep;
+    let n = enc.segment_count();
+    let blocks: usize = DepthPromptConfig::tiny().prompt.blocks.iter().sum();
+    assert_eq!(n, 3 + blocks, "conv1_dep, each BasicBlock, conv6, conv7");
+    let bits = |ts: &[Tensor]| -> Vec<Vec<f64>> { ts.iter().map(to_vec_f64).collect() };
+    for train in [true, false] {
+        let whole = enc.forward_t(&dep, train).expect("forward");
+        let mut carry: Vec<Tensor> = Vec::new();
+        for i in 0..n {
+            carry = enc
+                .forward_segment(i, &dep, &carry, train)
+                .expect("segment");
+        }
+        assert_eq!(bits(&carry), bits(&whole.fe), "train {train}: fe1..fe7");
+    }
+    let err = enc
+        .forward_segment(n, &dep, &[], true)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains(&format!("segment {n}")), "{err}");
+    let err = enc
+        .forward_segment(2, &dep, &[], true)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("0 tensors carried"), "{err}");
 }

@@ -75,10 +75,13 @@ pub struct BenchArgs {
     /// --conv choice, medians over --reps forwards.
     #[arg(long)]
     layers: bool,
-    /// `train`: keep the foundation's autodiff graph through the whole step instead of
-    /// recomputing the foundation for its backward (more memory, one foundation forward less).
-    #[arg(long)]
-    keep_foundation_graph: bool,
+    /// `train`: one autodiff graph through the whole step instead of recomputing the
+    /// foundation for the backward (more memory, one foundation forward less).
+    #[arg(long, alias = "keep-foundation-graph")]
+    one_graph: bool,
+    /// `train`: also recompute the prompt encoder (`dprompt finetune --recompute-encoder`).
+    #[arg(long, conflicts_with = "one_graph")]
+    recompute_encoder: bool,
     /// Write this run's figures (medians, peak RSS per size) to FILE as JSON (format
     /// dprompt-bench/1: host, date, label, entries), for a later --baseline.
     #[arg(long, value_name = "FILE")]

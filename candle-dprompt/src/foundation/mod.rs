@@ -3,7 +3,7 @@
 //! [`Foundation`] is what the rest of the model needs from it, so another foundation model can
 //! plug in; [`depthformer::DepthFormer`] is the official one.
 
-use candle_core::{Result, Tensor};
+use candle_core::{bail, Result, Tensor};
 
 pub mod depthformer;
 
@@ -19,11 +19,59 @@ pub struct FoundationOutput {
     pub features: Vec<Tensor>,
 }
 
+impl FoundationOutput {
+    /// `[depth, features...]`: the last segment's carry (see [`Foundation::forward_segment`]).
+    pub fn into_carry(self) -> Vec<Tensor> {
+        std::iter::once(self.depth).chain(self.features).collect()
+    }
+
+    /// The inverse of [`Self::into_carry`].
+    pub fn from_carry(mut carry: Vec<Tensor>) -> Result<Self> {
+        if carry.is_empty() {
+            bail!("foundation: the last segment returned nothing (expected depth and features)")
+        }
+        let depth = carry.remove(0);
+        Ok(Self {
+            depth,
+            features: carry,
+        })
+    }
+}
+
 /// A monocular depth foundation model.
 pub trait Foundation: Send + Sync {
     /// Runs the model on a normalised RGB batch (B, 3, H, W). `train` selects batch
     /// statistics for BatchNorm (and dropout where the reference has it).
     fn forward_t(&self, rgb: &Tensor, train: bool) -> Result<FoundationOutput>;
+
+    /// The forward pass as a chain of segments, so that fine-tuning can recompute one at a
+    /// time for its backward (`tuning::recompute`): segment `i` maps the tensors the earlier
+    /// ones carried (`carry`, empty for the first) to those the later ones need, and the last
+    /// returns [`FoundationOutput::into_carry`]. Chained, they compute what
+    /// [`Self::forward_t`] does, value for value. Each random stream (dropout) must be drawn
+    /// from within one segment, so that reseeding before a segment redraws its masks. One
+    /// segment, the whole forward, unless a model splits itself.
+    fn segment_count(&self) -> usize {
+        1
+    }
+
+    /// Segment `i` of [`Self::segment_count`] (see there) on the normalised RGB batch and the
+    /// earlier segments' carry.
+    fn forward_segment(
+        &self,
+        i: usize,
+        rgb: &Tensor,
+        carry: &[Tensor],
+        train: bool,
+    ) -> Result<Vec<Tensor>> {
+        match (i, carry) {
+            (0, []) => Ok(self.forward_t(rgb, train)?.into_carry()),
+            _ => bail!(
+                "foundation: segment {i} of 1, {} tensors carried",
+                carry.len()
+            ),
+        }
+    }
 
     /// Builds the inference form of its layers (BatchNorm folded, fast-kernel weight layouts:
     /// [`crate::nn::conv_bn::ConvBn::prepare_for_inference`]); eval mode only from then on.

@@ -30,7 +30,7 @@ use crate::config::DepthPromptConfig;
 use crate::foundation::depthformer::DepthFormer;
 use crate::foundation::{Foundation, FoundationOutput};
 use crate::ops::bilinear;
-use crate::prompt::{DepthPrompt, PromptOutput};
+use crate::prompt::{DepthPrompt, EncoderFeatures, PromptOutput};
 use crate::propagation::Propagation;
 use crate::{Error, Result};
 
@@ -67,6 +67,14 @@ pub struct DepthPromptingOutput {
     pub prompt: Option<PromptOutput>,
     /// Whether the batch had no sparse point, so that `pred = pred_init = out`.
     pub shortcut: bool,
+}
+
+/// The two parts of the forward that [`DepthPrompting::forward_with`] takes from its caller:
+/// the foundation on the RGB batch and the prompt encoder on the sparse depth (each with the
+/// train flag), e.g. their outputs recomputed apart (`tuning::recompute`).
+pub struct Parts<'a> {
+    pub foundation: &'a mut dyn FnMut(&Tensor, bool) -> candle_core::Result<FoundationOutput>,
+    pub encoder: &'a mut dyn FnMut(&Tensor, bool) -> candle_core::Result<EncoderFeatures>,
 }
 
 /// Wall-clock time of each stage of one forward pass ([`DepthPrompting::forward_timed`]),
@@ -273,26 +281,28 @@ impl DepthPrompting {
         train: bool,
         after_stage: &mut dyn FnMut(&'static str),
     ) -> Result<(DepthPromptingOutput, ForwardTimes)> {
-        self.forward_with_foundation(
-            rgb,
-            dep,
-            train,
-            &mut |rgb, train| self.foundation.forward_t(rgb, train),
-            after_stage,
-        )
+        let parts = Parts {
+            foundation: &mut |rgb, train| self.foundation.forward_t(rgb, train),
+            encoder: &mut |dep, train| self.prompt.encoder.forward_t(dep, train),
+        };
+        self.forward_with(rgb, dep, train, parts, after_stage)
     }
 
-    /// [`Self::forward_observed`] with the foundation's forward given (`foundation(rgb,
-    /// train)`): fine-tuning's recomputing step runs the rest of the model on the foundation's
-    /// outputs held as leaves (`tuning::recompute`).
-    pub fn forward_with_foundation(
+    /// [`Self::forward_observed`] with the foundation's and the prompt encoder's forwards
+    /// given: fine-tuning's recomputing step runs the rest of the model on their outputs held
+    /// as leaves (`tuning::recompute`).
+    pub fn forward_with(
         &self,
         rgb: &Tensor,
         dep: &Tensor,
         train: bool,
-        foundation: &mut dyn FnMut(&Tensor, bool) -> candle_core::Result<FoundationOutput>,
+        parts: Parts<'_>,
         after_stage: &mut dyn FnMut(&'static str),
     ) -> Result<(DepthPromptingOutput, ForwardTimes)> {
+        let Parts {
+            foundation,
+            encoder,
+        } = parts;
         let mut times = ForwardTimes::default();
         let mut clock = Instant::now();
         let mut lap = |slot: &mut Duration, stage: &'static str| {
@@ -343,7 +353,7 @@ impl DepthPrompting {
 
         // DepthPrompt::forward_t, its two halves timed apart (its shape check is implied by
         // check_inputs above).
-        let encoder = self.prompt.encoder.forward_t(&dep, train)?;
+        let encoder = encoder(&dep, train)?;
         lap(&mut times.prompt_encoder, "prompt encoder");
         let decoder = self.prompt.decoder.forward_t(&features, &encoder, train)?;
         lap(&mut times.prompt_decoder, "prompt decoder");

@@ -6,7 +6,7 @@
 //! every later stage halves the size rounding up (3x3 stride-2 convs, padding 1): for 228x304
 //! `fe1, fe2` are 228x304, then 114x152, 57x76, 29x38, 15x19, 8x10.
 
-use candle_core::{Result, Tensor};
+use candle_core::{bail, Result, Tensor};
 use candle_nn::{ModuleT, VarBuilder};
 
 use crate::config::PromptConfig;
@@ -202,6 +202,70 @@ impl PromptEncoder {
         Ok(EncoderFeatures {
             fe: [fe1, fe2, fe3, fe4, fe5, fe6, fe7],
         })
+    }
+
+    fn res_layers(&self) -> [&ResLayer; 4] {
+        [&self.conv2, &self.conv3, &self.conv4, &self.conv5]
+    }
+
+    /// [`Self::forward_t`] as a chain of segments, for fine-tuning's recomputation (as
+    /// [`crate::foundation::Foundation::segment_count`]): `conv1_dep`, each BasicBlock of
+    /// `conv2..conv5`, `conv6`, `conv7`.
+    pub fn segment_count(&self) -> usize {
+        3 + self
+            .res_layers()
+            .iter()
+            .map(|l| l.blocks.len())
+            .sum::<usize>()
+    }
+
+    /// Segment `i` of [`Self::segment_count`] on what the earlier ones carried: the maps
+    /// `fe1..fe_k` done so far, then, inside a ResNet layer, the last block's output. The
+    /// last segment returns `fe1..fe7`.
+    pub fn forward_segment(
+        &self,
+        i: usize,
+        dep: &Tensor,
+        carry: &[Tensor],
+        train: bool,
+    ) -> Result<Vec<Tensor>> {
+        let with = |done: &[Tensor], y: Tensor| [done, &[y]].concat();
+        let bad = || -> Result<Vec<Tensor>> {
+            bail!(
+                "prompt encoder: segment {i} of {} with {} tensors carried",
+                self.segment_count(),
+                carry.len()
+            )
+        };
+        if i == 0 {
+            return match carry {
+                [] => Ok(vec![self.conv1_dep.forward_t(dep, train)?]),
+                _ => bad(),
+            };
+        }
+        // Block `b` of layer `l` finds fe1..fe_{l+1} and, past its first block, the running map.
+        let mut first = 1;
+        for (l, layer) in self.res_layers().into_iter().enumerate() {
+            if let Some(block) = layer.blocks.get(i.wrapping_sub(first)) {
+                let b = i - first;
+                let expected = if b == 0 { l + 1 } else { l + 2 };
+                if carry.len() != expected {
+                    return bad();
+                }
+                let y = block.forward_t(&carry[expected - 1], train)?;
+                return Ok(with(&carry[..l + 1], y));
+            }
+            first += layer.blocks.len();
+        }
+        match (i - first, carry) {
+            (0, [.., fe5]) if carry.len() == 5 => {
+                Ok(with(carry, self.conv6.forward_t(fe5, train)?))
+            }
+            (1, [.., fe6]) if carry.len() == 6 => {
+                Ok(with(carry, self.conv7.forward_t(fe6, train)?))
+            }
+            _ => bad(),
+        }
     }
 
     /// Every conv layer, in forward order.

@@ -34,7 +34,7 @@ pub use augment::{
 pub use checkpoint::{Checkpoint, SaveWeights, CHECKPOINT_FORMAT};
 pub use frozen::{as_model_tensor, FrozenAware};
 pub use log::CsvLog;
-pub use recompute::{recomputed_step, StepGradients};
+pub use recompute::{recomputed_step, Recomputed, StepGradients};
 pub use safetensors_file::{canonical_header, write_safetensors};
 pub use select::{is_buffer, is_foundation_key, TrainableSet, VarRole, FOUNDATION_PREFIXES};
 pub use trainer::{StepReport, Trainer, TrainerConfig};

@@ -115,7 +115,11 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         let loss_cfg = LossConfig::up_to(preset.max_depth());
         let build_s = t0.elapsed().as_secs_f64();
         let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
-        let graph = Graph::choose(args.keep_foundation_graph, trainer.config().trainable);
+        let graph = Graph::choose(
+            args.one_graph,
+            args.recompute_encoder,
+            trainer.config().trainable,
+        );
         let model = (&built.model, &built.varmap);
         for step in 0..=args.reps.max(1) as u64 {
             let mb = micro_batch(&frames, &[0], &recipe, step, 0, &device)?;
@@ -186,13 +190,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             rss::gb(peak),
             vs.unwrap_or_default()
         );
-        println!(
-            "  resident memory in one more step ({}):",
-            match graph {
-                Graph::Whole => "one graph",
-                Graph::RecomputeFoundation => "foundation recomputed for its backward",
-            }
-        );
+        println!("  resident memory in one more step ({}):", graph.describe());
         for (name, v) in memory {
             println!("    {name:<32} {:>8}", rss::gb(v));
         }

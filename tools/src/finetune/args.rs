@@ -120,11 +120,17 @@ pub struct FinetuneArgs {
     /// Micro-batches per optimizer step (gradient accumulation).
     #[arg(long, default_value_t = 1)]
     pub accumulate: usize,
-    /// Keep the foundation's autodiff graph through the whole step instead of recomputing the
-    /// foundation for its backward: about 15 % faster per step at the NYU size, about 2 GB
-    /// more memory (the gradients are the same).
-    #[arg(long)]
-    pub keep_foundation_graph: bool,
+    /// One autodiff graph through the whole step instead of recomputing the foundation segment
+    /// by segment for the backward: one foundation forward less per step, about 4 GB more
+    /// memory at the NYU size (the gradients are the same).
+    #[arg(long, alias = "keep-foundation-graph")]
+    pub one_graph: bool,
+    /// Also recompute the prompt encoder segment by segment for the backward (the least
+    /// memory: at 240x1216 its full-resolution maps are most of what a step keeps). Its
+    /// gradients equal the default's up to rounding (a map several segments read sums its
+    /// gradient in another order), so a run with it trains a different file than without.
+    #[arg(long, conflicts_with = "one_graph")]
+    pub recompute_encoder: bool,
     /// Which variables train.
     #[arg(long, value_enum, default_value = "reference")]
     pub trainable: TrainableArg,

@@ -197,7 +197,11 @@ pub fn run_with(
             "--checkpoint-every must be >= 1".into(),
         ));
     }
-    let graph = Graph::choose(args.keep_foundation_graph, trainer.config().trainable);
+    let graph = Graph::choose(
+        args.one_graph,
+        args.recompute_encoder,
+        trainer.config().trainable,
+    );
     let bar = progress(total, start, args.quiet);
     let mut checkpoints = Vec::new();
     for step in start..total {

@@ -1,13 +1,13 @@
 //! One micro-batch of a training step: the train-mode forward, the reference loss and the
-//! gradients, either through one autodiff graph or with the foundation recomputed for its
-//! backward (`candle_dprompt::tuning::recomputed_step`: its graph is never held beside the
-//! rest's), then the `Trainer`'s accumulation (and Adam's update once a step is complete).
+//! gradients, either through one autodiff graph or with the foundation and the prompt encoder
+//! recomputed for the backward (`candle_dprompt::tuning::recomputed_step`: their graphs are
+//! never held beside the rest's), then the `Trainer`'s accumulation (and Adam's update once a step is complete).
 
 use std::time::Instant;
 
 use candle_dprompt::loss::{loss, LossConfig};
 use candle_dprompt::model::DepthPrompting;
-use candle_dprompt::tuning::{recomputed_step, StepReport, TrainableSet, Trainer};
+use candle_dprompt::tuning::{recomputed_step, Recomputed, StepReport, TrainableSet, Trainer};
 use candle_nn::VarMap;
 
 use super::batch::MicroBatch;
@@ -18,18 +18,32 @@ use super::error::Result;
 pub enum Graph {
     /// One graph through the whole model (fastest, most memory).
     Whole,
-    /// The foundation recomputed for its backward: one foundation forward more per step, its
-    /// activations never held beside the rest's.
-    RecomputeFoundation,
+    /// The foundation (and with `FoundationAndEncoder` the prompt encoder) recomputed segment
+    /// by segment for the backward (`recomputed_step`): one forward of them more per step,
+    /// their activations never held beside the rest's, one segment's at a time.
+    Recompute(Recomputed),
 }
 
 impl Graph {
-    /// `RecomputeFoundation` unless `keep` or `set` trains nothing in the foundation (then its
-    /// forward keeps no graph anyway).
-    pub fn choose(keep: bool, set: TrainableSet) -> Self {
-        match keep || set == TrainableSet::PromptOnly {
-            true => Graph::Whole,
-            false => Graph::RecomputeFoundation,
+    /// `Recompute` unless `one_graph` or `set` trains nothing in the foundation (whose
+    /// recomputation would then only cost time: its forward keeps no graph anyway); the
+    /// encoder too with `encoder`.
+    pub fn choose(one_graph: bool, encoder: bool, set: TrainableSet) -> Self {
+        match (one_graph || set == TrainableSet::PromptOnly, encoder) {
+            (true, _) => Graph::Whole,
+            (false, false) => Graph::Recompute(Recomputed::Foundation),
+            (false, true) => Graph::Recompute(Recomputed::FoundationAndEncoder),
+        }
+    }
+
+    /// What `bench train` calls it.
+    pub fn describe(self) -> &'static str {
+        match self {
+            Graph::Whole => "one graph",
+            Graph::Recompute(Recomputed::Foundation) => "foundation recomputed for the backward",
+            Graph::Recompute(Recomputed::FoundationAndEncoder) => {
+                "foundation and prompt encoder recomputed for the backward"
+            }
         }
     }
 }
@@ -62,7 +76,7 @@ pub fn train_micro_batch(
             let forward_s = t0.elapsed().as_secs_f64();
             (trainer.micro_step(&l)?, forward_s)
         }
-        Graph::RecomputeFoundation => {
+        Graph::Recompute(parts) => {
             let mut forward_s = 0.0;
             let step = recomputed_step(
                 model,
@@ -70,6 +84,7 @@ pub fn train_micro_batch(
                 (&mb.rgb, &mb.sparse),
                 true,
                 dropout_seed,
+                parts,
                 &mut |out| {
                     let l = loss(&out.pred, &out.pred_init, &mb.gt, loss_cfg);
                     forward_s = t0.elapsed().as_secs_f64();

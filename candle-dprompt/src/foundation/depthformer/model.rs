@@ -10,7 +10,7 @@
 //! 80 for KITTI, the KITTI DepthFormer's range).
 
 use super::head::{DenseDepthHead, HeadConfig};
-use super::neck::{HahiNeck, NeckConfig};
+use super::neck::{HahiNeck, NeckConfig, NECK_PARTS};
 use super::swin::{DepthFormerSwin, SwinConfig};
 use crate::foundation::{Foundation, FoundationOutput};
 use crate::{Error, Result as CrateResult};
@@ -143,13 +143,7 @@ impl DepthFormer {
     /// rgb (B, 3, H, W) -> the five backbone maps, the five neck maps and the head's depth
     /// (B, 1, ceil(H/2), ceil(W/2)), for inspection (the parity tests compare all three).
     pub fn forward_all(&self, rgb: &Tensor, train: bool) -> Result<DepthFormerOutput> {
-        match rgb.dims() {
-            [_, c, h, w] if *c == self.cfg.backbone.in_channels && *h > 0 && *w > 0 => {}
-            d => bail!(
-                "DepthFormer: rgb must be (B, {}, H, W), got {d:?}",
-                self.cfg.backbone.in_channels
-            ),
-        }
+        self.check_rgb(rgb)?;
         // train: the stem's and the neck's BN use batch statistics, as the reference's.
         let backbone = self.backbone.forward_t(rgb, train)?;
         let neck = self.neck.forward_t(&backbone, train)?;
@@ -159,6 +153,47 @@ impl DepthFormer {
             neck,
             depth,
         })
+    }
+}
+
+impl DepthFormer {
+    fn check_rgb(&self, rgb: &Tensor) -> Result<()> {
+        match rgb.dims() {
+            [_, c, h, w] if *c == self.cfg.backbone.in_channels && *h > 0 && *w > 0 => Ok(()),
+            d => bail!(
+                "DepthFormer: rgb must be (B, {}, H, W), got {d:?}",
+                self.cfg.backbone.in_channels
+            ),
+        }
+    }
+
+    /// Segment 0: the stem's map and the patch tokens as a (B, h, w, C) grid.
+    fn embed_segment(&self, rgb: &Tensor, train: bool) -> Result<Vec<Tensor>> {
+        self.check_rgb(rgb)?;
+        let (stem, tokens, (h, w)) = self.backbone.embed_t(rgb, train)?;
+        let (b, _, c) = tokens.dims3()?;
+        Ok(vec![stem, tokens.reshape((b, h, w, c))?])
+    }
+
+    /// Swin stage `k` on `[maps so far..., token grid]`: the maps with the stage's output
+    /// appended, and the next stage's token grid (but after the last stage).
+    fn stage_segment(&self, k: usize, carry: &[Tensor], train: bool) -> Result<Vec<Tensor>> {
+        let Some((grid, maps)) = carry.split_last().filter(|(_, m)| m.len() == k + 1) else {
+            bail!(
+                "DepthFormer: stage {k} with {} tensors carried",
+                carry.len()
+            )
+        };
+        let (b, h, w, c) = grid.dims4()?;
+        let tokens = grid.reshape((b, h * w, c))?;
+        let (out, next) = self.backbone.stage_t(k, &tokens, (h, w), train)?;
+        let mut carry = maps.to_vec();
+        carry.push(out);
+        if let Some((next, (nh, nw))) = next {
+            let (b, _, c) = next.dims3()?;
+            carry.push(next.reshape((b, nh, nw, c))?);
+        }
+        Ok(carry)
     }
 }
 
@@ -190,6 +225,40 @@ impl Foundation for DepthFormer {
             depth: out.depth,
             features: out.neck,
         })
+    }
+
+    /// The stem and patch embedding, each Swin stage, the neck's three parts
+    /// ([`HahiNeck::forward_part`]), the head.
+    fn segment_count(&self) -> usize {
+        1 + self.backbone.stages.len() + NECK_PARTS + 1
+    }
+
+    fn forward_segment(
+        &self,
+        i: usize,
+        rgb: &Tensor,
+        carry: &[Tensor],
+        train: bool,
+    ) -> Result<Vec<Tensor>> {
+        let stages = self.backbone.stages.len();
+        match i {
+            0 if carry.is_empty() => self.embed_segment(rgb, train),
+            i if (1..=stages).contains(&i) => self.stage_segment(i - 1, carry, train),
+            i if i > stages && i <= stages + NECK_PARTS => {
+                self.neck.forward_part(i - stages - 1, carry, train)
+            }
+            i if i == stages + NECK_PARTS + 1 => {
+                let depth = self.decode_head.forward_t(carry, train)?;
+                Ok(std::iter::once(depth)
+                    .chain(carry.iter().cloned())
+                    .collect())
+            }
+            i => bail!(
+                "DepthFormer: segment {i} of {} with {} tensors carried",
+                self.segment_count(),
+                carry.len()
+            ),
+        }
     }
 
     fn conv_layers_mut(&mut self) -> Vec<&mut crate::nn::conv_bn::ConvBn> {

@@ -35,6 +35,9 @@ use sine_encoding::SineEncoding;
 /// Number of transformer levels (the reference hard-codes `num_feature_levels = 4`).
 pub const TRANS_LEVELS: usize = 4;
 
+/// The parts of [`HahiNeck::forward_part`].
+pub const NECK_PARTS: usize = 3;
+
 fn official_num_heads() -> usize {
     8
 }
@@ -242,6 +245,46 @@ impl HahiNeck {
     /// `train`: BatchNorm on the batch statistics (updating the running ones) and the
     /// attentions' dropout, as the reference in `train()` mode.
     pub fn forward_t(&self, features: &[Tensor], train: bool) -> Result<Vec<Tensor>> {
+        let (feats, src) = self.attend_levels(features, train)?;
+        let out0 = self.fuse_conv_level(&feats[0], &feats[1..], &src, train)?;
+        let mut outs = Vec::with_capacity(5);
+        outs.push(out0);
+        outs.extend(self.fuse_transformer_levels(&feats[1..], &src, train)?);
+        Ok(outs)
+    }
+
+    /// The neck in three parts, each a function of what the earlier ones return (the pieces
+    /// fine-tuning recomputes one at a time, `Foundation::forward_segment`); chained, they are
+    /// [`Self::forward_t`]:
+    /// 0. the five backbone maps -> the five lateral maps and the self-attention's tokens;
+    /// 1. those -> the fused conv level, the four transformer levels' lateral maps, the tokens;
+    /// 2. those -> the five fused maps.
+    pub fn forward_part(&self, part: usize, carry: &[Tensor], train: bool) -> Result<Vec<Tensor>> {
+        match (part, carry) {
+            (0, features) => {
+                let (mut feats, src) = self.attend_levels(features, train)?;
+                feats.push(src);
+                Ok(feats)
+            }
+            (1, [feat_conv, rest @ .., src]) if rest.len() == TRANS_LEVELS => {
+                let out0 = self.fuse_conv_level(feat_conv, rest, src, train)?;
+                Ok([&[out0], rest, std::slice::from_ref(src)].concat())
+            }
+            (2, [out0, rest @ .., src]) if rest.len() == TRANS_LEVELS => {
+                let mut outs = vec![out0.clone()];
+                outs.extend(self.fuse_transformer_levels(rest, src, train)?);
+                Ok(outs)
+            }
+            (p, c) => bail!(
+                "neck: part {p} of {NECK_PARTS} with {} tensors carried",
+                c.len()
+            ),
+        }
+    }
+
+    /// The lateral convs of the five backbone maps, and the deformable self-attention (HI)
+    /// over the transformer levels' projections: (B, sum_i H_i * W_i, embedding_dim).
+    fn attend_levels(&self, features: &[Tensor], train: bool) -> Result<(Vec<Tensor>, Tensor)> {
         let (bs, sizes) = self.check(features)?;
         let e = self.cfg.embedding_dim;
         let feats = self
@@ -250,15 +293,9 @@ impl HahiNeck {
             .zip(features)
             .map(|(conv, x)| conv.forward_t(x, train))
             .collect::<Result<Vec<_>>>()?;
-        let (feat_conv, feats_trans) = match feats.split_first() {
-            Some(s) => s,
-            None => bail!("neck: no features"),
-        };
         let levels = &sizes[1..];
         let shapes = SpatialShapes::new(levels)?;
-
-        // HI: deformable self-attention over the transformer levels.
-        let src_flatten = self.project_levels(feats_trans, train)?;
+        let src_flatten = self.project_levels(&feats[1..], train)?;
         let (dtype, dev) = (src_flatten.dtype(), src_flatten.device().clone());
         let pos = self.level_positions(levels, dtype, &dev)?;
         let pos = pos.broadcast_as((bs, shapes.num_keys(), e))?;
@@ -275,10 +312,39 @@ impl HahiNeck {
             },
             train,
         )?;
-        drop((src_flatten, pos, refs));
+        Ok((feats, src))
+    }
 
-        // HA: deformable cross-attention from the conv level.
-        let (h, w) = sizes[0];
+    /// The (B, H_i, W_i) of the transformer levels' lateral maps.
+    fn level_sizes(feats_trans: &[Tensor]) -> Result<(usize, Vec<(usize, usize)>)> {
+        let mut bs = 0;
+        let levels = feats_trans
+            .iter()
+            .map(|t| {
+                let (b, _, h, w) = t.dims4()?;
+                bs = b;
+                Ok((h, w))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok((bs, levels))
+    }
+
+    /// HA: the deformable cross-attention from the conv level's lateral map `feat_conv` into
+    /// the self-attention's tokens `src` (over the levels of `feats_trans`), then
+    /// `conv_fusion` of [attention, lateral]: `out0`.
+    fn fuse_conv_level(
+        &self,
+        feat_conv: &Tensor,
+        feats_trans: &[Tensor],
+        src: &Tensor,
+        train: bool,
+    ) -> Result<Tensor> {
+        let (bs, _, h, w) = feat_conv.dims4()?;
+        let e = self.cfg.embedding_dim;
+        let (_, levels) = Self::level_sizes(feats_trans)?;
+        let shapes = SpatialShapes::new(&levels)?;
+        let dtype = src.dtype();
+        let dev = src.device().clone();
         let conv_skip = self.conv_proj.forward_t(feat_conv, train)?;
         let query = conv_skip.flatten_from(2)?.transpose(1, 2)?.contiguous()?;
         // Intermediates are dropped once their last reader is done (the conv level's maps
@@ -296,7 +362,7 @@ impl HahiNeck {
         let fused = self.multi_att.forward_t(
             &MsdaInput {
                 query: &query_with_pos,
-                value: Some(&src),
+                value: Some(src),
                 query_pos: None,
                 identity: Some(&query),
                 reference_points: &cross_refs,
@@ -306,19 +372,25 @@ impl HahiNeck {
         )?;
         drop((query, query_with_pos, cross_refs));
         let fused = fused.transpose(1, 2)?.reshape((bs, e, h, w))?;
-        let out0 = self
-            .conv_fusion
-            .forward_cat_t(&[&fused, feat_conv], train)?;
-        drop(fused);
+        self.conv_fusion.forward_cat_t(&[&fused, feat_conv], train)
+    }
 
-        // Back to maps; 3x3 fusion of [lateral, attention] per transformer level.
-        let mut outs = Vec::with_capacity(5);
-        outs.push(out0);
+    /// Back to maps: the 3x3 fusion of [lateral, attention] per transformer level.
+    fn fuse_transformer_levels(
+        &self,
+        feats_trans: &[Tensor],
+        src: &Tensor,
+        train: bool,
+    ) -> Result<Vec<Tensor>> {
+        let e = self.cfg.embedding_dim;
+        let (bs, levels) = Self::level_sizes(feats_trans)?;
+        let shapes = SpatialShapes::new(&levels)?;
         let starts = shapes.level_start_index();
+        let mut outs = Vec::with_capacity(TRANS_LEVELS);
         for (i, ((lat, fusion), &(lh, lw))) in feats_trans
             .iter()
             .zip(&self.trans_fusion)
-            .zip(levels)
+            .zip(&levels)
             .enumerate()
         {
             let feat = src

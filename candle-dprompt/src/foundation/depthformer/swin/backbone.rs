@@ -99,20 +99,52 @@ impl DepthFormerSwin {
     /// (`cfg.drop_path_rate`; draws from the streams [`Self::seed_drop_path`] seeds).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Vec<Tensor>> {
         let mut outs = Vec::with_capacity(5);
-        outs.push(self.stem.forward_t(x, train)?);
-        let (mut x, mut hw) = self.patch_embed.forward(x)?;
-        for (stage, norm) in self.stages.iter().zip(&self.norms) {
-            let s = stage.forward_t(&x, hw, train)?;
-            let (b, _, c) = s.out.dims3()?;
-            let (h, w) = s.out_hw;
-            outs.push(
-                norm.forward(&s.out)?
-                    .reshape((b, h, w, c))?
-                    .permute((0, 3, 1, 2))?
-                    .contiguous()?,
-            );
-            (x, hw) = (s.next, s.next_hw);
+        let (stem, mut x, mut hw) = self.embed_t(x, train)?;
+        outs.push(stem);
+        for i in 0..self.stages.len() {
+            let (out, next) = self.stage_t(i, &x, hw, train)?;
+            outs.push(out);
+            if let Some(next) = next {
+                (x, hw) = next;
+            }
         }
         Ok(outs)
+    }
+
+    /// The first part of [`Self::forward_t`]: the stem's map and the patch embedding's
+    /// tokens `(B, h * w, C)` with their grid `(h, w)`.
+    pub fn embed_t(&self, x: &Tensor, train: bool) -> Result<(Tensor, Tensor, (usize, usize))> {
+        let stem = self.stem.forward_t(x, train)?;
+        let (tokens, hw) = self.patch_embed.forward(x)?;
+        Ok((stem, tokens, hw))
+    }
+
+    /// Stage `i` of [`Self::forward_t`] on tokens `(B, h * w, C)` of grid `hw`: its normed
+    /// output map (NCHW) and, but for the last stage, the downsampled tokens the next stage
+    /// takes with their grid.
+    #[allow(clippy::type_complexity)]
+    pub fn stage_t(
+        &self,
+        i: usize,
+        x: &Tensor,
+        hw: (usize, usize),
+        train: bool,
+    ) -> Result<(Tensor, Option<(Tensor, (usize, usize))>)> {
+        let (Some(stage), Some(norm)) = (self.stages.get(i), self.norms.get(i)) else {
+            bail!(
+                "DepthFormerSwin: no stage {i} (it has {})",
+                self.stages.len()
+            )
+        };
+        let s = stage.forward_t(x, hw, train)?;
+        let (b, _, c) = s.out.dims3()?;
+        let (h, w) = s.out_hw;
+        let out = norm
+            .forward(&s.out)?
+            .reshape((b, h, w, c))?
+            .permute((0, 3, 1, 2))?
+            .contiguous()?;
+        let next = (i + 1 < self.stages.len()).then_some((s.next, s.next_hw));
+        Ok((out, next))
     }
 }
