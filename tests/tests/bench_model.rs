@@ -68,22 +68,25 @@ fn forward_timed_equals_forward_bit_for_bit() {
     assert!(times.prompt_encoder.is_zero() && times.propagation.is_zero());
 }
 
+/// `dprompt bench train`, one step on the tiny preset, one thread.
+const TINY_TRAIN: [&str; 8] = [
+    "bench",
+    "train",
+    "--preset",
+    "tiny",
+    "--reps",
+    "1",
+    "--threads",
+    "1",
+];
+
 /// `dprompt bench train` on the tiny preset runs real training steps through the binary and
 /// reports a finite, positive time per step, the child's peak memory and the step's ratio to
 /// an inference forward.
 #[test]
 fn bench_train_reports_a_step_time_and_peak_memory_on_the_tiny_preset() {
     use dprompt_tests::dprompt_cli::{output_text, run_dprompt};
-    let out = run_dprompt(&[
-        "bench",
-        "train",
-        "--preset",
-        "tiny",
-        "--reps",
-        "1",
-        "--threads",
-        "1",
-    ]);
+    let out = run_dprompt(&TINY_TRAIN);
     let text = output_text(&out.stdout);
     assert!(out.status.success(), "{text}{}", output_text(&out.stderr));
     assert!(text.contains("64x96 (tiny preset"), "{text}");
@@ -134,7 +137,7 @@ fn bench_train_recomputes_the_encoder_on_request_and_refuses_it_with_one_graph()
         text.contains("(foundation and prompt encoder recomputed for the backward)"),
         "{text}"
     );
-    let out = run_dprompt(&[&args[..], &["--recompute-encoder", "--one-graph"]].concat());
+    let out = run_dprompt(&[&TINY_TRAIN[..], &["--recompute-encoder", "--one-graph"]].concat());
     let err = output_text(&out.stderr);
     assert!(
         !out.status.success() && err.contains("--one-graph"),

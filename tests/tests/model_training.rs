@@ -423,18 +423,22 @@ fn bias_tuning_steps_decrease_the_loss_and_freeze_the_foundation_weights() {
     );
 }
 
-#[test]
-fn seed_dropout_reseeds_the_backbone_stochastic_depth() {
-    let dev = Device::Cpu;
+/// The tiny DepthFormer over procedural weights with a drop path rate of 0.5: high, so that
+/// any seed surely drops some branch of a few samples.
+fn dropping_depthformer() -> DepthFormer {
     let mut cfg = DepthFormerConfig::tiny();
-    // A high rate, so that both seeds surely drop some branch of the 4 samples.
     cfg.backbone.drop_path_rate = 0.5;
     let vb = VarBuilder::from_backend(
         Box::new(ProceduralWeights::fixtures(SEED)),
         DType::F32,
-        dev.clone(),
+        Device::Cpu,
     );
-    let model = DepthFormer::new(&cfg, vb).expect("tiny depthformer");
+    DepthFormer::new(&cfg, vb).expect("tiny depthformer")
+}
+
+#[test]
+fn seed_dropout_reseeds_the_backbone_stochastic_depth() {
+    let model = dropping_depthformer();
     let rgb = SeededRng::new(3).uniform(-2.0, 2.0, &[4, 3, H, W]);
     let backbone = |seed: Option<u64>| -> Vec<f64> {
         let train = seed.is_some();
@@ -458,15 +462,7 @@ fn seed_dropout_reseeds_the_backbone_stochastic_depth() {
 
 #[test]
 fn depthformer_segments_chain_to_its_forward_and_repeat_when_reseeded() {
-    let dev = Device::Cpu;
-    let mut cfg = DepthFormerConfig::tiny();
-    cfg.backbone.drop_path_rate = 0.5;
-    let vb = VarBuilder::from_backend(
-        Box::new(ProceduralWeights::fixtures(SEED)),
-        DType::F32,
-        dev.clone(),
-    );
-    let model = DepthFormer::new(&cfg, vb).expect("tiny depthformer");
+    let model = dropping_depthformer();
     let rgb = SeededRng::new(4).uniform(-2.0, 2.0, &[B, 3, H, W]);
     let n = model.segment_count();
     assert_eq!(n, 1 + 4 + 3 + 1, "stem, 4 stages, 3 neck parts, head");

@@ -129,9 +129,10 @@ impl Chain<'_> {
 }
 
 /// One micro-batch's loss and gradients with the foundation, and the prompt encoder if `parts`
-/// says so, recomputed (see the module doc). `varmap` holds the model's variables (its BatchNorm buffers are
-/// restored after the recomputation); `dropout_seed` is what [`DepthPrompting::seed_dropout`]
-/// gets before each segment; `loss_of` computes the scalar loss from the model's output.
+/// says so, recomputed (see the module doc). `varmap` holds the model's variables (its
+/// BatchNorm buffers are restored after the recomputation); `dropout_seed` is what
+/// [`DepthPrompting::seed_dropout`] gets before each segment; `loss_of` computes the scalar
+/// loss from the model's output.
 pub fn recomputed_step(
     model: &DepthPrompting,
     varmap: &VarMap,
@@ -179,7 +180,7 @@ pub fn recomputed_step(
     // 1 and 2: the rest of the model on the outputs of both chains as leaves.
     let (mut kept_f, mut kept_e) = (Kept::default(), Kept::default());
     let (loss, mut grads) = {
-        let parts =
+        let given =
             Parts {
                 foundation: &mut |_, _| {
                     FoundationOutput::from_carry(foundation_chain.forward(&mut kept_f)?)
@@ -200,7 +201,7 @@ pub fn recomputed_step(
                     Ok(EncoderFeatures { fe })
                 },
             };
-        let (out, _) = model.forward_with(rgb, dep, train, parts, &mut |_| {})?;
+        let (out, _) = model.forward_with(rgb, dep, train, given, &mut |_| {})?;
         let loss = loss_of(&out)?;
         drop(out);
         let leaves = kept_f.leaves.iter().chain(&kept_e.leaves);
