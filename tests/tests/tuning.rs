@@ -607,6 +607,34 @@ fn files_are_byte_identical_whatever_the_metadata_map_order() {
     assert!(std::fs::read(&p1).expect("1") == std::fs::read(&p2).expect("2"));
 }
 
+/// `write_safetensors` streams to a temporary file beside the target: the file it leaves is
+/// readable by others (0644, not the temporary's 0600), nothing else stays in the folder, and
+/// a folder that cannot hold it is an I/O error naming the path.
+#[test]
+fn written_safetensors_are_plain_files_and_unwritable_folders_are_io_errors() {
+    let dir = tempfile::tempdir().expect("tmp");
+    let t = Tensor::from_vec(vec![1f32, 2.0, 3.0], 3, &candle_core::Device::Cpu).expect("t");
+    let tensors = vec![("x".to_string(), t)];
+    let meta = std::collections::BTreeMap::new();
+    let path = dir.path().join("w.safetensors");
+    write_safetensors(&path, &tensors, &meta).expect("write");
+    let names: Vec<_> = std::fs::read_dir(dir.path())
+        .expect("list")
+        .map(|e| e.expect("entry").file_name())
+        .collect();
+    assert_eq!(names, vec![std::ffi::OsString::from("w.safetensors")]);
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt as _;
+        let mode = std::fs::metadata(&path).expect("meta").permissions().mode();
+        assert_eq!(mode & 0o777, 0o644, "{mode:o}");
+    }
+    let blocked = path.join("inside-a-file.safetensors");
+    let e = write_safetensors(&blocked, &tensors, &meta).expect_err("a file is no folder");
+    assert!(matches!(e, TuningError::Io { .. }), "{e}");
+    assert!(e.to_string().contains("inside-a-file"), "{e}");
+}
+
 #[test]
 fn corrupt_or_mismatched_checkpoints_give_typed_errors() {
     let dir = tempfile::tempdir().expect("tmp");
