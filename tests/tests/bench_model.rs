@@ -120,16 +120,7 @@ fn bench_train_reports_a_step_time_and_peak_memory_on_the_tiny_preset() {
 #[test]
 fn bench_train_recomputes_the_encoder_on_request_and_refuses_it_with_one_graph() {
     use dprompt_tests::dprompt_cli::{output_text, run_dprompt};
-    let args = [
-        "bench",
-        "train",
-        "--preset",
-        "tiny",
-        "--reps",
-        "1",
-        "--threads",
-        "1",
-    ];
+    let args = TINY_TRAIN;
     let out = run_dprompt(&[&args[..], &["--recompute-encoder"]].concat());
     let text = output_text(&out.stdout);
     assert!(out.status.success(), "{text}{}", output_text(&out.stderr));
