@@ -41,6 +41,8 @@
 //! - One folder or file per family: [`conv`], [`propagation`], [`deform_sampling`],
 //!   [`attention`], [`norms`], [`elementwise`], [`linear`], [`bilinear`].
 //! - [`widen`]: half-precision resident weights to f32, per call.
+//! - [`strided_copy`]: a strided (permuted, flipped) view of up to four axes into C order,
+//!   reading whole cache lines (weight relayouts, `ops::c_order`).
 
 pub(crate) mod attention;
 pub(crate) mod bilinear;
@@ -52,4 +54,5 @@ pub(crate) mod linear;
 pub(crate) mod norms;
 pub(crate) mod propagation;
 pub mod simd;
+pub(crate) mod strided_copy;
 pub(crate) mod widen;

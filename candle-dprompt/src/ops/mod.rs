@@ -15,11 +15,18 @@ pub mod softmax;
 use candle_core::{bail, Layout, Result};
 use std::borrow::Cow;
 
+use crate::kernels::strided_copy::{strided_copy, View4};
+
 /// The values of `data` under `layout` in C order: borrowed when contiguous, gathered
-/// otherwise (any rank, strides, offsets and broadcasts).
-pub(crate) fn c_order<'a, T: Copy>(data: &'a [T], layout: &Layout) -> Cow<'a, [T]> {
+/// otherwise (any rank, strides, offsets and broadcasts; up to four axes by the blocked
+/// [`crate::kernels::strided_copy`]).
+pub(crate) fn c_order<'a, T: Copy + Send + Sync>(data: &'a [T], layout: &Layout) -> Cow<'a, [T]> {
     if let Some((start, end)) = layout.contiguous_offsets() {
         return Cow::Borrowed(&data[start..end]);
+    }
+    let view = View4::of(layout.dims(), layout.stride(), layout.start_offset());
+    if let Some(view) = view {
+        return Cow::Owned(strided_copy(data, view));
     }
     let (dims, stride) = (layout.dims(), layout.stride());
     let n = layout.shape().elem_count();

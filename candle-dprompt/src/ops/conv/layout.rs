@@ -1,12 +1,13 @@
-//! The weight relayout to the conv kernels' (out, kh, kw, in) as a differentiable op: the
-//! same as `permute` + `contiguous`, but a cache-friendly copy (`kernels::conv::layout`)
-//! instead of candle's strided element-by-element one, which made preparing the official
-//! weights take seconds.
+//! The weight relayouts to the conv kernels' (out, kh, kw, in) as differentiable ops: the
+//! same as `permute` (+ `flip`) + `contiguous`, but cache-friendly copies
+//! (`kernels::conv::layout`, `kernels::strided_copy`) instead of candle's strided
+//! element-by-element one, which made preparing the official weights take seconds.
 
 use candle_core::{CpuStorage, Layout, Result, Shape, Tensor};
 
 use crate::kernels::conv::layout as kernel;
 pub(crate) use crate::kernels::conv::layout::WeightLayout;
+use crate::kernels::strided_copy::{strided_copy, View4};
 use crate::ops::c_order;
 use candle_core::backend::BackendStorage;
 
@@ -52,5 +53,100 @@ impl candle_core::CustomOp1 for ToOhwi {
             WeightLayout::Transposed => grad.permute((3, 0, 1, 2))?,
         };
         Ok(Some(g.contiguous()?))
+    }
+}
+
+/// A stride-1 `ConvTranspose2d` weight `(in, out, k, k)` as the weight of the equivalent conv
+/// in the kernels' layout: `(out, k, k, in)` with both kernel axes reversed, `v[o, a, b, i] =
+/// w[i, o, k-1-a, k-1-b]`, read from `w`'s layout as it is (the input gradient of a conv
+/// passes its weight here as a permuted view) in one blocked copy (differentiable like
+/// `flip` + `permute` + `contiguous`, which took four passes of candle's strided copy).
+pub(crate) fn to_flipped_ohwi(w: &Tensor) -> Result<Tensor> {
+    w.apply_op1(ToFlippedOhwi)
+}
+
+struct ToFlippedOhwi;
+
+impl candle_core::CustomOp1 for ToFlippedOhwi {
+    fn name(&self) -> &'static str {
+        "to-flipped-ohwi"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (cin, cout, kh, kw) = l.shape().dims4()?;
+        let st = l.stride();
+        let signed = |i: usize| isize::try_from(st[i]).map_err(candle_core::Error::wrap);
+        let (s_in, s_out, s_y, s_x) = (signed(0)?, signed(1)?, signed(2)?, signed(3)?);
+        // The last tap of each kernel axis first.
+        let offset = l.start_offset() as isize + (kh as isize - 1) * s_y + (kw as isize - 1) * s_x;
+        let view = View4 {
+            dims: [cout, kh, kw, cin],
+            strides: [s_out, -s_y, -s_x, s_in],
+            offset: usize::try_from(offset).map_err(candle_core::Error::wrap)?,
+        };
+        let out = match s {
+            CpuStorage::F32(w) => CpuStorage::F32(strided_copy(w, view)),
+            CpuStorage::F16(w) => CpuStorage::F16(strided_copy(w, view)),
+            CpuStorage::BF16(w) => CpuStorage::BF16(strided_copy(w, view)),
+            CpuStorage::F64(w) => CpuStorage::F64(strided_copy(w, view)),
+            other => candle_core::bail!(
+                "flipped weight relayout: the weight must be a float tensor, got {:?}",
+                other.dtype()
+            ),
+        };
+        Ok((out, Shape::from((cout, kh, kw, cin))))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        // (out, k, k, in) back to (in, out, k, k), the kernel axes reversed again.
+        // (Rarely run: the conv backward that uses this op is not differentiated again.)
+        let g = grad.permute((3, 0, 1, 2))?.contiguous()?.flip(&[2, 3])?;
+        Ok(Some(g))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device, Tensor, Var};
+
+    use super::*;
+
+    /// `flip` + `permute` + `contiguous` with candle's ops.
+    fn composed(w: &Tensor) -> Result<Tensor> {
+        w.contiguous()?
+            .flip(&[2, 3])?
+            .permute((1, 2, 3, 0))?
+            .contiguous()
+    }
+
+    #[test]
+    fn the_flipped_relayout_is_candles_composition_and_so_is_its_gradient() -> Result<()> {
+        let dev = Device::Cpu;
+        // Contiguous and as the conv backward hands it over (a permuted OHWI weight), with an
+        // offset, f32 and f16.
+        let ohwi = Tensor::randn(0f32, 1.0, (1, 19, 3, 3, 21), &dev)?.get(0)?;
+        let views = [
+            Tensor::randn(0f32, 1.0, (21, 19, 3, 3), &dev)?,
+            ohwi.permute((0, 3, 1, 2))?,
+            ohwi.permute((0, 3, 1, 2))?.narrow(1, 2, 17)?,
+        ];
+        for w in &views {
+            for dtype in [DType::F32, DType::F16] {
+                let w = w.to_dtype(dtype)?;
+                let (a, b) = (to_flipped_ohwi(&w)?, composed(&w)?);
+                assert_eq!(a.dims(), b.dims());
+                let diff = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?;
+                assert_eq!(diff.abs()?.max_all()?.to_scalar::<f64>()?, 0.0);
+            }
+            let v = Var::from_tensor(&w.contiguous()?)?;
+            let up = Tensor::randn(0f32, 1.0, composed(&w)?.dims(), &dev)?;
+            let ga = (to_flipped_ohwi(v.as_tensor())? * &up)?
+                .sum_all()?
+                .backward()?;
+            let gb = (composed(v.as_tensor())? * &up)?.sum_all()?.backward()?;
+            let (ga, gb) = (ga.get(&v).expect("grad"), gb.get(&v).expect("grad"));
+            assert_eq!((ga - gb)?.abs()?.max_all()?.to_scalar::<f32>()?, 0.0);
+        }
+        Ok(())
     }
 }

@@ -11,7 +11,7 @@ use super::policy::{
 };
 use super::{activate, is_cpu_f32, WinogradVariant};
 use crate::nn::activation::Activation;
-use crate::ops::conv::layout::{to_ohwi, WeightLayout};
+use crate::ops::conv::layout::{to_flipped_ohwi, to_ohwi, WeightLayout};
 use crate::ops::conv::{fusable, ConvOp, Geom, LazyTransform};
 use crate::ops::is_half;
 
@@ -103,11 +103,7 @@ impl PreparedConv {
             return Self::new(geom, weight, b, cin, k, winograd).map(Some);
         }
         if stride == 1 && output_padding == 0 && padding < k {
-            let weight = w
-                .contiguous()?
-                .flip(&[2, 3])?
-                .permute((1, 2, 3, 0))?
-                .contiguous()?;
+            let weight = to_flipped_ohwi(w)?;
             let geom = Geom::Conv {
                 stride: 1,
                 padding: k - 1 - padding,
