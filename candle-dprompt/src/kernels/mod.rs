@@ -43,6 +43,7 @@
 //! - [`widen`]: half-precision resident weights to f32, per call.
 //! - [`strided_copy`]: a strided (permuted, flipped) view of up to four axes into C order,
 //!   reading whole cache lines (weight relayouts, `ops::c_order`).
+//! - [`sums`]: the backward passes' bias-gradient sums, in candle's order.
 
 pub(crate) mod attention;
 pub(crate) mod bilinear;
@@ -55,4 +56,5 @@ pub(crate) mod norms;
 pub(crate) mod propagation;
 pub mod simd;
 pub(crate) mod strided_copy;
+pub(crate) mod sums;
 pub(crate) mod widen;

@@ -13,6 +13,7 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, D}
 
 use crate::kernels::attention::window::{self as kernel, Dims};
 use crate::ops::softmax::softmax_last_dim;
+use crate::ops::sums::sum_leading;
 
 /// Window attention: `qkv` `(BW, N, 3C)` (the qkv Linear's output, channels `[q | k | v]`,
 /// each `heads x hd`), `bias` `(heads, N, N)`, `mask` `(nW, N, N)` with `BW` a multiple of
@@ -192,7 +193,7 @@ impl CustomOp3 for WindowAttention {
         let ds = (&p * dp.broadcast_sub(&(&dp * &p)?.sum_keepdim(D::Minus1)?)?)?;
         let dq = (ds.matmul(&k)? * self.scale)?;
         let dk = ds.t()?.matmul(&qs)?;
-        let dbias = ds.sum(0)?;
+        let dbias = sum_leading(&ds)?;
         let dqkv = Tensor::stack(&[dq, dk, dv], 0)? // (3, BW, heads, N, hd)
             .permute((1, 3, 0, 2, 4))?
             .reshape((d.bw, d.n, 3 * d.c()))?;

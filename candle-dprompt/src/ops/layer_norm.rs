@@ -12,6 +12,7 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, D}
 
 use super::contiguous_slice as slice;
 use crate::kernels::norms::layer_norm as kernel;
+use crate::ops::sums::sum_leading;
 
 /// LayerNorm over the last dim: `x` (..., C), `weight` (C), `bias` (C) -> (..., C).
 /// `y = (x - mean) / sqrt(var + eps) * weight + bias` with the biased variance, as PyTorch.
@@ -109,7 +110,7 @@ impl CustomOp3 for LayerNormOp {
         let c = weight.dim(0)?;
         let g2 = grad.reshape(((), c))?;
         let dbias = match bias.track_op() {
-            true => Some(g2.sum(0)?),
+            true => Some(sum_leading(&g2)?),
             false => None,
         };
         if !x.track_op() && !weight.track_op() {
@@ -121,7 +122,7 @@ impl CustomOp3 for LayerNormOp {
         let rstd = (xc.sqr()?.mean_keepdim(1)? + self.eps)?.sqrt()?.recip()?;
         let xhat = xc.broadcast_mul(&rstd)?;
         let dweight = match weight.track_op() {
-            true => Some((&g2 * &xhat)?.sum(0)?),
+            true => Some(sum_leading(&(&g2 * &xhat)?)?),
             false => None,
         };
         let dx = match x.track_op() {

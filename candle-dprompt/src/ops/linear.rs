@@ -8,6 +8,7 @@ use candle_core::{bail, CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::contiguous_slice;
 use crate::kernels::linear as kernel;
+use crate::ops::sums::sum_leading;
 
 /// `x @ w^T + bias`: `x` `(M, K)`, `w` `(N, K)`, `bias` `(N,)` -> `(M, N)`, f32 or f64.
 /// With f32 `x` and `bias`, `w` may be f16 or bf16 (a half-precision resident weight): it is
@@ -100,7 +101,7 @@ impl CustomOp3 for LinearOp {
             None
         };
         let db = if bias.track_op() {
-            Some(g.sum(0)?)
+            Some(sum_leading(&g)?)
         } else {
             None
         };

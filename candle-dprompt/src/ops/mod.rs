@@ -11,6 +11,7 @@ pub mod elementwise;
 pub mod layer_norm;
 pub mod linear;
 pub mod softmax;
+pub(crate) mod sums;
 
 use candle_core::{bail, Layout, Result};
 use std::borrow::Cow;

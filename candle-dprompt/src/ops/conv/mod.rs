@@ -39,6 +39,7 @@ use crate::kernels::conv::weight_transform::WeightSource;
 use crate::kernels::conv::winograd::Variant as WinogradVariant;
 use crate::kernels::conv::{self as kernels, new_output, strided, transposed, winograd, Epilogue};
 use crate::nn::activation::Activation;
+use crate::ops::sums::sum_channels;
 use weight_grad::WeightGrad;
 
 /// Adds a per-channel bias `b: (C,)` to `y: (B, C, H, W)`.
@@ -416,7 +417,7 @@ impl CustomOp3 for ConvOp {
             }
         };
         let gb = match b.track_op() {
-            true => Some(g.sum((0, 2, 3))?),
+            true => Some(sum_channels(&g)?),
             false => None,
         };
         // w is (Cout, k, k, Cin); the PyTorch layouts are permutations of it.
