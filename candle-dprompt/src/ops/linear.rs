@@ -101,7 +101,7 @@ impl CustomOp3 for LinearOp {
             None
         };
         let db = if bias.track_op() {
-            Some(sum_leading(&g)?)
+            Some(sum_leading(g)?)
         } else {
             None
         };

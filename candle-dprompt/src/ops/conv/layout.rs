@@ -139,7 +139,7 @@ mod tests {
                 assert_eq!(diff.abs()?.max_all()?.to_scalar::<f64>()?, 0.0);
             }
             let v = Var::from_tensor(&w.contiguous()?)?;
-            let up = Tensor::randn(0f32, 1.0, composed(&w)?.dims(), &dev)?;
+            let up = Tensor::randn(0f32, 1.0, composed(w)?.dims(), &dev)?;
             let ga = (to_flipped_ohwi(v.as_tensor())? * &up)?
                 .sum_all()?
                 .backward()?;
