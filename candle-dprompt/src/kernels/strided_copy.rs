@@ -31,6 +31,13 @@ impl<T> Out<T> {
     unsafe fn write(self, i: usize, v: T) {
         self.0.add(i).write(v)
     }
+
+    /// # Safety
+    /// `i..i + src.len()` lies in the allocation, and no other thread writes it.
+    #[inline(always)]
+    unsafe fn copy_from(self, i: usize, src: &[T]) {
+        std::ptr::copy_nonoverlapping(src.as_ptr(), self.0.add(i), src.len())
+    }
 }
 
 /// `dims` (outermost first) of a view starting at `offset` with `strides` (in elements);
@@ -117,9 +124,16 @@ pub(crate) fn strided_copy<T: Copy + Send + Sync>(src: &[T], view: View4) -> Vec
             let rows = d0 * d1 * d2;
             let row = |r: usize| {
                 let (i0, i1, i2) = (r / (d1 * d2), (r / d2) % d1, r % d2);
-                let base = [i0, i1, i2, 0];
+                let start = view.at([i0, i1, i2, 0]);
+                if view.strides[3] == 1 {
+                    // SAFETY: the row's d3 output elements, written by this row only; the
+                    // source run lies in src (checked by `fits`).
+                    unsafe { ptr.copy_from(r * d3, &src[start..start + d3]) };
+                    return;
+                }
+                let step = view.strides[3];
                 for i3 in 0..d3 {
-                    let v = src[view.at([base[0], base[1], base[2], i3])];
+                    let v = src[(start as isize + i3 as isize * step) as usize];
                     // SAFETY: output element r * d3 + i3 < n, written by this row only.
                     unsafe { ptr.write(r * d3 + i3, v) };
                 }
