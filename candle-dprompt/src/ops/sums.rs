@@ -11,35 +11,35 @@ use crate::ops::c_order;
 /// `t.sum(0)`.
 pub(crate) fn sum_leading(t: &Tensor) -> Result<Tensor> {
     let dims = t.dims();
-    if dims.is_empty() || t.dtype() != DType::F32 || !t.device().is_cpu() {
+    let Some(&rows) = dims.first() else {
         return t.sum(0);
-    }
-    let rows = dims[0];
-    let cols = t.elem_count() / rows.max(1);
-    let out = {
-        let (s, l) = t.storage_and_layout();
-        let Storage::Cpu(CpuStorage::F32(v)) = &*s else {
-            return t.sum(0);
-        };
-        kernel::sum_rows(&c_order(v, l), rows, cols)
     };
-    Tensor::from_vec(out, &dims[1..], t.device())
+    let cols = t.elem_count() / rows.max(1);
+    match by_kernel(t, |v| kernel::sum_rows(v, rows, cols)) {
+        Some(out) => Tensor::from_vec(out, &dims[1..], t.device()),
+        None => t.sum(0),
+    }
 }
 
 /// `t.sum((0, 2, 3))` of a 4-D tensor.
 pub(crate) fn sum_channels(t: &Tensor) -> Result<Tensor> {
     let (b, c, h, w) = t.dims4()?;
-    if t.dtype() != DType::F32 || !t.device().is_cpu() {
-        return t.sum((0, 2, 3));
+    match by_kernel(t, |v| kernel::sum_channels(v, b, c, h * w)) {
+        Some(out) => Tensor::from_vec(out, c, t.device()),
+        None => t.sum((0, 2, 3)),
     }
-    let out = {
-        let (s, l) = t.storage_and_layout();
-        let Storage::Cpu(CpuStorage::F32(v)) = &*s else {
-            return t.sum((0, 2, 3));
-        };
-        kernel::sum_channels(&c_order(v, l), b, c, h * w)
-    };
-    Tensor::from_vec(out, c, t.device())
+}
+
+/// `sum` on the values of an f32 CPU tensor in C order; `None` for any other tensor.
+fn by_kernel(t: &Tensor, sum: impl FnOnce(&[f32]) -> Vec<f32>) -> Option<Vec<f32>> {
+    if t.dtype() != DType::F32 {
+        return None;
+    }
+    let (s, l) = t.storage_and_layout();
+    match &*s {
+        Storage::Cpu(CpuStorage::F32(v)) => Some(sum(&c_order(v, l))),
+        _ => None,
+    }
 }
 
 #[cfg(test)]
