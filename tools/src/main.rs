@@ -14,6 +14,11 @@ mod bench;
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
 use dprompt_tools::commands::{self, CommandError};
+use dprompt_tools::memory::huge_blocks::{self, LeanAllocator};
+
+/// The system allocator, but for a lean run's huge blocks (see `configure_allocator`).
+#[global_allocator]
+static ALLOCATOR: LeanAllocator = LeanAllocator;
 
 #[derive(Parser)]
 #[command(
@@ -53,10 +58,14 @@ enum Command {
 /// and glibc's defaults in docs/benchmarks.md ("Allocator").
 ///
 /// `lean` (a half-precision `--resident`: a machine short of memory) keeps that for every block
-/// but the huge ones, from [`HUGE_BLOCK`] up, which get a mapping of their own, returned to the
-/// OS when freed: kept in the heap they fragment it, and at 352x1216 the heap then held 0.2 GB
-/// more than the forward ever had live, at the price of faulting those blocks in afresh.
+/// but the huge ones, from [`huge_blocks::HUGE_BLOCK`] up, which get a mapping of their own:
+/// kept in the heap they fragment it, and at 352x1216 the heap then held 0.2 GB more than the
+/// forward ever had live. [`LeanAllocator`] keeps freed ones for reuse within a bound (see
+/// `huge_blocks`); glibc's mmap threshold at the same size covers the blocks it passes on.
 fn configure_allocator(lean: bool) {
+    if lean {
+        huge_blocks::enable();
+    }
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; it is called before any thread starts.
     unsafe {
@@ -71,10 +80,9 @@ fn configure_allocator(lean: bool) {
     let _ = lean;
 }
 
-/// The block size from which a lean run maps blocks apart (64 MiB: at 228x304 no activation is
-/// that large, so the NYU forward keeps all of its memory).
+/// glibc's mmap threshold in a lean run.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
-const HUGE_BLOCK: libc::c_int = 64 << 20;
+const HUGE_BLOCK: libc::c_int = huge_blocks::HUGE_BLOCK as libc::c_int;
 
 impl Command {
     /// Whether the command asked for the lean memory of half-precision resident weights.

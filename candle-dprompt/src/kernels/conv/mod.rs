@@ -10,6 +10,7 @@
 //!   phases of the stride-2 transposed convs; `tile_gemms`: the tiled transform-gemm-transform
 //!   skeleton the three share;
 //! - `weight_grad`: the weight gradient (im2col blocks times the output gradient);
+//!   `winograd_weight_grad`: the 3x3 / stride 1 one by F(2x2, 3x3);
 //! - `layout`: the weight relayout to (Cout, k, k, Cin);
 //! - `epilogue`, `planes` (a cropped channel concatenation read in place), `scratch`
 //!   (per-thread buffers).
@@ -29,10 +30,12 @@ pub(crate) mod transposed;
 mod weight_grad;
 pub(crate) mod weight_transform;
 pub(crate) mod winograd;
+mod winograd_weight_grad;
 
 pub(crate) use direct::{conv, conv_transpose_s2k3};
 pub(crate) use epilogue::{add_relu_slices, Epilogue};
 pub(crate) use weight_grad::weight_grad;
+pub(crate) use winograd_weight_grad::weight_grad_f2;
 
 use std::mem::MaybeUninit;
 

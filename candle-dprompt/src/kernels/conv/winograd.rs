@@ -55,7 +55,7 @@ impl Variant {
 }
 
 /// G of F(2x2, 3x3) (4 x 3).
-const G2: [[f64; 3]; 4] = [
+pub(super) const G2: [[f64; 3]; 4] = [
     [1.0, 0.0, 0.0],
     [0.5, 0.5, 0.5],
     [0.5, -0.5, 0.5],
@@ -106,7 +106,7 @@ multiversion! {
     ///
     /// # Safety
     /// `v` must be valid for `16 * cin * nt` floats, and no other thread may write channel `ci`.
-    unsafe fn input_f2(x: &Planes, t: &Tiling, ci: usize, range: (usize, usize), v: OutPtr, nt: usize) {
+    pub(super) unsafe fn input_f2(x: &Planes, t: &Tiling, ci: usize, range: (usize, usize), v: OutPtr, nt: usize) {
         let (i0, rows) = range;
         let (tw, seg) = (t.tw, t.seg);
         let rl = 2 * seg;

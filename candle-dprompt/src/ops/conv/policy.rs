@@ -32,6 +32,20 @@ pub(super) const PER_CALL_MIN_TILES: usize = 64;
 /// 228x304, 20 tiles, is slower with it).
 pub(super) const STRIDED_MIN_TILES: usize = 128;
 
+/// Fewest 2x2 tiles (over the batch) for which a 3x3 / stride 1 weight gradient runs as
+/// F(2x2, 3x3) (`kernels::conv::weight_grad_f2`) rather than as im2col gemms: its cost beyond
+/// the gemms (the 16 (Cout x Cin) sums and their transform back) is per weight, not per tile.
+/// Same process, min of 5, AVX2: 2.3-3.4x faster at 228x304 for 4 to 64 channels, 1.6x at
+/// 22x26 (143 tiles, 512 channels), even at 15x19 (80 tiles), 4.6x slower at 8x10 (20 tiles,
+/// 512 channels); the channel count hardly moves the crossover (docs/benchmarks.md).
+pub(super) const WINOGRAD_WEIGHT_GRAD_MIN_TILES: usize = 128;
+
+/// Whether the weight gradient of a 3x3 / stride 1 / padding 1 conv over `tiles` 2x2 output
+/// tiles (all samples) runs as Winograd.
+pub(super) fn winograd_weight_grad(tiles: usize) -> bool {
+    tiles >= WINOGRAD_WEIGHT_GRAD_MIN_TILES
+}
+
 /// Which 3x3 / stride 1 / padding 1 convs run as Winograd, and as which variant. Narrow
 /// convs (Cin * Cout < 256) always run direct.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]

@@ -1,5 +1,7 @@
 //! The conv weight gradient as an op (no backward of its own): the input and the output
-//! gradient to the (O, k, k, C) weight gradient, by `kernels::conv::weight_grad`.
+//! gradient to the (O, k, k, C) weight gradient, by `kernels::conv::weight_grad` (im2col), or
+//! for a wide enough 3x3 / stride 1 / padding 1 conv `kernels::conv::weight_grad_f2`
+//! (Winograd, [`super::policy::winograd_weight_grad`]).
 
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape};
 
@@ -43,6 +45,11 @@ impl CustomOp2 for WeightGrad {
             )
         }
         let mut gw = vec![0f32; cout * cin * k * k];
+        let tiles = bsz * h.div_ceil(2) * wd.div_ceil(2);
+        if (k, s, p) == (3, 1, 1) && super::policy::winograd_weight_grad(tiles) {
+            kernels::weight_grad_f2(&x, (bsz, cin, h, wd), &g, cout, &mut gw);
+            return Ok((CpuStorage::F32(gw), Shape::from((cout, k, k, cin))));
+        }
         for (xs, gs) in x.chunks(cin * h * wd).zip(g.chunks(cout * ho * wo)) {
             kernels::weight_grad(xs, (cin, h, wd), gs, cout, k, s, p, &mut gw);
         }

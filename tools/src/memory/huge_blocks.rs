@@ -1,0 +1,492 @@
+//! The `dprompt` binary's allocator for lean runs (half-precision `--resident`): blocks from
+//! [`HUGE_BLOCK`] up get a mapping of their own, so they never fragment the heap (kept in the
+//! heap, at 352x1216 they left it 0.2 GB above what the forward ever had live), and a freed one
+//! is kept for the next request of about its size instead of going back to the OS: mapped
+//! afresh, each of them was faulted in and zeroed page by page on every use, which made a lean
+//! 352x1216 forward ~15 % slower than one with the f32 allocator settings. Fresh mappings ask
+//! for transparent huge pages (one fault per 2 MiB where the kernel allows it).
+//!
+//! The bound that keeps it lean: a miss unmaps kept blocks until the mapped bytes (live and
+//! kept) fit the largest live total seen so far, so the huge blocks never hold more than the
+//! forward once had live at one time; [`release`] (called where a command's live set just
+//! shrank) unmaps every kept block and resets that mark.
+//!
+//! Everything else, and every block when lean mode is off, goes to the system allocator. The
+//! bookkeeping ([`Blocks`]) is plain fixed arrays behind a mutex: an allocator may not allocate.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Mutex;
+
+/// The size from which a lean run gives a block a mapping of its own (64 MiB: at 228x304 no
+/// activation is that large, so the NYU forward keeps all of its memory in the heap).
+pub const HUGE_BLOCK: usize = 64 << 20;
+
+/// Mapped sizes are rounded up to this (a transparent huge page).
+const GRAIN: usize = 2 << 20;
+
+/// How many huge blocks the tables follow, live and kept each; a live block past that goes to
+/// the system allocator (which maps it apart too, see `configure_allocator`).
+const SLOTS: usize = 64;
+
+/// A kept block serves a request up to this fraction larger than the request (1/8): more would
+/// hold memory the request never touches for as long as it lives.
+const SLACK_SHIFT: u32 = 3;
+
+static LEAN: AtomicBool = AtomicBool::new(false);
+static BLOCKS: Mutex<Blocks> = Mutex::new(Blocks::new());
+
+/// Turns lean mode on (before any huge block exists; blocks allocated before stay the
+/// system's, as the tables know them by address).
+pub fn enable() {
+    LEAN.store(true, Ordering::Relaxed);
+}
+
+/// Unmaps every kept block and resets the live high-water mark to what is live now.
+pub fn release() {
+    let Ok(mut blocks) = BLOCKS.lock() else { return };
+    blocks.release(&mut |b| unmap(b));
+}
+
+/// What the huge-block path did so far.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Stats {
+    /// Requests served by a kept block.
+    pub reused: u64,
+    /// Requests served by a fresh mapping.
+    pub mapped: u64,
+    /// Kept blocks unmapped to stay within the bound (or by [`release`]).
+    pub unmapped: u64,
+}
+
+/// The counters so far (all zero when lean mode never ran).
+pub fn stats() -> Stats {
+    BLOCKS.lock().map(|b| b.stats).unwrap_or_default()
+}
+
+/// The global allocator of the `dprompt` binary (`#[global_allocator]` in main.rs).
+pub struct LeanAllocator;
+
+// SAFETY: every pointer handed out is either the system allocator's (and returned to it) or a
+// private anonymous mapping of at least the layout's size, page aligned (the huge path takes
+// only alignments up to a page), that the tables own until it is unmapped.
+unsafe impl GlobalAlloc for LeanAllocator {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        match huge(layout) {
+            // SAFETY: the caller's layout contract, passed on.
+            false => unsafe { System.alloc(layout) },
+            true => take(layout, false),
+        }
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        match huge(layout) {
+            // SAFETY: as in alloc.
+            false => unsafe { System.alloc_zeroed(layout) },
+            true => take(layout, true),
+        }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        if layout.size() >= HUGE_BLOCK && give_back(ptr) {
+            return;
+        }
+        // SAFETY: not a block of the tables, so the system allocator's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        let lean = LEAN.load(Ordering::Relaxed);
+        if !lean || (layout.size() < HUGE_BLOCK && new_size < HUGE_BLOCK) {
+            // SAFETY: the caller's contract; with lean mode off, or below HUGE_BLOCK, the block
+            // is the system's.
+            return unsafe { System.realloc(ptr, layout, new_size) };
+        }
+        // SAFETY: the caller guarantees new_size, rounded to the alignment, fits isize.
+        let new_layout = unsafe { Layout::from_size_align_unchecked(new_size, layout.align()) };
+        // SAFETY: a non-zero size (>= HUGE_BLOCK on one side, the caller's on the other).
+        let new = unsafe { self.alloc(new_layout) };
+        if !new.is_null() {
+            // SAFETY: both blocks hold at least the smaller size and are distinct.
+            unsafe {
+                std::ptr::copy_nonoverlapping(ptr, new, layout.size().min(new_size));
+                self.dealloc(ptr, layout);
+            }
+        }
+        new
+    }
+}
+
+fn huge(layout: Layout) -> bool {
+    layout.size() >= HUGE_BLOCK && layout.align() <= 4096 && LEAN.load(Ordering::Relaxed)
+}
+
+/// A block for a huge layout: a kept one of about its size, else a fresh mapping (after
+/// unmapping kept blocks down to the bound), else the system allocator's.
+fn take(layout: Layout, zeroed: bool) -> *mut u8 {
+    let fallback = || {
+        // SAFETY: a non-zero size and a valid layout (the caller's).
+        unsafe {
+            match zeroed {
+                true => System.alloc_zeroed(layout),
+                false => System.alloc(layout),
+            }
+        }
+    };
+    let Some(len) = layout.size().checked_next_multiple_of(GRAIN) else {
+        return fallback();
+    };
+    let Ok(mut blocks) = BLOCKS.lock() else { return fallback() };
+    if let Some(block) = blocks.reuse(len) {
+        drop(blocks);
+        if zeroed {
+            // SAFETY: the block is ours, at least len >= layout.size() bytes, and now live.
+            unsafe { std::ptr::write_bytes(block.ptr as *mut u8, 0, layout.size()) };
+        }
+        return block.ptr as *mut u8;
+    }
+    if !blocks.make_room(len, &mut |b| unmap(b)) {
+        return fallback();
+    }
+    let Some(ptr) = map(len) else { return fallback() };
+    blocks.add_live(Block { ptr, len });
+    ptr as *mut u8
+}
+
+/// Keeps a freed block if it is one of the tables'; false: not ours.
+fn give_back(ptr: *mut u8) -> bool {
+    let Ok(mut blocks) = BLOCKS.lock() else { return false };
+    blocks.free(ptr as usize, &mut |b| unmap(b))
+}
+
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn map(len: usize) -> Option<usize> {
+    // SAFETY: a fresh private anonymous mapping; nothing else refers to it.
+    unsafe {
+        let p = libc::mmap(
+            std::ptr::null_mut(),
+            len,
+            libc::PROT_READ | libc::PROT_WRITE,
+            libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
+            -1,
+            0,
+        );
+        if p == libc::MAP_FAILED {
+            return None;
+        }
+        // Advice only: where the kernel gives no huge pages, the block is still good.
+        libc::madvise(p, len, libc::MADV_HUGEPAGE);
+        Some(p as usize)
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn map(_len: usize) -> Option<usize> {
+    None
+}
+
+fn unmap(block: Block) {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: the block is a mapping of ours that no live allocation refers to any more.
+    unsafe {
+        libc::munmap(block.ptr as *mut libc::c_void, block.len);
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    let _ = block;
+}
+
+/// A mapping: its address and mapped length.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Block {
+    ptr: usize,
+    len: usize,
+}
+
+/// The huge blocks, live and kept, and the bound on their sum. Pure bookkeeping: mapping and
+/// unmapping are the caller's (the `unmap` callbacks), so the policy is testable on its own.
+pub struct Blocks {
+    live: [Block; SLOTS],
+    n_live: usize,
+    kept: [Block; SLOTS],
+    n_kept: usize,
+    live_bytes: usize,
+    kept_bytes: usize,
+    /// The largest live total since the last release: mapped bytes stay within it.
+    live_mark: usize,
+    stats: Stats,
+}
+
+impl Blocks {
+    const EMPTY: Block = Block { ptr: 0, len: 0 };
+
+    pub const fn new() -> Self {
+        Self {
+            live: [Self::EMPTY; SLOTS],
+            n_live: 0,
+            kept: [Self::EMPTY; SLOTS],
+            n_kept: 0,
+            live_bytes: 0,
+            kept_bytes: 0,
+            live_mark: 0,
+            stats: Stats {
+                reused: 0,
+                mapped: 0,
+                unmapped: 0,
+            },
+        }
+    }
+
+    /// The smallest kept block of `len..=len + len/8` bytes, now live.
+    fn reuse(&mut self, len: usize) -> Option<Block> {
+        if self.n_live == SLOTS {
+            return None;
+        }
+        let most = len + (len >> SLACK_SHIFT);
+        let (i, _) = self.kept[..self.n_kept]
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| b.len >= len && b.len <= most)
+            .min_by_key(|(_, b)| b.len)?;
+        let block = self.remove_kept(i);
+        self.push_live(block);
+        self.stats.reused += 1;
+        Some(block)
+    }
+
+    /// Unmaps kept blocks, largest first, until `len` more mapped bytes stay within the live
+    /// mark (raised to the live total this request makes). False: no live slot left.
+    fn make_room(&mut self, len: usize, unmap: &mut dyn FnMut(Block)) -> bool {
+        if self.n_live == SLOTS {
+            return false;
+        }
+        self.live_mark = self.live_mark.max(self.live_bytes + len);
+        while self.n_kept > 0 && self.live_bytes + self.kept_bytes + len > self.live_mark {
+            let (i, _) = self.kept[..self.n_kept]
+                .iter()
+                .enumerate()
+                .max_by_key(|(_, b)| b.len)
+                .unwrap_or((0, &Self::EMPTY));
+            let block = self.remove_kept(i);
+            unmap(block);
+            self.stats.unmapped += 1;
+        }
+        true
+    }
+
+    /// Records a fresh mapping as live (after [`Blocks::make_room`] said yes).
+    fn add_live(&mut self, block: Block) {
+        self.push_live(block);
+        self.stats.mapped += 1;
+    }
+
+    /// Moves a live block to the kept ones (the smallest kept one unmapped if the table is
+    /// full). False: `ptr` is no live block of the tables.
+    fn free(&mut self, ptr: usize, unmap: &mut dyn FnMut(Block)) -> bool {
+        let Some(i) = self.live[..self.n_live].iter().position(|b| b.ptr == ptr) else {
+            return false;
+        };
+        let block = self.live[i];
+        self.n_live -= 1;
+        self.live[i] = self.live[self.n_live];
+        self.live_bytes -= block.len;
+        if self.n_kept == SLOTS {
+            let (j, _) = self.kept[..self.n_kept]
+                .iter()
+                .enumerate()
+                .min_by_key(|(_, b)| b.len)
+                .unwrap_or((0, &Self::EMPTY));
+            unmap(self.remove_kept(j));
+            self.stats.unmapped += 1;
+        }
+        self.kept[self.n_kept] = block;
+        self.n_kept += 1;
+        self.kept_bytes += block.len;
+        true
+    }
+
+    /// Unmaps every kept block; the live mark falls to the live total.
+    fn release(&mut self, unmap: &mut dyn FnMut(Block)) {
+        while self.n_kept > 0 {
+            let block = self.remove_kept(self.n_kept - 1);
+            unmap(block);
+            self.stats.unmapped += 1;
+        }
+        self.live_mark = self.live_bytes;
+    }
+
+    fn push_live(&mut self, block: Block) {
+        self.live[self.n_live] = block;
+        self.n_live += 1;
+        self.live_bytes += block.len;
+    }
+
+    fn remove_kept(&mut self, i: usize) -> Block {
+        let block = self.kept[i];
+        self.n_kept -= 1;
+        self.kept[i] = self.kept[self.n_kept];
+        self.kept_bytes -= block.len;
+        block
+    }
+}
+
+impl Default for Blocks {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MB: usize = 1 << 20;
+
+    /// A fake address space: blocks get increasing addresses; unmapped ones are recorded.
+    struct Fake {
+        next: usize,
+        unmapped: Vec<Block>,
+    }
+
+    impl Fake {
+        fn new() -> Self {
+            Self {
+                next: 1 << 40,
+                unmapped: Vec::new(),
+            }
+        }
+
+        /// take() without the system calls.
+        fn take(&mut self, b: &mut Blocks, len: usize) -> Option<usize> {
+            if let Some(block) = b.reuse(len) {
+                return Some(block.ptr);
+            }
+            let unmapped = &mut self.unmapped;
+            if !b.make_room(len, &mut |x| unmapped.push(x)) {
+                return None;
+            }
+            let ptr = self.next;
+            self.next += len;
+            b.add_live(Block { ptr, len });
+            Some(ptr)
+        }
+
+        fn free(&mut self, b: &mut Blocks, ptr: usize) -> bool {
+            let unmapped = &mut self.unmapped;
+            b.free(ptr, &mut |x| unmapped.push(x))
+        }
+    }
+
+    #[test]
+    fn a_freed_block_serves_the_next_request_of_about_its_size() {
+        let (mut b, mut f) = (Blocks::new(), Fake::new());
+        let a = f.take(&mut b, 128 * MB).expect("a slot");
+        assert!(f.free(&mut b, a));
+        // Within 1/8: the same block, nothing mapped.
+        assert_eq!(f.take(&mut b, 120 * MB), Some(a));
+        assert_eq!(b.stats.reused, 1);
+        assert!(f.free(&mut b, a));
+        // Too small for it, and too large: fresh mappings (the kept one unmapped to stay within
+        // the bound for the larger one).
+        let small = f.take(&mut b, 64 * MB).expect("a slot");
+        assert_ne!(small, a);
+        let large = f.take(&mut b, 130 * MB).expect("a slot");
+        assert_ne!(large, a);
+        assert_eq!(b.stats.mapped, 3);
+        assert_eq!(f.unmapped, vec![Block { ptr: a, len: 128 * MB }]);
+        // Not a block of the tables.
+        assert!(!f.free(&mut b, 12345));
+    }
+
+    #[test]
+    fn mapped_bytes_never_pass_the_largest_live_total() {
+        // A pseudo-random mix of requests and frees: after every step, live + kept <= the
+        // largest live total since the last release.
+        let (mut b, mut f) = (Blocks::new(), Fake::new());
+        let mut live: Vec<usize> = Vec::new();
+        let mut state = 0x9e3779b97f4a7c15u64;
+        let mut mark = 0;
+        for step in 0..20_000 {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            let r = (state >> 11) as usize;
+            if step % 997 == 0 {
+                let unmapped = &mut f.unmapped;
+                b.release(&mut |x| unmapped.push(x));
+                assert_eq!(b.kept_bytes, 0);
+                mark = b.live_bytes;
+            } else if live.is_empty() || (r % 3 != 0 && live.len() < SLOTS) {
+                let len = (64 + r % 300) * MB / GRAIN * GRAIN;
+                if let Some(p) = f.take(&mut b, len) {
+                    live.push(p);
+                }
+            } else {
+                let p = live.swap_remove(r % live.len());
+                assert!(f.free(&mut b, p));
+            }
+            mark = mark.max(b.live_bytes);
+            assert!(b.live_bytes + b.kept_bytes <= mark, "step {step}");
+            assert_eq!(b.n_live, live.len());
+        }
+        assert!(b.stats.reused > 1000, "{:?}", b.stats);
+    }
+
+    #[test]
+    fn release_unmaps_every_kept_block() {
+        let (mut b, mut f) = (Blocks::new(), Fake::new());
+        let p: Vec<usize> = (0..5).filter_map(|i| f.take(&mut b, (64 + i * 32) * MB)).collect();
+        let keep_live = p[0];
+        for &q in &p[1..] {
+            assert!(f.free(&mut b, q));
+        }
+        let unmapped = &mut f.unmapped;
+        b.release(&mut |x| unmapped.push(x));
+        assert_eq!(f.unmapped.len(), 4);
+        assert_eq!((b.n_kept, b.kept_bytes, b.live_mark), (0, 0, 64 * MB));
+        assert!(f.free(&mut b, keep_live));
+    }
+
+    #[test]
+    fn a_full_live_table_falls_back() {
+        let (mut b, mut f) = (Blocks::new(), Fake::new());
+        for _ in 0..SLOTS {
+            assert!(f.take(&mut b, 64 * MB).is_some());
+        }
+        assert_eq!(f.take(&mut b, 64 * MB), None);
+    }
+
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    #[test]
+    fn the_allocator_reuses_zeroes_and_reallocates_huge_blocks() {
+        // Not the test binary's global allocator: only these calls go through it.
+        enable();
+        let a = LeanAllocator;
+        let layout = Layout::from_size_align(HUGE_BLOCK + 12345, 8).expect("a layout");
+        // SAFETY: a valid non-zero layout; every block is written within its size and freed
+        // with its layout.
+        unsafe {
+            let p = a.alloc(layout);
+            assert!(!p.is_null());
+            std::ptr::write_bytes(p, 7, layout.size());
+            a.dealloc(p, layout);
+            let q = a.alloc_zeroed(layout);
+            assert!(!q.is_null());
+            // Another test may have taken the kept block meanwhile; zeroed either way.
+            assert!((0..layout.size()).step_by(4093).all(|i| *q.add(i) == 0));
+            a.dealloc(q, layout);
+
+            let small = Layout::from_size_align(1000, 8).expect("a layout");
+            let s = a.alloc(small);
+            std::ptr::write_bytes(s, 3, 1000);
+            let grown = a.realloc(s, small, HUGE_BLOCK);
+            assert!(!grown.is_null());
+            assert!((0..1000).all(|i| *grown.add(i) == 3));
+            let big = Layout::from_size_align(HUGE_BLOCK, 8).expect("a layout");
+            let shrunk = a.realloc(grown, big, 500);
+            assert!((0..500).all(|i| *shrunk.add(i) == 3));
+            a.dealloc(shrunk, Layout::from_size_align(500, 8).expect("a layout"));
+        }
+        release();
+        assert!(stats().mapped >= 1);
+    }
+}
