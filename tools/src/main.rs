@@ -58,10 +58,11 @@ enum Command {
 /// and glibc's defaults in docs/benchmarks.md ("Allocator").
 ///
 /// `lean` (a half-precision `--resident`: a machine short of memory) keeps that for every block
-/// but the huge ones, from [`huge_blocks::HUGE_BLOCK`] up, which get a mapping of their own:
-/// kept in the heap they fragment it, and at 352x1216 the heap then held 0.2 GB more than the
-/// forward ever had live. [`LeanAllocator`] keeps freed ones for reuse within a bound (see
-/// `huge_blocks`); glibc's mmap threshold at the same size covers the blocks it passes on.
+/// but the huge ones, from [`huge_blocks::HUGE_BLOCK`] up, which glibc maps apart when its heap
+/// has no free chunk for them: kept in the heap they fragment it, and at 352x1216 the heap then
+/// held 0.2 GB more than the forward ever had live. [`LeanAllocator`] keeps such a mapped block
+/// when it is freed, for the next request of about its size, within a bound (see
+/// `huge_blocks`), so that it is not faulted in afresh.
 fn configure_allocator(lean: bool) {
     if lean {
         huge_blocks::enable();

@@ -1,51 +1,59 @@
-//! The `dprompt` binary's allocator for lean runs (half-precision `--resident`): blocks from
-//! [`HUGE_BLOCK`] up get a mapping of their own, so they never fragment the heap (kept in the
-//! heap, at 352x1216 they left it 0.2 GB above what the forward ever had live), and a freed one
-//! is kept for the next request of about its size instead of going back to the OS: mapped
-//! afresh, each of them was faulted in and zeroed page by page on every use, which made a lean
-//! 352x1216 forward ~15 % slower than one with the f32 allocator settings. Fresh mappings ask
-//! for transparent huge pages (one fault per 2 MiB where the kernel allows it).
+//! The `dprompt` binary's allocator for lean runs (half-precision `--resident`): glibc maps
+//! every block from [`HUGE_BLOCK`] up that its heap cannot serve from free space apart (the
+//! lean `M_MMAP_THRESHOLD`, see `configure_allocator` in main.rs), so that such blocks do not
+//! fragment the heap (kept in the heap, at 352x1216 they left it 0.2 GB above what the forward
+//! ever had live); but a mapping freed goes back to the OS, and the next block of that size is
+//! faulted in and zeroed again page by page: a lean 352x1216 forward was ~15 % slower than one
+//! with the f32 allocator settings for that alone. This allocator keeps such a mapped block when
+//! it is freed and hands it to the next request of about its size; blocks the heap served are
+//! left to glibc. New mappings ask for transparent huge pages (one fault per 2 MiB where the
+//! kernel gives them).
 //!
-//! The bound that keeps it lean: a miss unmaps kept blocks until the mapped bytes (live and
-//! kept) fit the largest live total seen so far, so the huge blocks never hold more than the
-//! forward once had live at one time; [`release`] (called where a command's live set just
-//! shrank) unmaps every kept block and resets that mark.
+//! The bound that keeps it lean: before a huge request goes to glibc, kept blocks are freed
+//! until the mapped bytes (live and kept) fit the largest live total seen so far, so the kept
+//! blocks never hold more than the forward once had live at one time; [`release`] (called where
+//! a command's live set just shrank) frees every kept block and resets that mark.
 //!
-//! Everything else, and every block when lean mode is off, goes to the system allocator. The
-//! bookkeeping ([`Blocks`]) is plain fixed arrays behind a mutex: an allocator may not allocate.
+//! A block counts as mapped when it lies above the heap's end (`sbrk(0)`): glibc's main heap is
+//! the one contiguous brk region, and its other arenas' heaps are too small for a huge block.
+//! Where that does not hold, blocks are simply not kept (glibc's behaviour). Everything else,
+//! and every block when lean mode is off, goes straight to the system allocator. The
+//! bookkeeping ([`Blocks`]) is plain fixed arrays behind a mutex: an allocator may not
+//! allocate.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Mutex;
 
-/// The size from which a lean run gives a block a mapping of its own (64 MiB: at 228x304 no
-/// activation is that large, so the NYU forward keeps all of its memory in the heap).
+/// The size from which a lean run lets glibc map a block apart (64 MiB: three blocks of a
+/// 228x304 forward, 70 to 108 MB, and a few dozen of a 352x1216 one reach it).
 pub const HUGE_BLOCK: usize = 64 << 20;
 
-/// Mapped sizes are rounded up to this (a transparent huge page).
-const GRAIN: usize = 2 << 20;
+/// Largest alignment of the huge path: what `malloc` guarantees on 64-bit glibc, so that every
+/// kept block serves every request it is big enough for.
+const MALLOC_ALIGN: usize = 16;
 
-/// How many huge blocks the tables follow, live and kept each; a live block past that goes to
-/// the system allocator (which maps it apart too, see `configure_allocator`).
+/// How many huge blocks the tables follow, live and kept each; a block past that is left to
+/// glibc.
 const SLOTS: usize = 64;
 
-/// A kept block serves a request up to this fraction larger than the request (1/8): more would
+/// A kept block serves a request up to this fraction smaller than itself (1/8): more would
 /// hold memory the request never touches for as long as it lives.
 const SLACK_SHIFT: u32 = 3;
 
 static LEAN: AtomicBool = AtomicBool::new(false);
 static BLOCKS: Mutex<Blocks> = Mutex::new(Blocks::new());
 
-/// Turns lean mode on (before any huge block exists; blocks allocated before stay the
-/// system's, as the tables know them by address).
+/// Turns lean mode on (before any huge block exists; blocks allocated before stay glibc's,
+/// as the tables know blocks by address).
 pub fn enable() {
     LEAN.store(true, Ordering::Relaxed);
 }
 
-/// Unmaps every kept block and resets the live high-water mark to what is live now.
+/// Frees every kept block and resets the live high-water mark to what is live now.
 pub fn release() {
     let Ok(mut blocks) = BLOCKS.lock() else { return };
-    blocks.release(&mut |b| unmap(b));
+    blocks.release(&mut free_block);
 }
 
 /// What the huge-block path did so far.
@@ -53,10 +61,10 @@ pub fn release() {
 pub struct Stats {
     /// Requests served by a kept block.
     pub reused: u64,
-    /// Requests served by a fresh mapping.
+    /// Requests glibc served with a new mapping (now followed by the tables).
     pub mapped: u64,
-    /// Kept blocks unmapped to stay within the bound (or by [`release`]).
-    pub unmapped: u64,
+    /// Kept blocks freed to stay within the bound (or by [`release`]).
+    pub freed: u64,
 }
 
 /// The counters so far (all zero when lean mode never ran).
@@ -67,9 +75,10 @@ pub fn stats() -> Stats {
 /// The global allocator of the `dprompt` binary (`#[global_allocator]` in main.rs).
 pub struct LeanAllocator;
 
-// SAFETY: every pointer handed out is either the system allocator's (and returned to it) or a
-// private anonymous mapping of at least the layout's size, page aligned (the huge path takes
-// only alignments up to a page), that the tables own until it is unmapped.
+// SAFETY: every pointer handed out is the system allocator's, for a layout at least as large
+// and as aligned as the one asked for (a kept block is reused only for requests no larger
+// than the block and aligned at most MALLOC_ALIGN); a block the tables follow is returned to
+// the system allocator once, with the layout it was allocated with.
 unsafe impl GlobalAlloc for LeanAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         match huge(layout) {
@@ -88,10 +97,10 @@ unsafe impl GlobalAlloc for LeanAllocator {
     }
 
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        if layout.size() >= HUGE_BLOCK && give_back(ptr) {
+        if huge(layout) && give_back(ptr) {
             return;
         }
-        // SAFETY: not a block of the tables, so the system allocator's.
+        // SAFETY: not a block of the tables, so the system allocator's, with this layout.
         unsafe { System.dealloc(ptr, layout) }
     }
 
@@ -118,13 +127,13 @@ unsafe impl GlobalAlloc for LeanAllocator {
 }
 
 fn huge(layout: Layout) -> bool {
-    layout.size() >= HUGE_BLOCK && layout.align() <= 4096 && LEAN.load(Ordering::Relaxed)
+    layout.size() >= HUGE_BLOCK && layout.align() <= MALLOC_ALIGN && LEAN.load(Ordering::Relaxed)
 }
 
-/// A block for a huge layout: a kept one of about its size, else a fresh mapping (after
-/// unmapping kept blocks down to the bound), else the system allocator's.
+/// A block for a huge layout: a kept one of about its size, else glibc's (after freeing kept
+/// blocks down to the bound), followed by the tables if glibc mapped it.
 fn take(layout: Layout, zeroed: bool) -> *mut u8 {
-    let fallback = || {
+    let system = || {
         // SAFETY: a non-zero size and a valid layout (the caller's).
         unsafe {
             match zeroed {
@@ -133,77 +142,88 @@ fn take(layout: Layout, zeroed: bool) -> *mut u8 {
             }
         }
     };
-    let Some(len) = layout.size().checked_next_multiple_of(GRAIN) else {
-        return fallback();
-    };
-    let Ok(mut blocks) = BLOCKS.lock() else { return fallback() };
-    if let Some(block) = blocks.reuse(len) {
+    let Ok(mut blocks) = BLOCKS.lock() else { return system() };
+    if let Some(block) = blocks.reuse(layout.size()) {
         drop(blocks);
         if zeroed {
-            // SAFETY: the block is ours, at least len >= layout.size() bytes, and now live.
+            // SAFETY: the block holds at least layout.size() bytes and is now the caller's.
             unsafe { std::ptr::write_bytes(block.ptr as *mut u8, 0, layout.size()) };
         }
         return block.ptr as *mut u8;
     }
-    if !blocks.make_room(len, &mut |b| unmap(b)) {
-        return fallback();
+    if !blocks.make_room(layout.size(), &mut free_block) {
+        return system();
     }
-    let Some(ptr) = map(len) else { return fallback() };
-    blocks.add_live(Block { ptr, len });
-    ptr as *mut u8
+    let ptr = system();
+    if !ptr.is_null() && mapped_apart(ptr) {
+        advise_huge_pages(ptr, layout.size());
+        blocks.add_live(Block {
+            ptr: ptr as usize,
+            len: layout.size(),
+            align: layout.align(),
+        });
+    }
+    ptr
 }
 
 /// Keeps a freed block if it is one of the tables'; false: not ours.
 fn give_back(ptr: *mut u8) -> bool {
     let Ok(mut blocks) = BLOCKS.lock() else { return false };
-    blocks.free(ptr as usize, &mut |b| unmap(b))
+    blocks.free(ptr as usize, &mut free_block)
 }
 
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-fn map(len: usize) -> Option<usize> {
-    // SAFETY: a fresh private anonymous mapping; nothing else refers to it.
+/// Returns a block the tables no longer keep to glibc.
+fn free_block(block: Block) {
+    // SAFETY: the block came from System.alloc with this size and alignment, and nothing
+    // refers to it any more.
     unsafe {
-        let p = libc::mmap(
-            std::ptr::null_mut(),
-            len,
-            libc::PROT_READ | libc::PROT_WRITE,
-            libc::MAP_PRIVATE | libc::MAP_ANONYMOUS,
-            -1,
-            0,
-        );
-        if p == libc::MAP_FAILED {
-            return None;
-        }
-        // Advice only: where the kernel gives no huge pages, the block is still good.
-        libc::madvise(p, len, libc::MADV_HUGEPAGE);
-        Some(p as usize)
+        System.dealloc(
+            block.ptr as *mut u8,
+            Layout::from_size_align_unchecked(block.len, block.align),
+        )
     }
+}
+
+/// Whether glibc mapped this block apart: it lies above the end of the brk heap.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn mapped_apart(ptr: *mut u8) -> bool {
+    // SAFETY: sbrk(0) only reads the current break.
+    let brk = unsafe { libc::sbrk(0) } as usize;
+    ptr as usize >= brk
 }
 
 #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-fn map(_len: usize) -> Option<usize> {
-    None
+fn mapped_apart(_ptr: *mut u8) -> bool {
+    false
 }
 
-fn unmap(block: Block) {
+/// Asks for transparent huge pages on the whole 2 MiB pages inside a freshly mapped block.
+fn advise_huge_pages(ptr: *mut u8, len: usize) {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: the block is a mapping of ours that no live allocation refers to any more.
-    unsafe {
-        libc::munmap(block.ptr as *mut libc::c_void, block.len);
+    {
+        const HUGE_PAGE: usize = 2 << 20;
+        let start = (ptr as usize).next_multiple_of(HUGE_PAGE);
+        let end = (ptr as usize + len) / HUGE_PAGE * HUGE_PAGE;
+        if end > start {
+            // SAFETY: advice on pages of a mapping this block owns; its contents are not read.
+            unsafe { libc::madvise(start as *mut libc::c_void, end - start, libc::MADV_HUGEPAGE) };
+        }
     }
     #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
-    let _ = block;
+    let _ = (ptr, len);
 }
 
-/// A mapping: its address and mapped length.
+/// A block of glibc's: its address, and the size and alignment it was allocated with.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Block {
     ptr: usize,
     len: usize,
+    align: usize,
 }
 
-/// The huge blocks, live and kept, and the bound on their sum. Pure bookkeeping: mapping and
-/// unmapping are the caller's (the `unmap` callbacks), so the policy is testable on its own.
+/// The mapped huge blocks, live and kept, and the bound on their sum. Pure bookkeeping:
+/// allocating and freeing are the caller's (the `free` callbacks), so the policy is testable
+/// on its own.
 pub struct Blocks {
     live: [Block; SLOTS],
     n_live: usize,
@@ -211,13 +231,17 @@ pub struct Blocks {
     n_kept: usize,
     live_bytes: usize,
     kept_bytes: usize,
-    /// The largest live total since the last release: mapped bytes stay within it.
+    /// The largest live total since the last release: live + kept bytes stay within it.
     live_mark: usize,
     stats: Stats,
 }
 
 impl Blocks {
-    const EMPTY: Block = Block { ptr: 0, len: 0 };
+    const EMPTY: Block = Block {
+        ptr: 0,
+        len: 0,
+        align: 1,
+    };
 
     pub const fn new() -> Self {
         Self {
@@ -231,21 +255,21 @@ impl Blocks {
             stats: Stats {
                 reused: 0,
                 mapped: 0,
-                unmapped: 0,
+                freed: 0,
             },
         }
     }
 
-    /// The smallest kept block of `len..=len + len/8` bytes, now live.
-    fn reuse(&mut self, len: usize) -> Option<Block> {
+    /// The smallest kept block of `size..=size + size/8` bytes, now live.
+    fn reuse(&mut self, size: usize) -> Option<Block> {
         if self.n_live == SLOTS {
             return None;
         }
-        let most = len + (len >> SLACK_SHIFT);
+        let most = size + (size >> SLACK_SHIFT);
         let (i, _) = self.kept[..self.n_kept]
             .iter()
             .enumerate()
-            .filter(|(_, b)| b.len >= len && b.len <= most)
+            .filter(|(_, b)| b.len >= size && b.len <= most)
             .min_by_key(|(_, b)| b.len)?;
         let block = self.remove_kept(i);
         self.push_live(block);
@@ -253,35 +277,35 @@ impl Blocks {
         Some(block)
     }
 
-    /// Unmaps kept blocks, largest first, until `len` more mapped bytes stay within the live
-    /// mark (raised to the live total this request makes). False: no live slot left.
-    fn make_room(&mut self, len: usize, unmap: &mut dyn FnMut(Block)) -> bool {
+    /// Frees kept blocks, largest first, until `size` more bytes stay within the live mark
+    /// (raised to the live total this request makes). False: no live slot left (the request
+    /// is then not followed).
+    fn make_room(&mut self, size: usize, free: &mut dyn FnMut(Block)) -> bool {
         if self.n_live == SLOTS {
             return false;
         }
-        self.live_mark = self.live_mark.max(self.live_bytes + len);
-        while self.n_kept > 0 && self.live_bytes + self.kept_bytes + len > self.live_mark {
+        self.live_mark = self.live_mark.max(self.live_bytes + size);
+        while self.n_kept > 0 && self.live_bytes + self.kept_bytes + size > self.live_mark {
             let (i, _) = self.kept[..self.n_kept]
                 .iter()
                 .enumerate()
                 .max_by_key(|(_, b)| b.len)
                 .unwrap_or((0, &Self::EMPTY));
-            let block = self.remove_kept(i);
-            unmap(block);
-            self.stats.unmapped += 1;
+            free(self.remove_kept(i));
+            self.stats.freed += 1;
         }
         true
     }
 
-    /// Records a fresh mapping as live (after [`Blocks::make_room`] said yes).
+    /// Follows a block glibc just mapped (after [`Blocks::make_room`] said yes).
     fn add_live(&mut self, block: Block) {
         self.push_live(block);
         self.stats.mapped += 1;
     }
 
-    /// Moves a live block to the kept ones (the smallest kept one unmapped if the table is
+    /// Moves a live block to the kept ones (the smallest kept one freed if the table is
     /// full). False: `ptr` is no live block of the tables.
-    fn free(&mut self, ptr: usize, unmap: &mut dyn FnMut(Block)) -> bool {
+    fn free(&mut self, ptr: usize, free: &mut dyn FnMut(Block)) -> bool {
         let Some(i) = self.live[..self.n_live].iter().position(|b| b.ptr == ptr) else {
             return false;
         };
@@ -295,8 +319,8 @@ impl Blocks {
                 .enumerate()
                 .min_by_key(|(_, b)| b.len)
                 .unwrap_or((0, &Self::EMPTY));
-            unmap(self.remove_kept(j));
-            self.stats.unmapped += 1;
+            free(self.remove_kept(j));
+            self.stats.freed += 1;
         }
         self.kept[self.n_kept] = block;
         self.n_kept += 1;
@@ -304,12 +328,11 @@ impl Blocks {
         true
     }
 
-    /// Unmaps every kept block; the live mark falls to the live total.
-    fn release(&mut self, unmap: &mut dyn FnMut(Block)) {
+    /// Frees every kept block; the live mark falls to the live total.
+    fn release(&mut self, free: &mut dyn FnMut(Block)) {
         while self.n_kept > 0 {
-            let block = self.remove_kept(self.n_kept - 1);
-            unmap(block);
-            self.stats.unmapped += 1;
+            free(self.remove_kept(self.n_kept - 1));
+            self.stats.freed += 1;
         }
         self.live_mark = self.live_bytes;
     }
@@ -341,38 +364,38 @@ mod tests {
 
     const MB: usize = 1 << 20;
 
-    /// A fake address space: blocks get increasing addresses; unmapped ones are recorded.
+    /// A fake glibc: blocks get increasing addresses; freed ones are recorded.
     struct Fake {
         next: usize,
-        unmapped: Vec<Block>,
+        freed: Vec<Block>,
     }
 
     impl Fake {
         fn new() -> Self {
             Self {
                 next: 1 << 40,
-                unmapped: Vec::new(),
+                freed: Vec::new(),
             }
         }
 
-        /// take() without the system calls.
+        /// take() without glibc.
         fn take(&mut self, b: &mut Blocks, len: usize) -> Option<usize> {
             if let Some(block) = b.reuse(len) {
                 return Some(block.ptr);
             }
-            let unmapped = &mut self.unmapped;
-            if !b.make_room(len, &mut |x| unmapped.push(x)) {
+            let freed = &mut self.freed;
+            if !b.make_room(len, &mut |x| freed.push(x)) {
                 return None;
             }
             let ptr = self.next;
             self.next += len;
-            b.add_live(Block { ptr, len });
+            b.add_live(Block { ptr, len, align: 4 });
             Some(ptr)
         }
 
         fn free(&mut self, b: &mut Blocks, ptr: usize) -> bool {
-            let unmapped = &mut self.unmapped;
-            b.free(ptr, &mut |x| unmapped.push(x))
+            let freed = &mut self.freed;
+            b.free(ptr, &mut |x| freed.push(x))
         }
     }
 
@@ -381,24 +404,31 @@ mod tests {
         let (mut b, mut f) = (Blocks::new(), Fake::new());
         let a = f.take(&mut b, 128 * MB).expect("a slot");
         assert!(f.free(&mut b, a));
-        // Within 1/8: the same block, nothing mapped.
+        // Within 1/8: the same block, nothing new.
         assert_eq!(f.take(&mut b, 120 * MB), Some(a));
         assert_eq!(b.stats.reused, 1);
         assert!(f.free(&mut b, a));
-        // Too small for it, and too large: fresh mappings (the kept one unmapped to stay within
-        // the bound for the larger one).
+        // Too small for it, and too large: new blocks (the kept one freed to stay within the
+        // bound for the larger one).
         let small = f.take(&mut b, 64 * MB).expect("a slot");
         assert_ne!(small, a);
         let large = f.take(&mut b, 130 * MB).expect("a slot");
         assert_ne!(large, a);
         assert_eq!(b.stats.mapped, 3);
-        assert_eq!(f.unmapped, vec![Block { ptr: a, len: 128 * MB }]);
+        assert_eq!(
+            f.freed,
+            vec![Block {
+                ptr: a,
+                len: 128 * MB,
+                align: 4
+            }]
+        );
         // Not a block of the tables.
         assert!(!f.free(&mut b, 12345));
     }
 
     #[test]
-    fn mapped_bytes_never_pass_the_largest_live_total() {
+    fn followed_bytes_never_pass_the_largest_live_total() {
         // A pseudo-random mix of requests and frees: after every step, live + kept <= the
         // largest live total since the last release.
         let (mut b, mut f) = (Blocks::new(), Fake::new());
@@ -411,12 +441,12 @@ mod tests {
             state ^= state << 17;
             let r = (state >> 11) as usize;
             if step % 997 == 0 {
-                let unmapped = &mut f.unmapped;
-                b.release(&mut |x| unmapped.push(x));
+                let freed = &mut f.freed;
+                b.release(&mut |x| freed.push(x));
                 assert_eq!(b.kept_bytes, 0);
                 mark = b.live_bytes;
             } else if live.is_empty() || (r % 3 != 0 && live.len() < SLOTS) {
-                let len = (64 + r % 300) * MB / GRAIN * GRAIN;
+                let len = (64 + r % 300) * MB;
                 if let Some(p) = f.take(&mut b, len) {
                     live.push(p);
                 }
@@ -432,22 +462,24 @@ mod tests {
     }
 
     #[test]
-    fn release_unmaps_every_kept_block() {
+    fn release_frees_every_kept_block() {
         let (mut b, mut f) = (Blocks::new(), Fake::new());
-        let p: Vec<usize> = (0..5).filter_map(|i| f.take(&mut b, (64 + i * 32) * MB)).collect();
+        let p: Vec<usize> = (0..5)
+            .filter_map(|i| f.take(&mut b, (64 + i * 32) * MB))
+            .collect();
         let keep_live = p[0];
         for &q in &p[1..] {
             assert!(f.free(&mut b, q));
         }
-        let unmapped = &mut f.unmapped;
-        b.release(&mut |x| unmapped.push(x));
-        assert_eq!(f.unmapped.len(), 4);
+        let freed = &mut f.freed;
+        b.release(&mut |x| freed.push(x));
+        assert_eq!(f.freed.len(), 4);
         assert_eq!((b.n_kept, b.kept_bytes, b.live_mark), (0, 0, 64 * MB));
         assert!(f.free(&mut b, keep_live));
     }
 
     #[test]
-    fn a_full_live_table_falls_back() {
+    fn a_full_live_table_stops_following() {
         let (mut b, mut f) = (Blocks::new(), Fake::new());
         for _ in 0..SLOTS {
             assert!(f.take(&mut b, 64 * MB).is_some());
@@ -458,7 +490,8 @@ mod tests {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     #[test]
     fn the_allocator_reuses_zeroes_and_reallocates_huge_blocks() {
-        // Not the test binary's global allocator: only these calls go through it.
+        // Not the test binary's global allocator: only these calls go through it. glibc maps
+        // blocks this large apart under its default settings.
         enable();
         let a = LeanAllocator;
         let layout = Layout::from_size_align(HUGE_BLOCK + 12345, 8).expect("a layout");
@@ -467,6 +500,7 @@ mod tests {
         unsafe {
             let p = a.alloc(layout);
             assert!(!p.is_null());
+            assert!(mapped_apart(p));
             std::ptr::write_bytes(p, 7, layout.size());
             a.dealloc(p, layout);
             let q = a.alloc_zeroed(layout);
@@ -486,7 +520,8 @@ mod tests {
             assert!((0..500).all(|i| *shrunk.add(i) == 3));
             a.dealloc(shrunk, Layout::from_size_align(500, 8).expect("a layout"));
         }
+        let s = stats();
         release();
-        assert!(stats().mapped >= 1);
+        assert!(s.mapped >= 1 && s.reused >= 1, "{s:?}");
     }
 }
