@@ -52,7 +52,9 @@ pub fn enable() {
 
 /// Frees every kept block and resets the live high-water mark to what is live now.
 pub fn release() {
-    let Ok(mut blocks) = BLOCKS.lock() else { return };
+    let Ok(mut blocks) = BLOCKS.lock() else {
+        return;
+    };
     blocks.release(&mut free_block);
 }
 
@@ -142,7 +144,9 @@ fn take(layout: Layout, zeroed: bool) -> *mut u8 {
             }
         }
     };
-    let Ok(mut blocks) = BLOCKS.lock() else { return system() };
+    let Ok(mut blocks) = BLOCKS.lock() else {
+        return system();
+    };
     if let Some(block) = blocks.reuse(layout.size()) {
         drop(blocks);
         if zeroed {
@@ -168,7 +172,9 @@ fn take(layout: Layout, zeroed: bool) -> *mut u8 {
 
 /// Keeps a freed block if it is one of the tables'; false: not ours.
 fn give_back(ptr: *mut u8) -> bool {
-    let Ok(mut blocks) = BLOCKS.lock() else { return false };
+    let Ok(mut blocks) = BLOCKS.lock() else {
+        return false;
+    };
     blocks.free(ptr as usize, &mut free_block)
 }
 

@@ -35,9 +35,17 @@ pub(crate) fn weight_grad_f2(
     gw: &mut [f32],
 ) {
     assert_eq!(x.len(), b * cin * h * w, "winograd weight_grad: input size");
-    assert_eq!(g.len(), b * cout * h * w, "winograd weight_grad: gradient size");
-    assert_eq!(gw.len(), cout * 9 * cin, "winograd weight_grad: weight size");
-    if b * h * w == 0 {
+    assert_eq!(
+        g.len(),
+        b * cout * h * w,
+        "winograd weight_grad: gradient size"
+    );
+    assert_eq!(
+        gw.len(),
+        cout * 9 * cin,
+        "winograd weight_grad: weight size"
+    );
+    if b * h * w * cin * cout == 0 {
         return;
     }
     let (th, tw) = (h.div_ceil(2), w.div_ceil(2));
@@ -56,7 +64,10 @@ pub(crate) fn weight_grad_f2(
     let mut du = vec![0f32; 16 * cout * cin];
     let du_ptr = OutPtr(du.as_mut_ptr());
     with_buffer(per_tile * rows * tw, |scratch| {
-        for (xs, gs) in x.chunks_exact(cin * h * w).zip(g.chunks_exact(cout * h * w)) {
+        for (xs, gs) in x
+            .chunks_exact(cin * h * w)
+            .zip(g.chunks_exact(cout * h * w))
+        {
             let planes = Planes::contiguous(xs, (cin, h, w));
             for i0 in (0..th).step_by(rows) {
                 let rn = rows.min(th - i0);
