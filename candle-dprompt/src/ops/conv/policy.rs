@@ -35,9 +35,10 @@ pub(super) const STRIDED_MIN_TILES: usize = 128;
 /// Fewest 2x2 tiles (over the batch) for which a 3x3 / stride 1 weight gradient runs as
 /// F(2x2, 3x3) (`kernels::conv::weight_grad_f2`) rather than as im2col gemms: its cost beyond
 /// the gemms (the 16 (Cout x Cin) sums and their transform back) is per weight, not per tile.
-/// Same process, min of 5, AVX2: 2.3-3.4x faster at 228x304 for 4 to 64 channels, 1.6x at
-/// 22x26 (143 tiles, 512 channels), even at 15x19 (80 tiles), 4.6x slower at 8x10 (20 tiles,
-/// 512 channels); the channel count hardly moves the crossover (docs/benchmarks.md).
+/// Same process, min of 5, AVX2: 1.8-3.4x faster at 228x304 for 4 to 64 channels, 1.6x at
+/// 22x26 (143 tiles, 512 channels); at 15x19 (80 tiles) 1.07x for 256 channels but 0.56x for
+/// 512 and 0.41x for 1024 x 512; 4.6x slower at 8x10 (20 tiles, 512 channels)
+/// (docs/benchmarks.md, "Tuning decisions").
 pub(super) const WINOGRAD_WEIGHT_GRAD_MIN_TILES: usize = 128;
 
 /// Whether the weight gradient of a 3x3 / stride 1 / padding 1 conv over `tiles` 2x2 output
