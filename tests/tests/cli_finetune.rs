@@ -289,6 +289,27 @@ fn resume_from_step_k_then_one_step_equals_k_plus_one_uninterrupted_steps() {
         err.to_string().contains("flags of the original run"),
         "{err}"
     );
+    // So is one that recomputes the encoder when the original did not (other rounding).
+    let args = finetune_args(
+        &resumed,
+        &[
+            "--steps",
+            "3",
+            "--batch",
+            "2",
+            "--accumulate",
+            "2",
+            "--recompute-encoder",
+            "--resume",
+            &ckpt_s,
+        ],
+    );
+    let err = finetune::run_with(&args, &toy_cfg(), &toy_build).expect_err("other graph");
+    let text = err.to_string();
+    assert!(
+        text.contains("flags of the original run") && text.contains("encoder_recomputed: true"),
+        "{text}"
+    );
 }
 
 #[test]

@@ -29,6 +29,12 @@ pub struct TrainerConfig {
     pub accumulate: usize,
     /// The run's seed (augmentation and sampling are seeded by (seed, step)).
     pub seed: u64,
+    /// Whether the steps recompute the prompt encoder segment by segment for the backward
+    /// (`tuning::recompute`'s `Recomputed::FoundationAndEncoder`): its gradients differ from
+    /// the other graphs' by rounding, so a resumed run must take the same one to continue bit
+    /// for bit. Absent in older checkpoints: false.
+    #[serde(default)]
+    pub encoder_recomputed: bool,
 }
 
 impl Default for TrainerConfig {
@@ -39,6 +45,7 @@ impl Default for TrainerConfig {
             schedule: LrSchedule::reference(),
             accumulate: 1,
             seed: 0,
+            encoder_recomputed: false,
         }
     }
 }

@@ -3,11 +3,12 @@
 use std::path::PathBuf;
 
 use candle_dprompt::synthetic::SceneKind;
-use candle_dprompt::tuning::{AdamConfig, LrSchedule, TrainableSet, TrainerConfig};
+use candle_dprompt::tuning::{AdamConfig, LrSchedule, Recomputed, TrainableSet, TrainerConfig};
 
 use super::batch::Sparsity;
 use super::data::DataSource;
 use super::error::{FinetuneError, Result};
+use super::step::Graph;
 use super::vars::InitFrom;
 use crate::datasets::kind::DatasetKind;
 use crate::io::depth_png::DepthEncoding;
@@ -128,7 +129,8 @@ pub struct FinetuneArgs {
     /// Also recompute the prompt encoder segment by segment for the backward (the least
     /// memory: at 240x1216 its full-resolution maps are most of what a step keeps). Its
     /// gradients equal the default's up to rounding (a map several segments read sums its
-    /// gradient in another order), so a run with it trains a different file than without.
+    /// gradient in another order), so a run with it trains a different file than without;
+    /// checkpoints record it, and `--resume` refuses a checkpoint made the other way.
     #[arg(long, conflicts_with = "one_graph")]
     pub recompute_encoder: bool,
     /// Which variables train.
@@ -298,6 +300,12 @@ impl FinetuneArgs {
         }
     }
 
+    /// How the steps build their graph (`--one-graph`, `--recompute-encoder`, the trainable
+    /// set).
+    pub fn graph(&self) -> Graph {
+        Graph::choose(self.one_graph, self.recompute_encoder, self.trainable.set())
+    }
+
     /// The optimisation settings stored in checkpoints.
     pub fn trainer_config(&self) -> Result<TrainerConfig> {
         let cfg = TrainerConfig {
@@ -309,6 +317,7 @@ impl FinetuneArgs {
             schedule: LrSchedule::parse(&self.decay, &self.gamma)?,
             accumulate: self.accumulate,
             seed: self.seed,
+            encoder_recomputed: self.graph() == Graph::Recompute(Recomputed::FoundationAndEncoder),
         };
         cfg.validate()?;
         Ok(cfg)

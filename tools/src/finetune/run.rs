@@ -24,7 +24,7 @@ use super::data::load_training_set;
 use super::error::{FinetuneError, Result};
 use super::log::{write_loss_png, RunLog};
 use super::schedule::StepPlan;
-use super::step::{train_micro_batch, Graph};
+use super::step::train_micro_batch;
 use super::vars::{build_trainable, save_weights, TrainableModel};
 use crate::io::clash::{ensure_writable_dir, parent_dir, InputSet};
 
@@ -197,11 +197,7 @@ pub fn run_with(
             "--checkpoint-every must be >= 1".into(),
         ));
     }
-    let graph = Graph::choose(
-        args.one_graph,
-        args.recompute_encoder,
-        trainer.config().trainable,
-    );
+    let graph = args.graph();
     let bar = progress(total, start, args.quiet);
     let mut checkpoints = Vec::new();
     for step in start..total {
