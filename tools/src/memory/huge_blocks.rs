@@ -441,17 +441,17 @@ mod tests {
         let mut live: Vec<usize> = Vec::new();
         let mut state = 0x9e3779b97f4a7c15u64;
         let mut mark = 0;
-        for step in 0..20_000 {
+        for step in 0..20_000usize {
             state ^= state << 13;
             state ^= state >> 7;
             state ^= state << 17;
             let r = (state >> 11) as usize;
-            if step % 997 == 0 {
+            if step.is_multiple_of(997) {
                 let freed = &mut f.freed;
                 b.release(&mut |x| freed.push(x));
                 assert_eq!(b.kept_bytes, 0);
                 mark = b.live_bytes;
-            } else if live.is_empty() || (r % 3 != 0 && live.len() < SLOTS) {
+            } else if live.is_empty() || (!r.is_multiple_of(3) && live.len() < SLOTS) {
                 let len = (64 + r % 300) * MB;
                 if let Some(p) = f.take(&mut b, len) {
                     live.push(p);
