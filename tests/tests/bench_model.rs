@@ -90,13 +90,27 @@ fn bench_train_reports_a_step_time_and_peak_memory_on_the_tiny_preset() {
     let text = output_text(&out.stdout);
     assert!(out.status.success(), "{text}{}", output_text(&out.stderr));
     assert!(text.contains("64x96 (tiny preset"), "{text}");
-    let step: f64 = text
-        .lines()
-        .find(|l| l.trim_start().starts_with("one training step"))
-        .and_then(|l| l.split_whitespace().rev().nth(1))
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("no step time in:\n{text}"));
+    let seconds = |label: &str| -> f64 {
+        text.lines()
+            .find(|l| l.trim_start().starts_with(label))
+            .and_then(|l| l.split_whitespace().rev().nth(1))
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("no '{label}' time in:\n{text}"))
+    };
+    let step = seconds("one training step");
     assert!(step.is_finite() && step > 0.0, "{step}");
+    // The step is its parts (printed to the millisecond): forward, backward, Adam's update.
+    let (fwd, bwd, adam) = (
+        seconds("forward + loss"),
+        seconds("backward  "),
+        seconds("Adam update"),
+    );
+    assert!(fwd > 0.0 && bwd > 0.0 && adam >= 0.0, "{text}");
+    assert!((fwd + bwd + adam - step).abs() <= 0.002, "{text}");
+    assert!(
+        (bwd + adam - seconds("backward + Adam")).abs() <= 0.002,
+        "{text}"
+    );
     let peak = text
         .lines()
         .find(|l| l.trim_start().starts_with("peak RSS"))

@@ -86,6 +86,8 @@ pub struct Trainer {
     pending: Vec<Option<Tensor>>,
     pending_count: usize,
     pending_loss: f64,
+    /// Seconds the last optimizer update took (for benchmarks).
+    last_update_s: f64,
 }
 
 impl Trainer {
@@ -113,6 +115,7 @@ impl Trainer {
             pending: vec![None; n],
             pending_count: 0,
             pending_loss: 0.0,
+            last_update_s: 0.0,
         })
     }
 
@@ -154,6 +157,13 @@ impl Trainer {
     /// The learning rate of the current epoch: `lr * factor(epoch)`.
     pub fn lr(&self) -> f64 {
         self.cfg.adam.lr * self.cfg.schedule.factor(self.epoch)
+    }
+
+    /// Seconds the last optimizer update took: averaging the accumulated gradients and Adam's
+    /// step (0 before the first step). `dprompt bench train` reports it apart from the
+    /// backward.
+    pub fn last_update_seconds(&self) -> f64 {
+        self.last_update_s
     }
 
     /// Micro-batches accumulated since the last step.
@@ -237,6 +247,7 @@ impl Trainer {
 
     /// Averages the pending gradients, steps Adam, clears them.
     fn apply(&mut self) -> Result<StepReport> {
+        let t0 = std::time::Instant::now();
         let k = self.pending_count;
         let grads = std::mem::replace(&mut self.pending, vec![None; self.adam.params().len()])
             .into_iter()
@@ -247,6 +258,7 @@ impl Trainer {
             .collect::<candle_core::Result<Vec<_>>>()?;
         let lr = self.lr();
         self.adam.step(&grads, lr)?;
+        self.last_update_s = t0.elapsed().as_secs_f64();
         self.step += 1;
         let report = StepReport {
             step: self.step,

@@ -114,7 +114,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         };
         let loss_cfg = LossConfig::up_to(preset.max_depth());
         let build_s = t0.elapsed().as_secs_f64();
-        let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
+        let (mut fwd, mut bwd, mut upd) = (Vec::new(), Vec::new(), Vec::new());
         let graph = Graph::choose(
             args.one_graph,
             args.recompute_encoder,
@@ -130,6 +130,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             if step > 0 {
                 fwd.push(s.forward_s);
                 bwd.push(s.backward_s);
+                upd.push(s.update_s);
             }
         }
         // One more step, observed: the peak of the step from a trimmed heap and, with one
@@ -164,7 +165,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             rows.push(("peak during the step".to_string(), rss::peak_rss()));
             rows
         };
-        let (f, b) = (median(fwd), median(bwd));
+        let (f, b, u) = (median(fwd), median(bwd), median(upd));
         println!(
             "\n{h}x{w} ({} preset, {trainable} trainable values): model built in {build_s:.1} s; \
              load average {load0} (start) / {} (end)",
@@ -174,8 +175,10 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         let key = Key::new("train", size.as_str()).preset(preset.name());
         for (name, v) in [
             ("forward + loss (train mode)", f),
-            ("backward + Adam update", b),
-            ("one training step", f + b),
+            ("backward", b),
+            ("Adam update", u),
+            ("backward + Adam update", b + u),
+            ("one training step", f + b + u),
         ] {
             let note = report.note(&key, name, v, Unit::Seconds);
             println!("  {name:<29} {v:>8.3} s{note}");
@@ -205,7 +208,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         );
         println!(
             "  inference forward (prepared)  {forward:>8.3} s{note}   step / forward {:.1}x",
-            (f + b) / forward
+            (f + b + u) / forward
         );
     }
     Ok(())

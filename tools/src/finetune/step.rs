@@ -53,7 +53,10 @@ impl Graph {
 pub struct MicroStep {
     pub report: Option<StepReport>,
     pub forward_s: f64,
+    /// The backward alone (the gradients, recomputation included).
     pub backward_s: f64,
+    /// The optimizer's update when this micro-batch completed a step, else 0.
+    pub update_s: f64,
 }
 
 /// Runs micro-batch `mb` through `model` (train mode, dropout seeded with `dropout_seed`) and
@@ -94,9 +97,14 @@ pub fn train_micro_batch(
             (trainer.micro_step_with(&step.loss, &step.grads)?, forward_s)
         }
     };
+    let update_s = match report {
+        Some(_) => trainer.last_update_seconds(),
+        None => 0.0,
+    };
     Ok(MicroStep {
         report,
         forward_s,
-        backward_s: t0.elapsed().as_secs_f64() - forward_s,
+        backward_s: t0.elapsed().as_secs_f64() - forward_s - update_s,
+        update_s,
     })
 }
