@@ -423,6 +423,47 @@ fn sparsity_lines_draws_random_line_counts_of_the_frames_own_scan() {
     assert!(err.to_string().contains("no LiDAR scan"), "{err}");
 }
 
+/// `Sparsity::Scan` feeds the frame's own sparse input as it is: under the identity
+/// augmentation the batch's map is the scan bit for bit, every step, with its point count;
+/// under the tiny preset's augmentation it still has points; without a scan it is an error.
+#[test]
+fn sparsity_scan_feeds_the_frames_own_scan_unchanged() {
+    let dev = Device::Cpu;
+    let frames = streets(3);
+    let all = [0, 1, 2];
+    let recipe = BatchRecipe {
+        augment: AugmentConfig::identity(),
+        sparsity: Sparsity::Scan,
+        sp_max: 500,
+        seed: 3,
+    };
+    for step in 0..3u64 {
+        let mb = micro_batch(&frames, &all, &recipe, step, 0, &dev).expect("micro-batch");
+        for (j, f) in frames.iter().enumerate() {
+            let scan = f.sparse.as_ref().expect("scan");
+            assert!(scan.num_valid() > 0, "frame {j} has an empty scan");
+            assert_eq!(mb.drawn[j], scan.num_valid(), "step {step} frame {j}");
+            let got = mb
+                .sparse
+                .get(j)
+                .and_then(|t| t.flatten_all())
+                .and_then(|t| t.to_vec1::<f32>())
+                .expect("sparse");
+            assert!(got.as_slice() == scan.data(), "step {step} frame {j}");
+        }
+    }
+    let recipe = BatchRecipe {
+        augment: Preset::Tiny.augment((64, 96)),
+        ..recipe
+    };
+    let mb = micro_batch(&frames, &all, &recipe, 0, 1, &dev).expect("augmented");
+    assert!(mb.drawn.iter().all(|&n| n > 0), "{:?}", mb.drawn);
+    let mut room = synthetic_frame(SceneKind::Indoor, (64, 96), 1).expect("room");
+    room.sparse = None;
+    let err = micro_batch(&[room], &[0], &recipe, 0, 0, &dev).expect_err("no scan");
+    assert!(err.to_string().contains("no LiDAR scan"), "{err}");
+}
+
 /// `dprompt finetune` flags on synthetic streets (64 x 96, the tiny preset's size; the
 /// stand-in's pooling needs multiples of 32) with `--sparsity lines`.
 fn street_args(out: &Path, extra: &[&str]) -> FinetuneArgs {

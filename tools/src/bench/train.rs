@@ -6,8 +6,10 @@
 //! (BatchNorm batch statistics, seeded dropout), the reference loss, the backward pass and
 //! Adam's update of the reference's trainable set (the prompt branch plus the foundation's
 //! biases). The frame is one synthetic scene at the input size (a room for NYU and tiny, a
-//! street with its 64-line scan for KITTI), with the training sparsity (1..=500 random points,
-//! or 1..=64 scan lines) and no augmentation (data work, not training work). Random
+//! street with its 64-line scan for KITTI), with 1..=500 random points (NYU, tiny) or the
+//! whole scan (KITTI: the reference's random 1..=64 lines keep no point at all for most line
+//! counts, and a step without points is not the one to time), and no augmentation (data
+//! work, not training work). Random
 //! initialisation: the cost does not depend on the values. Each size runs in its own child
 //! process, so its peak RSS is its own (weights, optimizer moments and the autodiff graph).
 
@@ -96,7 +98,10 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             .map(|p| p.var.elem_count())
             .sum();
         let (kind, sparsity) = match preset {
-            Preset::Kitti => (SceneKind::Outdoor, Sparsity::Lines),
+            // The street's whole 64-line scan: a random line count that is not a power of
+            // two keeps no line under the reference's rule (`sampling::lidar::LineRule`), and
+            // without points the prompt branch gets no gradient, which is not the step to time.
+            Preset::Kitti => (SceneKind::Outdoor, Sparsity::Scan),
             _ => (SceneKind::Indoor, Sparsity::Points),
         };
         let frames = vec![synthetic_frame(kind, (h, w), SEED)?];

@@ -32,6 +32,10 @@ pub enum Sparsity {
     /// a depth camera with holes, a low-resolution prior (needs a scan and intrinsics:
     /// synthetic scenes, KITTI train).
     Mixed,
+    /// The frame's own sparse input as it is (after the geometric augmentation), no points or
+    /// lines dropped: a sensor's real pattern (needs a sparse input: a folder with sparse
+    /// maps, KITTI train, synthetic scenes).
+    Scan,
 }
 
 /// The flag's value, for messages.
@@ -40,6 +44,7 @@ fn sparsity_name(s: Sparsity) -> &'static str {
         Sparsity::Points => "points",
         Sparsity::Lines => "lines",
         Sparsity::Mixed => "mixed",
+        Sparsity::Scan => "scan",
     }
 }
 
@@ -52,7 +57,7 @@ pub struct MicroBatch {
     pub sparse: Tensor,
     /// (B, 1, H, W) ground truth, 0 = none.
     pub gt: Tensor,
-    /// The points or lines drawn per frame.
+    /// The points or lines drawn per frame (`--sparsity scan`: the points kept).
     pub drawn: Vec<usize>,
 }
 
@@ -171,7 +176,11 @@ pub fn micro_batch(
                 }
                 .apply_with_rng(scan, &mut rng)?
             }
-            (Sparsity::Lines | Sparsity::Mixed, None) => {
+            (Sparsity::Scan, Some(scan)) => Augmented {
+                depth: scan.clone(),
+                drawn: scan.num_valid(),
+            },
+            (Sparsity::Lines | Sparsity::Mixed | Sparsity::Scan, None) => {
                 return Err(FinetuneError::InvalidArgument(
                     "the augmentation dropped the LiDAR scan".into(),
                 ))
