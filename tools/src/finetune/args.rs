@@ -148,7 +148,8 @@ pub struct FinetuneArgs {
     /// Seed of the initialisation, the few-shot choice, the frame order and every augmentation.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Random sparsity per frame (default by preset: kitti lines, else points).
+    /// Sparse input per frame: random points, random lines of the scan, the mixture, or the
+    /// frame's own scan as it is (default by preset: kitti lines, else points).
     #[arg(long, value_enum)]
     pub sparsity: Option<Sparsity>,
     /// A dataset's sparse points farther than this many metres are dropped (a warning names
