@@ -285,6 +285,9 @@ pub(crate) struct ConvOp {
     pub(crate) transposed: Option<Arc<LazyTransform>>,
     /// [`strided::transform_weight`] of the weight input, when that path runs.
     pub(crate) strided: Option<Arc<LazyTransform>>,
+    /// Whether a 3x3 / stride 1 weight gradient may run as Winograd (not under
+    /// `Winograd::Off`, which keeps every part of the conv direct).
+    pub(crate) winograd_weight_grad: bool,
 }
 
 impl ConvOp {
@@ -442,7 +445,15 @@ impl CustomOp3 for ConvOp {
                     false => None,
                 };
                 let gw = match w.track_op() {
-                    true => Some(x.apply_op2_no_bwd(&g, &WeightGrad { k, stride, padding })?),
+                    true => Some(x.apply_op2_no_bwd(
+                        &g,
+                        &WeightGrad {
+                            k,
+                            stride,
+                            padding,
+                            winograd: self.winograd_weight_grad,
+                        },
+                    )?),
                     false => None,
                 };
                 (gx, gw)
@@ -464,8 +475,16 @@ impl CustomOp3 for ConvOp {
                 // (Cin, k, k, Cout) -> (Cout, k, k, Cin).
                 let gw = match w.track_op() {
                     true => Some(
-                        g.apply_op2_no_bwd(x, &WeightGrad { k, stride, padding })?
-                            .permute((3, 1, 2, 0))?,
+                        g.apply_op2_no_bwd(
+                            x,
+                            &WeightGrad {
+                                k,
+                                stride,
+                                padding,
+                                winograd: false,
+                            },
+                        )?
+                        .permute((3, 1, 2, 0))?,
                     ),
                     false => None,
                 };

@@ -51,7 +51,7 @@ pub(super) fn winograd_weight_grad(tiles: usize) -> bool {
 /// convs (Cin * Cout < 256) always run direct.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Winograd {
-    /// Direct shift-gemm everywhere.
+    /// Direct shift-gemm everywhere, and im2col weight gradients.
     Off,
     /// F(2x2, 3x3).
     F2,

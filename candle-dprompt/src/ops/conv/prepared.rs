@@ -37,6 +37,8 @@ pub struct PreparedConv {
     /// Whether the transformed weights are kept once built: yes for an f32 weight; a
     /// half-precision resident weight builds them per call (see `LazyTransform`).
     cache_transforms: bool,
+    /// Whether the weight gradient may run as Winograd (every policy but `Winograd::Off`).
+    winograd_weight_grad: bool,
 }
 
 impl PreparedConv {
@@ -152,6 +154,7 @@ impl PreparedConv {
             transposed: None,
             strided: None,
             cache_transforms,
+            winograd_weight_grad: winograd != Winograd::Off,
         };
         let wino_min = match cache_transforms {
             true => WINOGRAD_MIN_TILES,
@@ -303,6 +306,7 @@ impl PreparedConv {
             winograd: self.winograd.clone(),
             transposed: self.transposed.clone(),
             strided: self.strided.clone(),
+            winograd_weight_grad: self.winograd_weight_grad,
         }
     }
 }

@@ -16,6 +16,8 @@ pub(super) struct WeightGrad {
     pub(super) k: usize,
     pub(super) stride: usize,
     pub(super) padding: usize,
+    /// Whether a wide enough 3x3 / stride 1 / padding 1 gradient may run as Winograd.
+    pub(super) winograd: bool,
 }
 
 impl CustomOp2 for WeightGrad {
@@ -46,7 +48,7 @@ impl CustomOp2 for WeightGrad {
         }
         let mut gw = vec![0f32; cout * cin * k * k];
         let tiles = bsz * h.div_ceil(2) * wd.div_ceil(2);
-        if (k, s, p) == (3, 1, 1) && super::policy::winograd_weight_grad(tiles) {
+        if self.winograd && (k, s, p) == (3, 1, 1) && super::policy::winograd_weight_grad(tiles) {
             kernels::weight_grad_f2(&x, (bsz, cin, h, wd), &g, cout, &mut gw);
             return Ok((CpuStorage::F32(gw), Shape::from((cout, k, k, cin))));
         }
