@@ -226,16 +226,12 @@ multiversion! {
 mod tests {
     use super::*;
 
+    /// `n` values uniform in [-1, 1) from the crate's test generator.
     fn pseudo_random(n: usize, seed: u64) -> Vec<f32> {
-        let mut s = seed.wrapping_mul(0x9e3779b97f4a7c15) | 1;
-        (0..n)
-            .map(|_| {
-                s ^= s << 13;
-                s ^= s >> 7;
-                s ^= s << 17;
-                ((s >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-            })
-            .collect()
+        crate::ops::test_tensor(&[n], seed, -1.0, 1.0)
+            .to_dtype(candle_core::DType::F32)
+            .and_then(|t| t.to_vec1::<f32>())
+            .expect("test values")
     }
 
     /// Against the im2col kernel (itself tested against candle's conv backward), on odd and
