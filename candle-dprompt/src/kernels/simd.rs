@@ -46,7 +46,7 @@ pub enum SimdSetting {
     Auto,
     /// The builds without x86 SIMD (`portable` or `baseline`).
     Portable,
-    /// At most AVX2 with FMA.
+    /// At most AVX2 with FMA (and F16C).
     Avx2,
     /// At most AVX-512 (the CPU's level on every x86 CPU we build for).
     Avx512,
@@ -109,7 +109,7 @@ pub enum SimdSettingError {
 pub(crate) enum SimdLevel {
     /// Neither of the below: the portable builds.
     Baseline,
-    /// AVX2 with FMA.
+    /// AVX2 with FMA and F16C.
     Avx2,
     /// AVX-512F and VL, with AVX2 and FMA.
     Avx512,
@@ -221,7 +221,11 @@ pub(crate) fn detected() -> SimdLevel {
 fn detect() -> SimdLevel {
     #[cfg(target_arch = "x86_64")]
     {
-        let fma = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+        // F16C (half-precision conversion, `kernels::widen`) came before AVX2 on every x86
+        // CPU; asked for all the same, so that the level guarantees it.
+        let fma = std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma")
+            && std::is_x86_feature_detected!("f16c");
         if fma
             && std::is_x86_feature_detected!("avx512f")
             && std::is_x86_feature_detected!("avx512vl")

@@ -23,7 +23,6 @@ mod direct;
 mod epilogue;
 pub(crate) mod layout;
 pub(crate) mod planes;
-mod scratch;
 pub(crate) mod strided;
 mod tile_gemms;
 pub(crate) mod transposed;
@@ -34,6 +33,7 @@ mod winograd_weight_grad;
 
 pub(crate) use direct::{conv, conv_transpose_s2k3};
 pub(crate) use epilogue::{add_relu_slices, Epilogue};
+pub(crate) use tile_gemms::UWeight;
 pub(crate) use weight_grad::weight_grad;
 pub(crate) use winograd_weight_grad::weight_grad_f2;
 

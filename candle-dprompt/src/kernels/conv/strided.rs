@@ -20,19 +20,38 @@
 use std::mem::MaybeUninit;
 
 use super::planes::Planes;
-use super::tile_gemms::{load_rows, v_slice, TileGemms, Tiling};
+use super::tile_gemms::{load_rows, v_slice, TileGemms, Tiling, UWeight};
 use super::transposed::{g2, COMPS};
-use super::weight_transform::{transform, WeightSource};
+use super::weight_transform::{transform, transform_rows, Components, Lanes, WeightSource};
 use super::{Epilogue, OutPtr};
 use crate::kernels::simd::multiversion;
 
 /// The transformed weight (25, cout, cin) from the conv's OHWI weight (cout, 3, 3, cin), in
 /// f64.
 pub(crate) fn transform_weight(w: WeightSource, cout: usize, cin: usize) -> Vec<f32> {
-    transform::<COMPS>(w, cout, cin, "strided winograd", |taps| {
+    transform(w, cout, cin, "strided winograd", &StridedPhases)
+}
+
+/// [`transform_weight`] of output channels `rows` only, into `out` (25, rows, cin).
+pub(crate) fn transform_weight_rows(
+    w: WeightSource,
+    cout: usize,
+    cin: usize,
+    rows: std::ops::Range<usize>,
+    out: &mut [f32],
+) {
+    transform_rows(w, cout, cin, rows, out, &StridedPhases)
+}
+
+/// The F(2, 2) phase components of a 3x3 / stride 2 conv.
+struct StridedPhases;
+
+impl Components<COMPS> for StridedPhases {
+    #[inline(always)]
+    fn of(&self, taps: &[Lanes; 9]) -> [Lanes; COMPS] {
         let g = |ky: usize, kx: usize| taps[ky * 3 + kx];
-        let mut vals = [0f64; COMPS];
-        // Rows transformed: taps ky = 0, 2 of column kx.
+        let mut vals = [g(1, 1); COMPS]; // every one is set below
+                                         // Rows transformed: taps ky = 0, 2 of column kx.
         let col = |kx: usize| g2(g(0, kx), g(2, kx));
         let (c0, c2) = (col(0), col(2));
         for s in 0..3 {
@@ -51,7 +70,7 @@ pub(crate) fn transform_weight(w: WeightSource, cout: usize, cin: usize) -> Vec<
             }
         }
         vals
-    })
+    }
 }
 
 // As in `transposed`, each element loop writes one slice, so that it vectorises.
@@ -213,7 +232,7 @@ multiversion! {
 /// out: (cout, (h - 1) / 2 + 1, (w - 1) / 2 + 1), every element written.
 pub(crate) fn conv3x3_s2(
     x: &Planes,
-    u: &[f32],
+    u: UWeight,
     cout: usize,
     epi: Epilogue,
     out: &mut [MaybeUninit<f32>],

@@ -15,9 +15,9 @@
 use std::mem::MaybeUninit;
 
 use super::planes::Planes;
-use super::tile_gemms::TileGemms;
-use super::weight_transform::transform;
+use super::tile_gemms::{TileGemms, UWeight};
 pub(crate) use super::weight_transform::WeightSource;
+use super::weight_transform::{transform, transform_rows, Components, Lanes};
 use super::{Epilogue, OutPtr};
 use crate::kernels::simd::multiversion;
 
@@ -25,17 +25,36 @@ use crate::kernels::simd::multiversion;
 pub(crate) const COMPS: usize = 25;
 
 /// `G k` of F(2, 2): `[k0, k0 + k1, k1]`.
-pub(crate) fn g2(k0: f64, k1: f64) -> [f64; 3] {
+#[inline(always)]
+pub(crate) fn g2(k0: Lanes, k1: Lanes) -> [Lanes; 3] {
     [k0, k0 + k1, k1]
 }
 
 /// The transformed weight (25, cout, cin) from the transposed conv's weight laid out
 /// (cout, 3, 3, cin), in f64.
 pub(crate) fn transform_weight(w: WeightSource, cout: usize, cin: usize) -> Vec<f32> {
-    transform::<COMPS>(w, cout, cin, "transposed winograd", |taps| {
+    transform(w, cout, cin, "transposed winograd", &TransposedPhases)
+}
+
+/// [`transform_weight`] of output channels `rows` only, into `out` (25, rows, cin).
+pub(crate) fn transform_weight_rows(
+    w: WeightSource,
+    cout: usize,
+    cin: usize,
+    rows: std::ops::Range<usize>,
+    out: &mut [f32],
+) {
+    transform_rows(w, cout, cin, rows, out, &TransposedPhases)
+}
+
+/// The F(2, 2) phase components of a stride-2 transposed conv.
+struct TransposedPhases;
+
+impl Components<COMPS> for TransposedPhases {
+    #[inline(always)]
+    fn of(&self, taps: &[Lanes; 9]) -> [Lanes; COMPS] {
         let g = |ky: usize, kx: usize| taps[ky * 3 + kx];
-        let mut vals = [0f64; COMPS];
-        vals[..4].fill(g(1, 1));
+        let mut vals = [g(1, 1); COMPS]; // every one is set below; 0..4 stay g(1, 1)
         let col = g2(g(1, 2), g(1, 0));
         let row = g2(g(2, 1), g(0, 1));
         for i in 0..2 {
@@ -54,7 +73,7 @@ pub(crate) fn transform_weight(w: WeightSource, cout: usize, cin: usize) -> Vec<
             }
         }
         vals
-    })
+    }
 }
 
 /// Geometry of one call.
@@ -286,7 +305,7 @@ multiversion! {
 /// 2w - 1 + op).
 pub(crate) fn conv_transpose(
     x: &Planes,
-    u: &[f32],
+    u: UWeight,
     cout: usize,
     op: usize,
     epi: Epilogue,

@@ -21,8 +21,8 @@
 use std::mem::MaybeUninit;
 
 use super::planes::Planes;
-use super::tile_gemms::{load_rows, v_slice, TileGemms, Tiling};
-use super::weight_transform::{transform, WeightSource};
+use super::tile_gemms::{load_rows, v_slice, TileGemms, Tiling, UWeight};
+use super::weight_transform::{transform, transform_rows, Components, Lanes, WeightSource};
 use super::{Epilogue, OutPtr};
 use crate::kernels::simd::multiversion;
 
@@ -81,20 +81,58 @@ pub(crate) fn transform_weight(
     cin: usize,
 ) -> Vec<f32> {
     match variant {
-        Variant::F2 => transform(w, cout, cin, "winograd", |g| g_g_gt::<4, 16>(&G2, g)),
-        Variant::F4 => transform(w, cout, cin, "winograd", |g| g_g_gt::<6, 36>(&G4, g)),
+        Variant::F2 => transform(w, cout, cin, "winograd", &GgGt::<false>),
+        Variant::F4 => transform(w, cout, cin, "winograd", &GgGt::<true>),
     }
 }
 
-/// `G g G^T` of one pair (`A x A`, row-major), taps `g[ky * 3 + kx]`.
+/// [`transform_weight`] of output channels `rows` only, into `out` (a^2, rows, cin).
+pub(crate) fn transform_weight_rows(
+    variant: Variant,
+    w: WeightSource,
+    cout: usize,
+    cin: usize,
+    rows: std::ops::Range<usize>,
+    out: &mut [f32],
+) {
+    match variant {
+        Variant::F2 => transform_rows(w, cout, cin, rows, out, &GgGt::<false>),
+        Variant::F4 => transform_rows(w, cout, cin, rows, out, &GgGt::<true>),
+    }
+}
+
+/// `G g G^T` of [`Lanes`] pairs (`A x A`, row-major), G of F(2x2, 3x3) or F(4x4, 3x3) by
+/// [`Variant`]: a type per G, so that its entries are constants where it inlines (read from a
+/// runtime table, the compiler gathered them). Each sum is left to right, as
+/// `Iterator::sum` adds (from -0.0, which changes no value).
+struct GgGt<const F4: bool>;
+
+impl Components<16> for GgGt<false> {
+    #[inline(always)]
+    fn of(&self, g: &[Lanes; 9]) -> [Lanes; 16] {
+        g_g_gt::<4, 16>(&G2, g)
+    }
+}
+
+impl Components<36> for GgGt<true> {
+    #[inline(always)]
+    fn of(&self, g: &[Lanes; 9]) -> [Lanes; 36] {
+        g_g_gt::<6, 36>(&G4, g)
+    }
+}
+
 #[inline(always)]
-fn g_g_gt<const A: usize, const AA: usize>(g_rows: &[[f64; 3]; A], g: &[f64; 9]) -> [f64; AA] {
-    let mut u = [0f64; AA];
-    for (r, gr) in g_rows.iter().enumerate() {
+fn g_g_gt<const A: usize, const AA: usize>(g_rows: &[[f64; 3]; A], g: &[Lanes; 9]) -> [Lanes; AA] {
+    let mut u = [g[0]; AA];
+    for r in 0..A {
+        let gr = g_rows[r];
         // t[kx] = (G g)[r][kx]
-        let t: [f64; 3] = std::array::from_fn(|kx| (0..3).map(|ky| gr[ky] * g[ky * 3 + kx]).sum());
-        for (c, gc) in g_rows.iter().enumerate() {
-            u[r * A + c] = (0..3).map(|kx| t[kx] * gc[kx]).sum();
+        let t0 = g[0] * gr[0] + g[3] * gr[1] + g[6] * gr[2];
+        let t1 = g[1] * gr[0] + g[4] * gr[1] + g[7] * gr[2];
+        let t2 = g[2] * gr[0] + g[5] * gr[1] + g[8] * gr[2];
+        for c in 0..A {
+            let gc = g_rows[c];
+            u[r * A + c] = t0 * gc[0] + t1 * gc[1] + t2 * gc[2];
         }
     }
     u
@@ -421,7 +459,7 @@ multiversion! {
 pub(crate) fn conv3x3(
     variant: Variant,
     x: &Planes,
-    u: &[f32],
+    u: UWeight,
     cout: usize,
     epi: Epilogue,
     out: &mut [MaybeUninit<f32>],

@@ -637,7 +637,10 @@ fn strided_winograd_matches_candle_and_the_direct_path() -> Result<()> {
 
 /// A half-precision resident weight (f16, bf16) gives exactly the output of the f32 weight it
 /// widens to, on every path (direct, Winograd F4 and F2, stride-2 phases, transposed phases, a
-/// concatenation read in place, the fused residual), and keeps no transformed weight.
+/// concatenation read in place, the fused residual), and keeps no transformed weight. The
+/// transformed paths run once on an input of one block of tiles (the transform built by
+/// blocks of output channels inside the gemm loop) and once on more than one block (built
+/// whole first).
 #[test]
 fn half_resident_weights_match_their_widened_f32_exactly() -> Result<()> {
     let dev = Device::Cpu;
@@ -645,12 +648,16 @@ fn half_resident_weights_match_their_widened_f32_exactly() -> Result<()> {
     let b = randn(0f32, 0.5, 40, &dev)?;
     for half in [DType::F16, DType::BF16] {
         // (weight shape, stride, transposed, input)
-        let cases: [(&[usize], usize, bool, &[usize]); 5] = [
+        let cases: [(&[usize], usize, bool, &[usize]); 8] = [
             (&[40, 24, 3, 3], 1, false, &[1, 24, 40, 36]),
             (&[40, 160, 3, 3], 1, false, &[1, 160, 20, 24]),
             (&[40, 24, 3, 3], 2, false, &[1, 24, 40, 36]),
             (&[24, 40, 3, 3], 2, true, &[1, 24, 20, 18]),
             (&[40, 24, 1, 1], 1, false, &[1, 24, 9, 7]),
+            // Over 512 tiles: more than one block of tiles.
+            (&[40, 24, 3, 3], 1, false, &[1, 24, 100, 96]),
+            (&[40, 24, 3, 3], 2, false, &[1, 24, 100, 96]),
+            (&[24, 40, 3, 3], 2, true, &[1, 24, 50, 48]),
         ];
         for (shape, stride, transposed, input) in cases {
             let w = randn(0f32, 0.05, shape, &dev)?.to_dtype(half)?;
