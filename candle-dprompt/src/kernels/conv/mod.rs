@@ -33,7 +33,6 @@ mod winograd_weight_grad;
 
 pub(crate) use direct::{conv, conv_transpose_s2k3};
 pub(crate) use epilogue::{add_relu_slices, Epilogue};
-pub(crate) use tile_gemms::UWeight;
 pub(crate) use weight_grad::weight_grad;
 pub(crate) use winograd_weight_grad::weight_grad_f2;
 

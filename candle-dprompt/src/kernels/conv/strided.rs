@@ -20,9 +20,9 @@
 use std::mem::MaybeUninit;
 
 use super::planes::Planes;
-use super::tile_gemms::{load_rows, v_slice, TileGemms, Tiling, UWeight};
+use super::tile_gemms::{load_rows, v_slice, TileGemms, Tiling};
 use super::transposed::{g2, COMPS};
-use super::weight_transform::{transform, transform_rows, Components, Lanes, WeightSource};
+use super::weight_transform::{transform, Components, Lanes, WeightSource};
 use super::{Epilogue, OutPtr};
 use crate::kernels::simd::multiversion;
 
@@ -30,17 +30,6 @@ use crate::kernels::simd::multiversion;
 /// f64.
 pub(crate) fn transform_weight(w: WeightSource, cout: usize, cin: usize) -> Vec<f32> {
     transform(w, cout, cin, "strided winograd", &StridedPhases)
-}
-
-/// [`transform_weight`] of output channels `rows` only, into `out` (25, rows, cin).
-pub(crate) fn transform_weight_rows(
-    w: WeightSource,
-    cout: usize,
-    cin: usize,
-    rows: std::ops::Range<usize>,
-    out: &mut [f32],
-) {
-    transform_rows(w, cout, cin, rows, out, &StridedPhases)
 }
 
 /// The F(2, 2) phase components of a 3x3 / stride 2 conv.
@@ -232,7 +221,7 @@ multiversion! {
 /// out: (cout, (h - 1) / 2 + 1, (w - 1) / 2 + 1), every element written.
 pub(crate) fn conv3x3_s2(
     x: &Planes,
-    u: UWeight,
+    u: &[f32],
     cout: usize,
     epi: Epilogue,
     out: &mut [MaybeUninit<f32>],

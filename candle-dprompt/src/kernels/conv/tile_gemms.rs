@@ -3,8 +3,6 @@
 //! transform component `M[xi] = U[xi] . V[xi]`, an output transform per output channel; and
 //! the helpers that read padded input rows split by column modulo the tile size.
 
-use std::ops::Range;
-
 use gemm::Parallelism;
 use rayon::prelude::*;
 
@@ -106,29 +104,6 @@ pub(crate) unsafe fn v_slice<'a>(
     unsafe { std::slice::from_raw_parts_mut(v.0.add((xi * t.cin + ci) * nt + tile0), t.tw) }
 }
 
-/// Floats of a [`UWeight::ByRows`] block at most (2 MB: it is read back from the cache by
-/// the gemms right after it is written).
-const ROW_BLOCK_FLOATS: usize = 512 * 1024;
-/// Output channels of a [`UWeight::ByRows`] block at least: thinner blocks make thin gemms
-/// that repack V for every few rows (at 8 rows the prompt decoder's widest transposed convs,
-/// 1792 and 2048 channels in, ran slower than with the transform built whole). A conv whose
-/// block of this many rows exceeds [`ROW_BLOCK_FLOATS`] has its transform built whole.
-const MIN_ROW_BLOCK: usize = 32;
-
-/// The transformed weight `U (comps, cout, cin)` of one call.
-#[derive(Clone, Copy)]
-pub(crate) enum UWeight<'a> {
-    /// Built whole (kept by the conv, or built for this call).
-    Built(&'a [f32]),
-    /// Built for this call by `f(rows, out)`, `out` the `(comps, rows, cin)` block of output
-    /// channels `rows` (a half-precision weight's transform, built on every call). An input
-    /// of one block of tiles runs its gemms a block of output channels at a time, right after
-    /// that block's transform, so the transform is read from cache instead of being written
-    /// whole to memory and read back (it is 1.8x to 4x the f32 weight); a larger input, or a
-    /// conv too wide for a block of [`MIN_ROW_BLOCK`] rows, has it built whole first.
-    ByRows(&'a (dyn Fn(Range<usize>, &mut [f32]) + Sync)),
-}
-
 /// The skeleton shared by the Winograd convs: tile rows in blocks of `nt` tiles; per block
 /// the input transform of every channel into `V (comps, cin, nt)`, the `comps` gemms
 /// `M[xi] = U[xi] . V[xi]`, and the output transform of every output channel.
@@ -139,48 +114,8 @@ pub(crate) struct TileGemms<'a> {
     /// Tile rows and columns.
     pub th: usize,
     pub tw: usize,
-    pub u: UWeight<'a>,
-}
-
-/// Output channels per block of a [`UWeight::ByRows`] transform: about
-/// [`ROW_BLOCK_FLOATS`] per block, and at least two blocks per thread.
-fn row_block(comps: usize, cin: usize, cout: usize, threads: usize) -> usize {
-    (ROW_BLOCK_FLOATS / (comps * cin).max(1))
-        .max(MIN_ROW_BLOCK)
-        .min(cout.div_ceil(2 * threads))
-        .max(1)
-}
-
-/// The whole `(comps, cout, cin)` transform from `make`, built a block of output channels
-/// at a time in parallel.
-fn build_whole(
-    make: &(dyn Fn(Range<usize>, &mut [f32]) + Sync),
-    comps: usize,
-    cout: usize,
-    cin: usize,
-) -> Vec<f32> {
-    let threads = rayon::current_num_threads();
-    let rb = row_block(comps, cin, cout, threads);
-    let mut u = vec![0f32; comps * cout * cin];
-    let u_ptr = OutPtr(u.as_mut_ptr());
-    (0..cout.div_ceil(rb)).into_par_iter().for_each(|b| {
-        let rows = b * rb..(b * rb + rb).min(cout);
-        let run = rows.len() * cin;
-        with_buffer(comps * run, |block| {
-            make(rows.clone(), block);
-            for xi in 0..comps {
-                // SAFETY: elements (xi, rows, 0..cin) of u, written by this task only.
-                unsafe {
-                    std::ptr::copy_nonoverlapping(
-                        block.as_ptr().add(xi * run),
-                        u_ptr.get().add((xi * cout + rows.start) * cin),
-                        run,
-                    )
-                };
-            }
-        });
-    });
-    u
+    /// (comps, cout, cin).
+    pub u: &'a [f32],
 }
 
 impl TileGemms<'_> {
@@ -193,26 +128,13 @@ impl TileGemms<'_> {
         output: impl Fn(usize, (usize, usize), &[f32], usize) + Sync,
     ) {
         let (comps, cin, cout, th, tw) = (self.comps, self.cin, self.cout, self.th, self.tw);
+        assert_eq!(self.u.len(), comps * cout * cin, "winograd: weight size");
+        let u = self.u;
         let per_tile = comps * (cin + cout);
         let want = (BLOCK_FLOATS / per_tile).max(MIN_TILES);
         let rows = want.div_ceil(tw).clamp(1, th);
         let blocks = th.div_ceil(rows);
         let threads = rayon::current_num_threads();
-        // The whole U, or (one block of tiles, a per-call transform) its maker.
-        let whole;
-        let (u, by_rows) = match self.u {
-            UWeight::Built(u) => (u, None),
-            UWeight::ByRows(make)
-                if blocks > 1 || comps * cin * MIN_ROW_BLOCK > ROW_BLOCK_FLOATS =>
-            {
-                whole = build_whole(make, comps, cout, cin);
-                (whole.as_slice(), None)
-            }
-            UWeight::ByRows(make) => (&[][..], Some(make)),
-        };
-        if by_rows.is_none() {
-            assert_eq!(u.len(), comps * cout * cin, "winograd: weight size");
-        }
         let block = |blk: usize, parallel: bool, scratch: &mut [f32]| {
             let i0 = blk * rows;
             let rn = rows.min(th - i0);
@@ -266,50 +188,10 @@ impl TileGemms<'_> {
                     )
                 }
             };
-            // A per-call transform a block of output channels at a time: the block's
-            // transform, then its rows of every M[xi].
-            let rows_task = |rb: usize, b: usize| {
-                let Some(make) = by_rows else { return };
-                let co = b * rb..(b * rb + rb).min(cout);
-                let nb = co.len();
-                with_buffer(comps * nb * cin, |ub| {
-                    make(co.clone(), ub);
-                    for xi in 0..comps {
-                        // SAFETY: rows co of M[xi] (cout x nt) are written by this task only;
-                        // the block's U[xi] (nb x cin) and V[xi] (cin x nt) are in bounds.
-                        unsafe {
-                            sgemm(
-                                nb,
-                                nt,
-                                cin,
-                                m_ptr.get().add((xi * cout + co.start) * nt),
-                                nt as isize,
-                                1,
-                                false,
-                                ub.as_ptr().add(xi * nb * cin),
-                                cin as isize,
-                                1,
-                                v.as_ptr().add(xi * cin * nt),
-                                nt as isize,
-                                1,
-                                Parallelism::None,
-                            )
-                        }
-                    }
-                });
-            };
-            match (by_rows.is_some(), parallel) {
-                (true, _) => {
-                    let rb = row_block(comps, cin, cout, if parallel { threads } else { 1 });
-                    let n = cout.div_ceil(rb);
-                    if parallel {
-                        (0..n).into_par_iter().for_each(|b| rows_task(rb, b));
-                    } else {
-                        (0..n).for_each(|b| rows_task(rb, b));
-                    }
-                }
-                (false, true) => (0..comps * parts).into_par_iter().for_each(gemm_task),
-                (false, false) => (0..comps).for_each(gemm_task),
+            if parallel {
+                (0..comps * parts).into_par_iter().for_each(gemm_task);
+            } else {
+                (0..comps).for_each(gemm_task);
             }
             let m: &[f32] = m;
             let out_t = |co: usize| output(co, (i0, rn), m, nt);

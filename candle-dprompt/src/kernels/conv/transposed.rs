@@ -15,9 +15,9 @@
 use std::mem::MaybeUninit;
 
 use super::planes::Planes;
-use super::tile_gemms::{TileGemms, UWeight};
+use super::tile_gemms::TileGemms;
 pub(crate) use super::weight_transform::WeightSource;
-use super::weight_transform::{transform, transform_rows, Components, Lanes};
+use super::weight_transform::{transform, Components, Lanes};
 use super::{Epilogue, OutPtr};
 use crate::kernels::simd::multiversion;
 
@@ -34,17 +34,6 @@ pub(crate) fn g2(k0: Lanes, k1: Lanes) -> [Lanes; 3] {
 /// (cout, 3, 3, cin), in f64.
 pub(crate) fn transform_weight(w: WeightSource, cout: usize, cin: usize) -> Vec<f32> {
     transform(w, cout, cin, "transposed winograd", &TransposedPhases)
-}
-
-/// [`transform_weight`] of output channels `rows` only, into `out` (25, rows, cin).
-pub(crate) fn transform_weight_rows(
-    w: WeightSource,
-    cout: usize,
-    cin: usize,
-    rows: std::ops::Range<usize>,
-    out: &mut [f32],
-) {
-    transform_rows(w, cout, cin, rows, out, &TransposedPhases)
 }
 
 /// The F(2, 2) phase components of a stride-2 transposed conv.
@@ -305,7 +294,7 @@ multiversion! {
 /// 2w - 1 + op).
 pub(crate) fn conv_transpose(
     x: &Planes,
-    u: UWeight,
+    u: &[f32],
     cout: usize,
     op: usize,
     epi: Epilogue,

@@ -129,41 +129,6 @@ pub(crate) fn transform<const N: usize>(
     u
 }
 
-/// `(N, rows, cin)` into `out`: [`transform`] of output channels `rows` only, on this thread
-/// (the same values: each pair's components do not depend on the others).
-pub(crate) fn transform_rows<const N: usize>(
-    w: WeightSource,
-    cout: usize,
-    cin: usize,
-    rows: std::ops::Range<usize>,
-    out: &mut [f32],
-    components: &impl Components<N>,
-) {
-    assert_eq!(w.len(), cout * 9 * cin, "transform: weight size");
-    assert!(rows.end <= cout, "transform: rows {rows:?} of {cout}");
-    let plane = rows.len() * cin;
-    assert_eq!(out.len(), N * plane, "transform: output size");
-    let simd = level();
-    let (mut row32, mut taps) = (vec![0f32; 9 * cin], vec![0f64; 9 * cin]);
-    for (i, co) in rows.enumerate() {
-        // SAFETY: element (0, i, 0) of out (N, rows, cin); the writes (xi, i, 0..cin) stay
-        // inside it.
-        unsafe {
-            let at = out.as_mut_ptr().add(i * cin);
-            channel_at(
-                simd,
-                w,
-                co,
-                cin,
-                plane,
-                (&mut row32, &mut taps),
-                at,
-                components,
-            )
-        }
-    }
-}
-
 /// Output channel `co` of `w` widened through the scratch rows `(row32, taps)`, then
 /// [`channel`] at the given level.
 ///

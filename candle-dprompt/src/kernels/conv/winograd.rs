@@ -21,8 +21,8 @@
 use std::mem::MaybeUninit;
 
 use super::planes::Planes;
-use super::tile_gemms::{load_rows, v_slice, TileGemms, Tiling, UWeight};
-use super::weight_transform::{transform, transform_rows, Components, Lanes, WeightSource};
+use super::tile_gemms::{load_rows, v_slice, TileGemms, Tiling};
+use super::weight_transform::{transform, Components, Lanes, WeightSource};
 use super::{Epilogue, OutPtr};
 use crate::kernels::simd::multiversion;
 
@@ -83,21 +83,6 @@ pub(crate) fn transform_weight(
     match variant {
         Variant::F2 => transform(w, cout, cin, "winograd", &GgGt::<false>),
         Variant::F4 => transform(w, cout, cin, "winograd", &GgGt::<true>),
-    }
-}
-
-/// [`transform_weight`] of output channels `rows` only, into `out` (a^2, rows, cin).
-pub(crate) fn transform_weight_rows(
-    variant: Variant,
-    w: WeightSource,
-    cout: usize,
-    cin: usize,
-    rows: std::ops::Range<usize>,
-    out: &mut [f32],
-) {
-    match variant {
-        Variant::F2 => transform_rows(w, cout, cin, rows, out, &GgGt::<false>),
-        Variant::F4 => transform_rows(w, cout, cin, rows, out, &GgGt::<true>),
     }
 }
 
@@ -459,7 +444,7 @@ multiversion! {
 pub(crate) fn conv3x3(
     variant: Variant,
     x: &Planes,
-    u: UWeight,
+    u: &[f32],
     cout: usize,
     epi: Epilogue,
     out: &mut [MaybeUninit<f32>],

@@ -638,9 +638,7 @@ fn strided_winograd_matches_candle_and_the_direct_path() -> Result<()> {
 /// A half-precision resident weight (f16, bf16) gives exactly the output of the f32 weight it
 /// widens to, on every path (direct, Winograd F4 and F2, stride-2 phases, transposed phases, a
 /// concatenation read in place, the fused residual), and keeps no transformed weight. The
-/// transformed paths run once on an input of one block of tiles (the transform built by
-/// blocks of output channels inside the gemm loop) and once on more than one block (built
-/// whole first).
+/// transformed paths run on inputs of one block of tiles and of several (`tile_gemms`).
 #[test]
 fn half_resident_weights_match_their_widened_f32_exactly() -> Result<()> {
     let dev = Device::Cpu;

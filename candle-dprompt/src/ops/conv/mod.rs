@@ -28,7 +28,6 @@ pub use prepared::PreparedConv;
 
 use std::borrow::Cow;
 use std::mem::MaybeUninit;
-use std::ops::Range;
 use std::sync::Arc;
 
 use candle_core::backend::BackendStorage;
@@ -38,9 +37,7 @@ use super::c_order;
 use crate::kernels::conv::planes::Planes;
 use crate::kernels::conv::weight_transform::WeightSource;
 use crate::kernels::conv::winograd::Variant as WinogradVariant;
-use crate::kernels::conv::{
-    self as kernels, new_output, strided, transposed, winograd, Epilogue, UWeight,
-};
+use crate::kernels::conv::{self as kernels, new_output, strided, transposed, winograd, Epilogue};
 use crate::nn::activation::Activation;
 use crate::ops::sums::sum_channels;
 use weight_grad::WeightGrad;
@@ -127,45 +124,25 @@ impl LazyTransform {
         }
     }
 
-    /// The transformed weight for an input of `tiles` tiles (`make` builds it on first use),
-    /// [`CallTransform::PerCall`] when not cached, or `None` when the direct kernels should
-    /// run.
+    /// The transformed weight for an input of `tiles` tiles (`make` builds it on first use,
+    /// or on every call when not cached), or `None` when the direct kernels should run.
     pub(crate) fn for_tiles(
         &self,
         tiles: usize,
         make: impl FnOnce() -> Vec<f32>,
-    ) -> Option<CallTransform<'_>> {
+    ) -> Option<Cow<'_, [f32]>> {
         if tiles < self.min_tiles {
             return None;
         }
         Some(match self.cached {
-            true => CallTransform::Kept(self.weight.get_or_init(make).as_slice()),
-            false => CallTransform::PerCall,
+            true => Cow::Borrowed(self.weight.get_or_init(make).as_slice()),
+            false => Cow::Owned(make()),
         })
     }
 
     /// Whether the transformed weight has been built (and kept).
     pub(crate) fn is_built(&self) -> bool {
         self.weight.get().is_some()
-    }
-}
-
-/// How a transformed path gets its weight for one call.
-#[derive(Clone, Copy)]
-pub(crate) enum CallTransform<'a> {
-    /// The transform the conv keeps.
-    Kept(&'a [f32]),
-    /// Built during the call by the kernel (`UWeight::ByRows`): a half-precision weight's.
-    PerCall,
-}
-
-impl<'a> CallTransform<'a> {
-    /// The kernels' form, `rows` building a block of output channels for a per-call one.
-    fn weight(self, rows: &'a (dyn Fn(Range<usize>, &mut [f32]) + Sync)) -> UWeight<'a> {
-        match self {
-            CallTransform::Kept(u) => UWeight::Built(u),
-            CallTransform::PerCall => UWeight::ByRows(rows),
-        }
     }
 }
 
@@ -340,8 +317,7 @@ impl ConvOp {
     ) {
         let (h, wd, cin) = (x.h, x.w, w.len() / (cout * k * k).max(1));
         let (ho, wo) = self.output_hw(k, h, wd);
-        // The transformed weight this input runs with, if any (built on first use, or per
-        // call by the kernel from `*_rows`).
+        // The transformed weight this input runs with, if any (built on first use).
         let wino = match (self.geom, self.winograd.as_deref()) {
             (Geom::Conv { .. }, Some((v, lazy))) if k == 3 => {
                 let m = v.output_tile();
@@ -365,32 +341,16 @@ impl ConvOp {
                 }),
             _ => None,
         };
-        let src = w.source();
         match (self.geom, wino, strided) {
-            (Geom::Conv { .. }, Some((v, u)), _) => {
-                let rows = |r: Range<usize>, out: &mut [f32]| {
-                    winograd::transform_weight_rows(v, src, cout, cin, r, out)
-                };
-                winograd::conv3x3(v, x, u.weight(&rows), cout, epi, ys)
-            }
-            (Geom::Conv { .. }, None, Some(u)) => {
-                let rows = |r: Range<usize>, out: &mut [f32]| {
-                    strided::transform_weight_rows(src, cout, cin, r, out)
-                };
-                strided::conv3x3_s2(x, u.weight(&rows), cout, epi, ys)
-            }
+            (Geom::Conv { .. }, Some((v, u)), _) => winograd::conv3x3(v, x, &u, cout, epi, ys),
+            (Geom::Conv { .. }, None, Some(u)) => strided::conv3x3_s2(x, &u, cout, epi, ys),
             (Geom::Conv { stride, padding }, None, None) => {
                 w.by_output_blocks(cout, ho * wo, epi, ys, |wb, cb, epi, ys| {
                     kernels::conv(x, wb, cb, k, stride, padding, epi, ys)
                 })
             }
             (Geom::TransposedS2K3 { output_padding }, _, _) => match phases {
-                Some(u) => {
-                    let rows = |r: Range<usize>, out: &mut [f32]| {
-                        transposed::transform_weight_rows(src, cout, cin, r, out)
-                    };
-                    transposed::conv_transpose(x, u.weight(&rows), cout, output_padding, epi, ys)
-                }
+                Some(u) => transposed::conv_transpose(x, &u, cout, output_padding, epi, ys),
                 None => w.by_output_blocks(cout, ho * wo, epi, ys, |wb, cb, epi, ys| {
                     kernels::conv_transpose_s2k3(x, wb, cb, output_padding, epi, ys)
                 }),
