@@ -15,8 +15,7 @@ use std::ops::Range;
 
 use rayon::prelude::*;
 
-use crate::kernels::scratch::with_buffer;
-use crate::kernels::widen::Half;
+use crate::kernels::widen::{to_f32, Half};
 
 /// Up to this many rows the product runs as `W @ x^T` (see the module doc).
 pub(crate) const TRANSPOSED_MAX_ROWS: usize = 320;
@@ -55,17 +54,14 @@ impl<T: Sync> WeightRows<T> for Borrowed<'_, T> {
     }
 }
 
-/// A half-precision weight, each block widened to f32 into this thread's scratch buffer (no
-/// allocation, no zeroing, the same memory block after block); `.1` is its row length.
+/// A half-precision weight, each block widened to f32 for the gemm that reads it (a new
+/// vector, written once, freed after: kept per thread, the blocks of the widest layers held
+/// 0.2 GB more at 352x1216); `.1` is its row length.
 struct Widened<'a, H>(&'a [H], usize);
 
 impl<H: Half> WeightRows<f32> for Widened<'_, H> {
     fn with_rows<R>(&self, rows: Range<usize>, f: impl FnOnce(&[f32]) -> R) -> R {
-        let src = &self.0[rows.start * self.1..rows.end * self.1];
-        with_buffer(src.len(), |buf| {
-            crate::kernels::widen::widen_into(src, buf);
-            f(buf)
-        })
+        f(&to_f32(&self.0[rows.start * self.1..rows.end * self.1]))
     }
 }
 
@@ -143,7 +139,7 @@ pub(crate) fn linear_half<H: Half>(
     k: usize,
 ) -> Vec<f32> {
     if m == 0 || k == 0 || bias.is_empty() {
-        return linear(x, &crate::kernels::widen::to_f32(w), bias, m, k);
+        return linear(x, &to_f32(w), bias, m, k);
     }
     if m > TRANSPOSED_MAX_ROWS {
         return linear_rows(x, bias, m, k, HALF_COLS, &Widened(w, k));

@@ -41,8 +41,6 @@
 //! - One folder or file per family: [`conv`], [`propagation`], [`deform_sampling`],
 //!   [`attention`], [`norms`], [`elementwise`], [`linear`], [`bilinear`].
 //! - [`widen`]: half-precision resident weights to f32, per call.
-//! - [`scratch`]: per-thread reusable buffers for large temporaries (conv tiles and padded
-//!   inputs, widened weight blocks).
 //! - [`strided_copy`]: a strided (permuted, flipped) view of up to four axes into C order,
 //!   reading whole cache lines (weight relayouts, `ops::c_order`).
 //! - [`sums`]: the backward passes' bias-gradient sums, in candle's order.
@@ -56,7 +54,6 @@ pub(crate) mod float;
 pub(crate) mod linear;
 pub(crate) mod norms;
 pub(crate) mod propagation;
-pub(crate) mod scratch;
 pub mod simd;
 pub(crate) mod strided_copy;
 pub(crate) mod sums;

@@ -18,8 +18,8 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::planes::Planes;
+use super::scratch::with_buffer;
 use super::{conv_out, sgemm, Epilogue, OutPtr};
-use crate::kernels::scratch::with_buffer;
 use crate::kernels::simd::multiversion;
 
 /// Pixels per gemm call at least, when the image has them: the weight operand is repacked

@@ -23,6 +23,7 @@ mod direct;
 mod epilogue;
 pub(crate) mod layout;
 pub(crate) mod planes;
+mod scratch;
 pub(crate) mod strided;
 mod tile_gemms;
 pub(crate) mod transposed;

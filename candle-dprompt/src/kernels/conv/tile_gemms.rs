@@ -6,8 +6,8 @@
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use super::scratch::with_buffer;
 use super::{sgemm, OutPtr};
-use crate::kernels::scratch::with_buffer;
 
 /// Tiles per block at least (gemm efficiency: U[xi] is repacked for every block).
 const MIN_TILES: usize = 512;

@@ -17,7 +17,7 @@ use rayon::prelude::*;
 
 use super::OutPtr;
 use crate::kernels::simd::{level, SimdLevel};
-use crate::kernels::widen::Half;
+use crate::kernels::widen::widen_into;
 
 /// A conv weight in the kernels' layout `(cout, k, k, cin)`, as stored.
 #[derive(Debug, Clone, Copy)]
@@ -41,8 +41,8 @@ impl WeightSource<'_> {
         let end = start + dst.len();
         match self {
             WeightSource::F32(w) => dst.copy_from_slice(&w[start..end]),
-            WeightSource::F16(w) => f16::widen_run(&w[start..end], dst),
-            WeightSource::Bf16(w) => bf16::widen_run(&w[start..end], dst),
+            WeightSource::F16(w) => widen_into(&w[start..end], dst),
+            WeightSource::Bf16(w) => widen_into(&w[start..end], dst),
         }
     }
 }

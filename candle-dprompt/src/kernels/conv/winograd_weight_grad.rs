@@ -14,10 +14,10 @@ use gemm::Parallelism;
 use rayon::prelude::*;
 
 use super::planes::Planes;
+use super::scratch::with_buffer;
 use super::tile_gemms::Tiling;
 use super::winograd::{input_f2, G2};
 use super::{sgemm, OutPtr};
-use crate::kernels::scratch::with_buffer;
 use crate::kernels::simd::multiversion;
 
 /// Tiles per block at least (the gemms' inner dimension).

@@ -1,5 +1,5 @@
 //! Reusable per-thread buffers for the kernels' large temporaries (padded/polyphase inputs,
-//! gemm output blocks, Winograd tiles, the widened blocks of a half-precision weight), so that repeated forwards do not map, fault in and
+//! gemm output blocks, Winograd tiles), so that repeated forwards do not map, fault in and
 //! zero fresh pages every time (on this kind of machine the kernel's page clearing took about
 //! a fifth of the prompt branch's CPU time at 240x1216 before). Contents are unspecified:
 //! every user writes the elements it reads.
