@@ -7,8 +7,9 @@
 //! call (`ops::conv::LazyTransform`), so it must be fast. Per output channel (one rayon task)
 //! the 9 tap rows are widened once to f64; the components are then computed for [`LANES`]
 //! input channels at once ([`Lanes`], elementwise, so that the arithmetic vectorises; each
-//! lane is the scalar expression, bit for bit), in the AVX2 build where the CPU has AVX2, and each component's run of [`BLOCK`] channels copied to its plane. The result does
-//! not depend on the source's layout, the blocking or the SIMD level.
+//! lane is the scalar expression, bit for bit), in the AVX2 build where the CPU has AVX2, and
+//! each component's run of [`BLOCK`] channels is copied to its plane. The result does not
+//! depend on the source's layout, the blocking or the SIMD level.
 
 use std::ops::{Add, Mul, Sub};
 
@@ -116,47 +117,27 @@ pub(crate) fn transform<const N: usize>(
     (0..cout).into_par_iter().for_each_init(
         || (vec![0f32; 9 * cin], vec![0f64; 9 * cin]),
         |(row32, taps), co| {
+            w.widen_into(co * 9 * cin, row32);
+            for (t, &v) in taps.iter_mut().zip(row32.iter()) {
+                *t = f64::from(v);
+            }
             // SAFETY: `out` is element (0, co, 0) of u, whose N * plane capacity holds
             // (xi, co, 0..cin) for every xi; each co is written by this task alone.
             unsafe {
                 let out = ptr.get().add(co * cin);
-                channel_at(simd, w, co, cin, plane, (row32, taps), out, components)
+                match simd {
+                    #[cfg(target_arch = "x86_64")]
+                    SimdLevel::Avx512 | SimdLevel::Avx2 => {
+                        channel_avx2(taps, cin, plane, out, components)
+                    }
+                    _ => channel(taps, cin, plane, out, components),
+                }
             }
         },
     );
     // SAFETY: every one of the N * plane elements was written above.
     unsafe { u.set_len(N * plane) };
     u
-}
-
-/// Output channel `co` of `w` widened through the scratch rows `(row32, taps)`, then
-/// [`channel`] at the given level.
-///
-/// # Safety
-/// As [`channel`].
-#[allow(clippy::too_many_arguments)]
-unsafe fn channel_at<const N: usize, C: Components<N>>(
-    simd: SimdLevel,
-    w: WeightSource,
-    co: usize,
-    cin: usize,
-    plane: usize,
-    (row32, taps): (&mut [f32], &mut [f64]),
-    out: *mut f32,
-    components: &C,
-) {
-    w.widen_into(co * 9 * cin, row32);
-    for (t, &v) in taps.iter_mut().zip(row32.iter()) {
-        *t = f64::from(v);
-    }
-    // SAFETY: the caller's contract.
-    unsafe {
-        match simd {
-            #[cfg(target_arch = "x86_64")]
-            SimdLevel::Avx512 | SimdLevel::Avx2 => channel_avx2(taps, cin, plane, out, components),
-            _ => channel(taps, cin, plane, out, components),
-        }
-    }
 }
 
 /// [`channel`] built with AVX2, also on AVX-512 CPUs: an AVX-512 build of the same code was
