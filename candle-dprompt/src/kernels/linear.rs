@@ -11,7 +11,7 @@
 //! For few tokens the output features are split into one band per thread, each a
 //! single-threaded gemm call (gemm's own threading left the cores a quarter idle there).
 
-use std::ops::Range;
+use std::borrow::Cow;
 
 use rayon::prelude::*;
 
@@ -34,48 +34,26 @@ pub(crate) fn linear<T: candle_core::WithDType>(
         return (0..m).flat_map(|_| bias.iter().copied()).collect();
     }
     if m > TRANSPOSED_MAX_ROWS {
-        return linear_rows(x, bias, m, k, usize::MAX, &Borrowed(w, k));
+        return linear_rows(x, bias, m, k, usize::MAX, |rows| {
+            Cow::Borrowed(&w[rows.start * k..rows.end * k])
+        });
     }
-    linear_transposed(x, bias, m, k, usize::MAX, &Borrowed(w, k))
-}
-
-/// Rows of a weight matrix as a kernel reads them, a block of rows at a time.
-trait WeightRows<T>: Sync {
-    /// `f(rows r of the weight)`, row-major.
-    fn with_rows<R>(&self, rows: Range<usize>, f: impl FnOnce(&[T]) -> R) -> R;
-}
-
-/// A weight in the kernel's own type, lent as it is; `.1` is its row length.
-struct Borrowed<'a, T>(&'a [T], usize);
-
-impl<T: Sync> WeightRows<T> for Borrowed<'_, T> {
-    fn with_rows<R>(&self, rows: Range<usize>, f: impl FnOnce(&[T]) -> R) -> R {
-        f(&self.0[rows.start * self.1..rows.end * self.1])
-    }
-}
-
-/// A half-precision weight, each block widened to f32 for the gemm that reads it (a new
-/// vector, written once, freed after: kept per thread, the blocks of the widest layers held
-/// 0.2 GB more at 352x1216); `.1` is its row length.
-struct Widened<'a, H>(&'a [H], usize);
-
-impl<H: Half> WeightRows<f32> for Widened<'_, H> {
-    fn with_rows<R>(&self, rows: Range<usize>, f: impl FnOnce(&[f32]) -> R) -> R {
-        f(&to_f32(&self.0[rows.start * self.1..rows.end * self.1]))
-    }
+    linear_transposed(x, bias, m, k, usize::MAX, |rows| {
+        Cow::Borrowed(&w[rows.start * k..rows.end * k])
+    })
 }
 
 /// `y = bias + x @ w^T` for many tokens: the bias prefilled in parallel, then gemm's own
 /// threading (per band of rows, each thread would repack the whole weight), over the output
-/// features `sub_cols` at a time, `w` giving those rows of the weight (borrowed, or widened
+/// features `sub_cols` at a time, `rows_of(r)` giving rows `r` of `w` (borrowed, or widened
 /// for the call).
-fn linear_rows<T: candle_core::WithDType>(
+fn linear_rows<'w, T: candle_core::WithDType>(
     x: &[T],
     bias: &[T],
     m: usize,
     k: usize,
     sub_cols: usize,
-    w: &impl WeightRows<T>,
+    rows_of: impl Fn(std::ops::Range<usize>) -> Cow<'w, [T]>,
 ) -> Vec<T> {
     let n = bias.len();
     let (ni, ki) = (n as isize, k as isize);
@@ -94,34 +72,33 @@ fn linear_rows<T: candle_core::WithDType>(
     let step = sub_cols.min(n).max(1);
     for c0 in (0..n).step_by(step) {
         let c1 = (c0 + step).min(n);
-        w.with_rows(c0..c1, |w| {
-            // SAFETY: dst is m x n (row stride n), its columns c0..c1 start at offset c0; x is
-            // m x k (row stride k); w holds rows c0..c1 of the weight, (c1 - c0) x k, read as
-            // w^T (k x (c1 - c0): row stride 1, column stride k); every access stays inside them.
-            unsafe {
-                gemm::gemm(
-                    m,
-                    c1 - c0,
-                    k,
-                    dst.as_mut_ptr().add(c0),
-                    1,
-                    ni,
-                    true,
-                    x.as_ptr(),
-                    1,
-                    ki,
-                    w.as_ptr(),
-                    ki,
-                    1,
-                    T::one(),
-                    T::one(),
-                    false,
-                    false,
-                    false,
-                    parallelism,
-                )
-            }
-        });
+        let w = rows_of(c0..c1);
+        // SAFETY: dst is m x n (row stride n), its columns c0..c1 start at offset c0; x is
+        // m x k (row stride k); w holds rows c0..c1 of the weight, (c1 - c0) x k, read as
+        // w^T (k x (c1 - c0): row stride 1, column stride k); every access stays inside them.
+        unsafe {
+            gemm::gemm(
+                m,
+                c1 - c0,
+                k,
+                dst.as_mut_ptr().add(c0),
+                1,
+                ni,
+                true,
+                x.as_ptr(),
+                1,
+                ki,
+                w.as_ptr(),
+                ki,
+                1,
+                T::one(),
+                T::one(),
+                false,
+                false,
+                false,
+                parallelism,
+            )
+        };
     }
     dst
 }
@@ -138,13 +115,18 @@ pub(crate) fn linear_half<H: Half>(
     m: usize,
     k: usize,
 ) -> Vec<f32> {
+    let widen = to_f32::<H>;
     if m == 0 || k == 0 || bias.is_empty() {
-        return linear(x, &to_f32(w), bias, m, k);
+        return linear(x, &widen(w), bias, m, k);
     }
     if m > TRANSPOSED_MAX_ROWS {
-        return linear_rows(x, bias, m, k, HALF_COLS, &Widened(w, k));
+        return linear_rows(x, bias, m, k, HALF_COLS, |rows| {
+            Cow::Owned(widen(&w[rows.start * k..rows.end * k]))
+        });
     }
-    linear_transposed(x, bias, m, k, HALF_ROWS, &Widened(w, k))
+    linear_transposed(x, bias, m, k, HALF_ROWS, |rows| {
+        Cow::Owned(widen(&w[rows.start * k..rows.end * k]))
+    })
 }
 
 /// Rows of the weight widened at a time by [`linear_half`], for few tokens (per thread) and
@@ -155,15 +137,15 @@ pub(crate) fn linear_half<H: Half>(
 const HALF_ROWS: usize = 512;
 const HALF_COLS: usize = 1024;
 
-/// `y = bias + x @ w^T` for few tokens, as `y^T = w @ x^T`; `w` gives rows of the weight
+/// `y = bias + x @ w^T` for few tokens, as `y^T = w @ x^T`; `rows_of(r)` gives rows `r` of `w`
 /// (borrowed, or widened for the call), taken `sub_rows` at a time within a thread's band.
-fn linear_transposed<T: candle_core::WithDType>(
+fn linear_transposed<'w, T: candle_core::WithDType>(
     x: &[T],
     bias: &[T],
     m: usize,
     k: usize,
     sub_rows: usize,
-    w: &impl WeightRows<T>,
+    rows_of: impl Fn(std::ops::Range<usize>) -> Cow<'w, [T]> + Sync,
 ) -> Vec<T> {
     // The callers handle the empty products.
     let n = bias.len();
@@ -183,36 +165,35 @@ fn linear_transposed<T: candle_core::WithDType>(
             let step = sub_rows.min(rows).max(1);
             for r0 in (0..rows).step_by(step) {
                 let r1 = (r0 + step).min(rows);
+                let w = rows_of(first + r0..first + r1);
                 let yt = &mut yt[r0 * m..r1 * m];
-                w.with_rows(first + r0..first + r1, |w| {
-                    // SAFETY: yt is (r1 - r0) x m (row stride m), w is (r1 - r0) x k (row stride
-                    // k), x is m x k read as x^T (k x m: row stride 1, column stride k); every
-                    // access stays inside them. With `read_dst = false` gemm never reads dst and
-                    // writes each of its elements, so the uninitialised memory is never read.
-                    unsafe {
-                        gemm::gemm(
-                            r1 - r0,
-                            m,
-                            k,
-                            yt.as_mut_ptr().cast::<T>(),
-                            1,
-                            mi,
-                            false,
-                            w.as_ptr(),
-                            1,
-                            ki,
-                            x.as_ptr(),
-                            ki,
-                            1,
-                            T::zero(),
-                            T::one(),
-                            false,
-                            false,
-                            false,
-                            gemm::Parallelism::None,
-                        )
-                    }
-                });
+                // SAFETY: yt is (r1 - r0) x m (row stride m), w is (r1 - r0) x k (row stride
+                // k), x is m x k read as x^T (k x m: row stride 1, column stride k); every
+                // access stays inside them. With `read_dst = false` gemm never reads dst and
+                // writes each of its elements, so the uninitialised memory is never read.
+                unsafe {
+                    gemm::gemm(
+                        r1 - r0,
+                        m,
+                        k,
+                        yt.as_mut_ptr().cast::<T>(),
+                        1,
+                        mi,
+                        false,
+                        w.as_ptr(),
+                        1,
+                        ki,
+                        x.as_ptr(),
+                        ki,
+                        1,
+                        T::zero(),
+                        T::one(),
+                        false,
+                        false,
+                        false,
+                        gemm::Parallelism::None,
+                    )
+                }
             }
         });
     // SAFETY: every one of the n x m elements was written by the gemm calls above.

@@ -49,14 +49,14 @@ impl WeightSource<'_> {
 }
 
 /// Input channels computed side by side: one AVX-512 register of f64.
-pub(crate) const LANES: usize = 8;
+const LANES: usize = 8;
 /// Input channels per staging block (a multiple of [`LANES`]).
 const BLOCK: usize = 32;
 
 /// One tap (or component) of [`LANES`] (cout, cin) pairs. Its operations are elementwise
 /// IEEE f64 operations, so each lane equals the same expression on plain `f64`s.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) struct Lanes(pub [f64; LANES]);
+pub(crate) struct Lanes([f64; LANES]);
 
 // Plain loops, not `array::from_fn`: its closure does not inline into the SIMD builds.
 impl Add for Lanes {
