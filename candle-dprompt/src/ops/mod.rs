@@ -5,6 +5,7 @@
 pub mod attention;
 pub mod batch_norm;
 pub mod bilinear;
+pub mod constant;
 pub(crate) mod conv;
 pub mod deform_sampling;
 pub mod elementwise;

@@ -19,9 +19,10 @@
 //! than the query (HAHI passes `None` for both).
 
 use crate::nn::random_stream::RandomStream;
+use crate::ops::constant::{add_constant, linear_constant_weight, mul_constant};
 use crate::ops::deform_sampling::{ms_deform_attn_softmax, SpatialShapes};
 use candle_core::{bail, DType, Device, Result, Tensor, D};
-use candle_nn::{Init, Linear, Module, VarBuilder};
+use candle_nn::{Init, Linear, VarBuilder};
 
 use crate::ops::deform_sampling::add_reference_points_in_place;
 use crate::weights::resident::widened;
@@ -132,7 +133,12 @@ fn dropout(stream: &RandomStream, x: &Tensor, p: f32) -> Result<Tensor> {
         .map(|u| if u < p { 0.0 } else { scale })
         .collect();
     let mask = Tensor::from_vec(mask, x.shape(), x.device())?.to_dtype(x.dtype())?;
-    x.mul(&mask)
+    mul_constant(x, &mask)
+}
+
+/// `l.forward(x)` (the same values), without the weight's gradient when it is frozen.
+fn frozen_aware(l: &Linear, x: &Tensor) -> Result<Tensor> {
+    linear_constant_weight(x, l.weight(), l.bias())
 }
 
 /// A linear layer `in -> out` from `vb` with the given init hints.
@@ -222,14 +228,16 @@ impl MultiScaleDeformableAttention {
         let identity = input.identity.unwrap_or(input.query);
         let value = input.value.unwrap_or(input.query);
         let query = match input.query_pos {
-            Some(pos) => input.query.add(pos)?,
+            Some(pos) => add_constant(input.query, pos)?,
             None => input.query.clone(),
         };
         let c = &self.cfg;
-        let value =
-            self.value_proj
-                .forward(value)?
-                .reshape((bs, num_value, c.num_heads, c.head_dim()))?;
+        let value = frozen_aware(&self.value_proj, value)?.reshape((
+            bs,
+            num_value,
+            c.num_heads,
+            c.head_dim(),
+        ))?;
         let shapes = input.spatial_shapes;
         let loc = self.sampling_locations(&query, input.reference_points, shapes)?;
         // The softmax over levels * points runs inside the sampling op (with its backward).
@@ -239,7 +247,7 @@ impl MultiScaleDeformableAttention {
         drop(query);
         let sampled = ms_deform_attn_softmax(&value, shapes, &loc, &logits)?;
         drop((value, loc, logits));
-        let out = self.output_proj.forward(&sampled)?;
+        let out = frozen_aware(&self.output_proj, &sampled)?;
         drop(sampled);
         let out = if train && c.dropout > 0.0 {
             dropout(&self.dropout_rng, &out, c.dropout)?
@@ -286,7 +294,7 @@ impl MultiScaleDeformableAttention {
                 .map(|b| b.mul(&inv))
                 .transpose()?,
         );
-        let offsets = layer.forward(query)?.reshape((bs, nq, nh, nl, np, 2))?;
+        let offsets = frozen_aware(&layer, query)?.reshape((bs, nq, nh, nl, np, 2))?;
         if offsets.track_op() || !offsets.device().is_cpu() {
             return reference_points
                 .reshape((bs, nq, 1, nl, 1, 2))?
@@ -302,7 +310,7 @@ impl MultiScaleDeformableAttention {
     pub fn attention_logits(&self, query: &Tensor) -> Result<Tensor> {
         let c = &self.cfg;
         let (bs, nq, _) = query.dims3()?;
-        self.attention_weights.forward(query)?.reshape((
+        frozen_aware(&self.attention_weights, query)?.reshape((
             bs,
             nq,
             c.num_heads,

@@ -26,6 +26,7 @@ pub mod reference_points;
 pub mod sine_encoding;
 
 use crate::foundation::depthformer::msda::{MsdaConfig, MsdaInput, MultiScaleDeformableAttention};
+use crate::ops::constant::add_constant;
 use crate::ops::deform_sampling::SpatialShapes;
 use candle_core::{bail, Module, ModuleT, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
@@ -357,7 +358,7 @@ impl HahiNeck {
             .broadcast_as((bs, h * w, TRANS_LEVELS, 2))?;
         // The embedding added here, once, so that it is dropped before the attention runs
         // (the attention adds `query_pos` into a map of its own otherwise).
-        let query_with_pos = query.broadcast_add(&query_embed)?;
+        let query_with_pos = add_constant(&query, &query_embed)?;
         drop(query_embed);
         let fused = self.multi_att.forward_t(
             &MsdaInput {
