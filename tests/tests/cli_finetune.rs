@@ -312,6 +312,52 @@ fn resume_from_step_k_then_one_step_equals_k_plus_one_uninterrupted_steps() {
     );
 }
 
+/// `--recompute-encoder auto` (the default) follows the checkpoint it resumes: a run trained
+/// with the encoder recomputed continues that way, bit for bit, though its small crop would
+/// not recompute it of itself; an explicit `off` is refused.
+#[test]
+fn auto_encoder_recomputation_resumes_as_the_checkpoint_was_trained() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let on = ["--batch", "2", "--recompute-encoder", "on"];
+    let straight = dir.path().join("straight.safetensors");
+    let args = finetune_args(&straight, &[&on[..], &["--steps", "3"]].concat());
+    finetune::run_with(&args, &toy_cfg(), &toy_build).expect("uninterrupted");
+    let first = dir.path().join("first.safetensors");
+    let args = finetune_args(
+        &first,
+        &[&on[..], &["--steps", "2", "--checkpoint-every", "2"]].concat(),
+    );
+    finetune::run_with(&args, &toy_cfg(), &toy_build).expect("first part");
+    let ckpt = dir.path().join("first.run").join("step-000002.safetensors");
+    let ckpt_s = ckpt.display().to_string();
+    let resumed = dir.path().join("resumed.safetensors");
+    let args = finetune_args(
+        &resumed,
+        &["--batch", "2", "--steps", "3", "--resume", &ckpt_s],
+    );
+    let r = finetune::run_with(&args, &toy_cfg(), &toy_build).expect("auto resumes");
+    assert_eq!((r.start_step, r.end_step), (2, 3));
+    assert_same_tensors(&straight, &resumed, "auto-resumed");
+    let args = finetune_args(
+        &resumed,
+        &[
+            "--batch",
+            "2",
+            "--steps",
+            "3",
+            "--recompute-encoder",
+            "off",
+            "--resume",
+            &ckpt_s,
+        ],
+    );
+    let err = finetune::run_with(&args, &toy_cfg(), &toy_build).expect_err("explicit off");
+    assert!(
+        err.to_string().contains("flags of the original run"),
+        "{err}"
+    );
+}
+
 #[test]
 fn bias_tuning_keeps_foundation_weights_and_moves_its_biases() {
     let dir = tempfile::tempdir().expect("tempdir");

@@ -351,6 +351,7 @@ fn recomputing_the_foundation_gives_the_single_graph_gradients() {
                     3,
                     parts,
                     &mut |out| loss(&out.pred, &out.pred_init, &b.gt, &LossConfig::nyu()),
+                    &mut || {},
                 )
                 .expect("recomputed step");
                 assert_eq!(

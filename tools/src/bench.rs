@@ -79,9 +79,17 @@ pub struct BenchArgs {
     /// foundation for the backward (more memory, one foundation forward less).
     #[arg(long, alias = "keep-foundation-graph")]
     one_graph: bool,
-    /// `train`: also recompute the prompt encoder (`dprompt finetune --recompute-encoder`).
-    #[arg(long, conflicts_with = "one_graph")]
-    recompute_encoder: bool,
+    /// `train`: also recompute the prompt encoder (`dprompt finetune --recompute-encoder`:
+    /// `auto`, the default, from 150,000 pixels, e.g. KITTI's 240x1216; the flag alone: `on`).
+    #[arg(
+        long,
+        value_enum,
+        num_args = 0..=1,
+        default_value = "auto",
+        default_missing_value = "on",
+        conflicts_with = "one_graph"
+    )]
+    recompute_encoder: dprompt_tools::finetune::step::EncoderRecompute,
     /// Write this run's figures (medians, peak RSS per size) to FILE as JSON (format
     /// dprompt-bench/1: host, date, label, entries), for a later --baseline.
     #[arg(long, value_name = "FILE")]

@@ -133,7 +133,10 @@ impl Chain<'_> {
 /// says so, recomputed (see the module doc). `varmap` holds the model's variables (its
 /// BatchNorm buffers are restored after the recomputation); `dropout_seed` is what
 /// [`DepthPrompting::seed_dropout`] gets before each segment; `loss_of` computes the scalar
-/// loss from the model's output.
+/// loss from the model's output. `between_passes` is called after the forward and after the
+/// rest's backward, where the memory the pass before freed can go back to the OS before the
+/// next one allocates its own (the `dprompt` binary's allocator keeps freed memory: returned
+/// there at 240x1216, the peak went from 7.4-8.1 to 7.1-7.2 GB); `&mut || {}` for nothing.
 pub fn recomputed_step(
     model: &DepthPrompting,
     varmap: &VarMap,
@@ -142,6 +145,7 @@ pub fn recomputed_step(
     dropout_seed: u64,
     parts: Recomputed,
     loss_of: &mut dyn FnMut(&DepthPromptingOutput) -> crate::Result<Tensor>,
+    between_passes: &mut dyn FnMut(),
 ) -> Result<StepGradients> {
     let buffers: Vec<(Var, Tensor)> = sorted_vars(varmap)
         .into_iter()
@@ -205,6 +209,7 @@ pub fn recomputed_step(
         let (out, _) = model.forward_with(rgb, dep, train, given, &mut |_| {})?;
         let loss = loss_of(&out)?;
         drop(out);
+        between_passes();
         let leaves = kept_f.leaves.iter().chain(&kept_e.leaves);
         let grads = kept(
             loss.backward()?,
@@ -213,6 +218,7 @@ pub fn recomputed_step(
         );
         (loss.detach(), grads)
     };
+    between_passes();
     // 3: both chains again, last segment first, the statistics as before step 1.
     let moved: Vec<Tensor> = buffers
         .iter()

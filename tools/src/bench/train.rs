@@ -122,7 +122,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         let (mut fwd, mut bwd, mut upd) = (Vec::new(), Vec::new(), Vec::new());
         let graph = Graph::choose(
             args.one_graph,
-            args.recompute_encoder,
+            args.recompute_encoder.resolve((h, w), None),
             trainer.config().trainable,
         );
         let model = (&built.model, &built.varmap);

@@ -8,7 +8,7 @@ use candle_dprompt::tuning::{AdamConfig, LrSchedule, Recomputed, TrainableSet, T
 use super::batch::Sparsity;
 use super::data::DataSource;
 use super::error::{FinetuneError, Result};
-use super::step::Graph;
+use super::step::{EncoderRecompute, Graph};
 use super::vars::InitFrom;
 use crate::datasets::kind::DatasetKind;
 use crate::io::depth_png::DepthEncoding;
@@ -126,13 +126,22 @@ pub struct FinetuneArgs {
     /// memory at the NYU size (the gradients are the same).
     #[arg(long, alias = "keep-foundation-graph")]
     pub one_graph: bool,
-    /// Also recompute the prompt encoder segment by segment for the backward (the least
-    /// memory: at 240x1216 its full-resolution maps are most of what a step keeps). Its
-    /// gradients equal the default's up to rounding (a map several segments read sums its
-    /// gradient in another order), so a run with it trains a different file than without;
-    /// checkpoints record it, and `--resume` refuses a checkpoint made the other way.
-    #[arg(long, conflicts_with = "one_graph")]
-    pub recompute_encoder: bool,
+    /// Recompute the prompt encoder segment by segment for the backward too (the least
+    /// memory: at 240x1216 its full-resolution maps are most of what a step keeps): `auto`
+    /// (the default) for crops of 150,000 pixels and more (KITTI's 240x1216, not NYU's
+    /// 228x304), or as the checkpoint `--resume` continues was trained; the flag alone means
+    /// `on`. Its gradients equal the other graph's up to rounding (a map several segments read
+    /// sums its gradient in another order), so a run with it trains a different file than
+    /// without; checkpoints record it, and `--resume` refuses a checkpoint made the other way.
+    #[arg(
+        long,
+        value_enum,
+        num_args = 0..=1,
+        default_value = "auto",
+        default_missing_value = "on",
+        conflicts_with = "one_graph"
+    )]
+    pub recompute_encoder: EncoderRecompute,
     /// Which variables train.
     #[arg(long, value_enum, default_value = "reference")]
     pub trainable: TrainableArg,
@@ -301,14 +310,14 @@ impl FinetuneArgs {
         }
     }
 
-    /// How the steps build their graph (`--one-graph`, `--recompute-encoder`, the trainable
-    /// set).
-    pub fn graph(&self) -> Graph {
-        Graph::choose(self.one_graph, self.recompute_encoder, self.trainable.set())
+    /// How the steps build their graph (`--one-graph`, the trainable set, and `encoder`: the
+    /// resolved `--recompute-encoder`, [`EncoderRecompute::resolve`]).
+    pub fn graph(&self, encoder: bool) -> Graph {
+        Graph::choose(self.one_graph, encoder, self.trainable.set())
     }
 
-    /// The optimisation settings stored in checkpoints.
-    pub fn trainer_config(&self) -> Result<TrainerConfig> {
+    /// The optimisation settings stored in checkpoints (`encoder` as for [`Self::graph`]).
+    pub fn trainer_config(&self, encoder: bool) -> Result<TrainerConfig> {
         let cfg = TrainerConfig {
             trainable: self.trainable.set(),
             adam: AdamConfig {
@@ -318,7 +327,8 @@ impl FinetuneArgs {
             schedule: LrSchedule::parse(&self.decay, &self.gamma)?,
             accumulate: self.accumulate,
             seed: self.seed,
-            encoder_recomputed: self.graph() == Graph::Recompute(Recomputed::FoundationAndEncoder),
+            encoder_recomputed: self.graph(encoder)
+                == Graph::Recompute(Recomputed::FoundationAndEncoder),
         };
         cfg.validate()?;
         Ok(cfg)

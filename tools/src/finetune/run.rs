@@ -120,7 +120,16 @@ pub fn run_with(
     let device = Device::Cpu;
     let size = args.train_size()?;
     let source = args.source()?;
-    let tcfg = args.trainer_config()?;
+    // A resumed run's checkpoint first: `--recompute-encoder auto` follows what it did.
+    let resumed = match &args.resume {
+        Some(path) => Some((path, Checkpoint::read(path, &device)?)),
+        None => None,
+    };
+    let encoder = args.recompute_encoder.resolve(
+        size,
+        resumed.as_ref().map(|(_, c)| c.config.encoder_recomputed),
+    );
+    let tcfg = args.trainer_config(encoder)?;
     let sparsity = args.sparsity();
     if args.sp_max == 0 {
         return Err(FinetuneError::InvalidArgument(
@@ -146,10 +155,9 @@ pub fn run_with(
         build_trainable(cfg, &args.init_from()?, tcfg.trainable, &device, |c, vb| {
             build(c, vb)
         })?;
-    let mut trainer = match &args.resume {
+    let mut trainer = match &resumed {
         None => Trainer::new(&varmap, tcfg)?,
-        Some(path) => {
-            let ckpt = Checkpoint::read(path, &device)?;
+        Some((path, ckpt)) => {
             if ckpt.config != tcfg {
                 return Err(FinetuneError::InvalidArgument(format!(
                     "--resume {}: the checkpoint was trained with {:?}, these flags give {:?}; \
@@ -159,7 +167,7 @@ pub fn run_with(
                     tcfg
                 )));
             }
-            Trainer::from_checkpoint(&varmap, &ckpt)?
+            Trainer::from_checkpoint(&varmap, ckpt)?
         }
     };
     let start = trainer.step();
@@ -197,7 +205,7 @@ pub fn run_with(
             "--checkpoint-every must be >= 1".into(),
         ));
     }
-    let graph = args.graph();
+    let graph = args.graph(encoder);
     let bar = progress(total, start, args.quiet);
     let mut checkpoints = Vec::new();
     for step in start..total {

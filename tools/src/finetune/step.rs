@@ -48,6 +48,39 @@ impl Graph {
     }
 }
 
+/// Whether the prompt encoder is recomputed for the backward too (`--recompute-encoder`):
+/// `auto` (the default) from [`EncoderRecompute::AUTO_PIXELS`] pixels of training crop, or as
+/// the checkpoint a run resumes from was trained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum EncoderRecompute {
+    Auto,
+    On,
+    Off,
+}
+
+/// Training crops from this many pixels are "large": `--recompute-encoder auto` recomputes the
+/// encoder and the recomputing step returns freed memory between its passes.
+pub const LARGE_CROP_PIXELS: usize = 150_000;
+
+impl EncoderRecompute {
+    /// Crops of at least this many pixels recompute the encoder under `auto`. At 240x1216
+    /// (291,840 pixels, the KITTI crop) its full-resolution maps held 2.2 GB of a bias-tuning
+    /// step's 9.9 GB peak, and recomputing them cost no measurable time (29.1 s either way,
+    /// docs/benchmarks.md); at 228x304 (69,312, NYU) the step keeps well within its memory
+    /// and the extra encoder forward is a few percent of it.
+    pub const AUTO_PIXELS: usize = LARGE_CROP_PIXELS;
+
+    /// Whether to recompute it for a crop of `size` (H, W); `resumed`: what the checkpoint
+    /// a run resumes from did (which `auto` follows, so that the run continues exactly).
+    pub fn resolve(self, (h, w): (usize, usize), resumed: Option<bool>) -> bool {
+        match self {
+            EncoderRecompute::On => true,
+            EncoderRecompute::Off => false,
+            EncoderRecompute::Auto => resumed.unwrap_or(h * w >= Self::AUTO_PIXELS),
+        }
+    }
+}
+
 /// What one micro-batch did: the trainer's report when it completed a step, and the seconds
 /// until the loss was known (the forward) and after (backward and update).
 pub struct MicroStep {
@@ -81,6 +114,11 @@ pub fn train_micro_batch(
         }
         Graph::Recompute(parts) => {
             let mut forward_s = 0.0;
+            // Freed memory back to the OS between the passes at large crops, where it keeps
+            // the peak lower (7.1-7.2 GB against 7.4-8.1 at 240x1216); at small ones the
+            // step fits its memory and the pages faulted in again would only cost time.
+            let (_, _, h, w) = mb.rgb.dims4()?;
+            let large = h * w >= LARGE_CROP_PIXELS;
             let step = recomputed_step(
                 model,
                 varmap,
@@ -92,6 +130,11 @@ pub fn train_micro_batch(
                     let l = loss(&out.pred, &out.pred_init, &mb.gt, loss_cfg);
                     forward_s = t0.elapsed().as_secs_f64();
                     l
+                },
+                &mut || {
+                    if large {
+                        crate::memory::release_free_memory();
+                    }
                 },
             )?;
             (trainer.micro_step_with(&step.loss, &step.grads)?, forward_s)
@@ -107,4 +150,26 @@ pub fn train_micro_batch(
         backward_s: t0.elapsed().as_secs_f64() - forward_s - update_s,
         update_s,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn auto_recomputes_the_encoder_at_kitti_crops_and_follows_a_resumed_run() {
+        let auto = EncoderRecompute::Auto;
+        assert!(auto.resolve((240, 1216), None));
+        assert!(!auto.resolve((228, 304), None));
+        assert!(!auto.resolve((240, 1216), Some(false)));
+        assert!(auto.resolve((228, 304), Some(true)));
+        // Explicit choices stand (a resume that disagrees is refused by the caller).
+        assert!(EncoderRecompute::On.resolve((64, 64), Some(false)));
+        assert!(!EncoderRecompute::Off.resolve((240, 1216), None));
+        let kitti = EncoderRecompute::Auto.resolve((240, 1216), None);
+        assert_eq!(
+            Graph::choose(false, kitti, TrainableSet::Reference),
+            Graph::Recompute(Recomputed::FoundationAndEncoder)
+        );
+    }
 }
