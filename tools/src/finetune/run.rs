@@ -120,15 +120,13 @@ pub fn run_with(
     let device = Device::Cpu;
     let size = args.train_size()?;
     let source = args.source()?;
-    // A resumed run's checkpoint first: `--recompute-encoder auto` follows what it did.
-    let resumed = match &args.resume {
-        Some(path) => Some((path, Checkpoint::read(path, &device)?)),
+    // `--recompute-encoder auto` follows the checkpoint a run resumes (read here for its
+    // settings and dropped: it is read again once the model is built, not held beside it).
+    let resumed_encoder = match &args.resume {
+        Some(path) => Some(Checkpoint::read(path, &device)?.config.encoder_recomputed),
         None => None,
     };
-    let encoder = args.recompute_encoder.resolve(
-        size,
-        resumed.as_ref().map(|(_, c)| c.config.encoder_recomputed),
-    );
+    let encoder = args.recompute_encoder.resolve(size, resumed_encoder);
     let tcfg = args.trainer_config(encoder)?;
     let sparsity = args.sparsity();
     if args.sp_max == 0 {
@@ -155,9 +153,10 @@ pub fn run_with(
         build_trainable(cfg, &args.init_from()?, tcfg.trainable, &device, |c, vb| {
             build(c, vb)
         })?;
-    let mut trainer = match &resumed {
+    let mut trainer = match &args.resume {
         None => Trainer::new(&varmap, tcfg)?,
-        Some((path, ckpt)) => {
+        Some(path) => {
+            let ckpt = Checkpoint::read(path, &device)?;
             if ckpt.config != tcfg {
                 return Err(FinetuneError::InvalidArgument(format!(
                     "--resume {}: the checkpoint was trained with {:?}, these flags give {:?}; \
@@ -167,7 +166,7 @@ pub fn run_with(
                     tcfg
                 )));
             }
-            Trainer::from_checkpoint(&varmap, ckpt)?
+            Trainer::from_checkpoint(&varmap, &ckpt)?
         }
     };
     let start = trainer.step();

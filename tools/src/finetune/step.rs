@@ -49,8 +49,8 @@ impl Graph {
 }
 
 /// Whether the prompt encoder is recomputed for the backward too (`--recompute-encoder`):
-/// `auto` (the default) from [`EncoderRecompute::AUTO_PIXELS`] pixels of training crop, or as
-/// the checkpoint a run resumes from was trained.
+/// `auto` (the default) from [`LARGE_CROP_PIXELS`] pixels of training crop, or as the
+/// checkpoint a run resumes from was trained.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum EncoderRecompute {
     Auto,
@@ -59,24 +59,21 @@ pub enum EncoderRecompute {
 }
 
 /// Training crops from this many pixels are "large": `--recompute-encoder auto` recomputes the
-/// encoder and the recomputing step returns freed memory between its passes.
+/// encoder and the recomputing step returns freed memory between its passes. At 240x1216
+/// (291,840 pixels, the KITTI crop) the encoder's full-resolution maps held 2.2 GB of a
+/// bias-tuning step's 9.9 GB peak, and recomputing them cost no measurable time (29.1 s either
+/// way, docs/benchmarks.md); at 228x304 (69,312, NYU) the step keeps well within its memory
+/// and the extra encoder forward is a few percent of it.
 pub const LARGE_CROP_PIXELS: usize = 150_000;
 
 impl EncoderRecompute {
-    /// Crops of at least this many pixels recompute the encoder under `auto`. At 240x1216
-    /// (291,840 pixels, the KITTI crop) its full-resolution maps held 2.2 GB of a bias-tuning
-    /// step's 9.9 GB peak, and recomputing them cost no measurable time (29.1 s either way,
-    /// docs/benchmarks.md); at 228x304 (69,312, NYU) the step keeps well within its memory
-    /// and the extra encoder forward is a few percent of it.
-    pub const AUTO_PIXELS: usize = LARGE_CROP_PIXELS;
-
     /// Whether to recompute it for a crop of `size` (H, W); `resumed`: what the checkpoint
     /// a run resumes from did (which `auto` follows, so that the run continues exactly).
     pub fn resolve(self, (h, w): (usize, usize), resumed: Option<bool>) -> bool {
         match self {
             EncoderRecompute::On => true,
             EncoderRecompute::Off => false,
-            EncoderRecompute::Auto => resumed.unwrap_or(h * w >= Self::AUTO_PIXELS),
+            EncoderRecompute::Auto => resumed.unwrap_or(h * w >= LARGE_CROP_PIXELS),
         }
     }
 }
