@@ -149,3 +149,50 @@ fn bench_train_recomputes_the_encoder_on_request_and_refuses_it_with_one_graph()
         "{err}"
     );
 }
+
+/// `bench model --paired-with` alternates two resident precisions in one process and prints a
+/// ratio per stage; with a weights file it is refused.
+#[test]
+fn bench_model_pairs_two_resident_precisions_in_one_process() {
+    use dprompt_tests::dprompt_cli::{output_text, run_dprompt};
+    let args = [
+        "bench",
+        "model",
+        "--preset",
+        "tiny",
+        "--sizes",
+        "64x96",
+        "--reps",
+        "2",
+        "--threads",
+        "1",
+        "--resident",
+        "f16",
+        "--paired-with",
+        "f32",
+    ];
+    let out = run_dprompt(&args);
+    let text = output_text(&out.stdout);
+    assert!(out.status.success(), "{text}{}", output_text(&out.stderr));
+    assert!(
+        text.contains("f16 and f32 resident in one process, 2 rounds"),
+        "{text}"
+    );
+    let total = text
+        .lines()
+        .find(|l| l.trim_start().starts_with("total"))
+        .unwrap_or_else(|| panic!("no total row: {text}"));
+    let cols: Vec<f64> = total
+        .split_whitespace()
+        .skip(1)
+        .map(|c| c.parse().expect("a number"))
+        .collect();
+    assert_eq!(cols.len(), 3, "{total}");
+    assert!(cols.iter().all(|c| c.is_finite() && *c > 0.0), "{total}");
+    let out = run_dprompt(&[&args[..], &["--weights-dtype", "f16"]].concat());
+    let err = output_text(&out.stderr);
+    assert!(
+        !out.status.success() && err.contains("--paired-with"),
+        "{err}"
+    );
+}

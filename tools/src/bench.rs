@@ -14,6 +14,7 @@ mod backbone;
 mod baseline;
 mod foundation;
 mod model;
+mod model_paired;
 mod msda;
 mod neck;
 mod prompt;
@@ -71,6 +72,13 @@ pub struct BenchArgs {
     /// widens one layer's matrix at a time.
     #[arg(long, default_value = "f32", value_parser = parse_resident)]
     resident: Resident,
+    /// Model stage: also build the model with this resident precision, in the same process,
+    /// and alternate the two models' forwards (the order swapped every round); per stage the
+    /// median of the per-round ratios --resident / this, a same-run ratio that a noisy host
+    /// does not spoil. Procedural weights only; both models run with the f32 allocator
+    /// settings, and the peak RSS holds both.
+    #[arg(long, value_name = "RESIDENT", value_parser = parse_resident)]
+    paired_with: Option<Resident>,
     /// Prompt stage: also time every layer (convs, concats, residual adds) of the first
     /// --conv choice, medians over --reps forwards.
     #[arg(long)]
@@ -118,9 +126,10 @@ fn preset_or_by_width(preset: Option<Preset>, width: usize) -> Preset {
 }
 
 impl BenchArgs {
-    /// The `--resident` precision (the binary sets its allocator by it).
-    pub fn resident(&self) -> Resident {
-        self.resident
+    /// Whether the binary should take the lean allocator settings: a half-precision
+    /// `--resident` measured alone (a paired run gives both models the f32 settings).
+    pub fn lean_allocator(&self) -> bool {
+        self.resident.is_half() && self.paired_with.is_none()
     }
 }
 

@@ -89,7 +89,7 @@ impl Command {
     /// Whether the command asked for the lean memory of half-precision resident weights.
     fn lean(&self) -> bool {
         match self {
-            Command::Bench(a) => a.resident().is_half(),
+            Command::Bench(a) => a.lean_allocator(),
             Command::Infer(a) => a.resident.is_half(),
             Command::Eval(a) => a.resident.is_half(),
             _ => false,

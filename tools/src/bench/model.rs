@@ -108,6 +108,21 @@ fn write_weights(path: &Path, dtype: DType) -> Result<()> {
     Ok(())
 }
 
+/// The official model of `preset` on the procedural weights, `resident` as asked, prepared as
+/// `DepthCompleter` holds it (one copy of the conv weights).
+pub(super) fn procedural_model(
+    preset: Preset,
+    resident: Resident,
+    dtype: DType,
+) -> Result<DepthPrompting> {
+    let dev = Device::Cpu;
+    let vb = match resident {
+        Resident::F32 => ProceduralWeights::fixtures(SEED).into_var_builder(dtype, &dev),
+        half => ResidentBackend::var_builder(ProceduralWeights::fixtures(SEED), half, &dev),
+    };
+    Ok(DepthPrompting::new(&preset.config(), vb)?.prepare_for_inference_lean()?)
+}
+
 pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
     let dtype = match args.dtype.as_str() {
         "f32" => DType::F32,
@@ -161,10 +176,16 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             let _ = std::fs::remove_file(f);
         }
         result?;
-        println!(
-            "\n'total' is the whole forward, timed around it; peak RSS is the child's VmHWM \
-             (weights included)."
-        );
+        match args.paired_with {
+            None => println!(
+                "\n'total' is the whole forward, timed around it; peak RSS is the child's \
+                 VmHWM (weights included)."
+            ),
+            Some(_) => println!(
+                "\n'total' is the whole forward, timed around it; each ratio is the median of \
+                 the rounds' ratios (no peak RSS: the process holds both models)."
+            ),
+        }
         return Ok(());
     }
 
@@ -172,6 +193,13 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
     for size in &args.sizes {
         let (h, w) = parse_size(size)?;
         let preset = preset_for(args, w);
+        if let Some(other) = args.paired_with {
+            if args.weights_dtype != WeightsDtype::F32 {
+                bail!("--paired-with builds both models on procedural weights: no --weights-dtype");
+            }
+            super::model_paired::run(args, (h, w), preset, other, dtype)?;
+            continue;
+        }
         let load0 = rss::load_average();
         let t0 = Instant::now();
         // Keep the completer (it owns the model) alive for the f16/bf16 path.
@@ -202,16 +230,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
                     "{h}x{w}: building the {preset:?} model on procedural weights ({resident} \
                      resident)"
                 ));
-                let vb = match resident {
-                    Resident::F32 => {
-                        ProceduralWeights::fixtures(SEED).into_var_builder(dtype, &dev)
-                    }
-                    half => {
-                        ResidentBackend::var_builder(ProceduralWeights::fixtures(SEED), half, &dev)
-                    }
-                };
-                // As DepthCompleter holds it: prepared, one copy of the conv weights.
-                built = DepthPrompting::new(&preset.config(), vb)?.prepare_for_inference_lean()?;
+                built = procedural_model(preset, resident, dtype)?;
                 &built
             }
         };
