@@ -137,6 +137,9 @@ impl Chain<'_> {
 /// rest's backward, where the memory the pass before freed can go back to the OS before the
 /// next one allocates its own (the `dprompt` binary's allocator keeps freed memory: returned
 /// there at 240x1216, the peak went from 7.4-8.1 to 7.1-7.2 GB); `&mut || {}` for nothing.
+// Each argument is its own input of the step (model, variables, frame, mode, seed, parts,
+// the two callbacks); a struct of them would only be unpacked again here.
+#[allow(clippy::too_many_arguments)]
 pub fn recomputed_step(
     model: &DepthPrompting,
     varmap: &VarMap,
