@@ -108,6 +108,28 @@ fn write_weights(path: &Path, dtype: DType) -> Result<()> {
     Ok(())
 }
 
+/// The stages printed, as `ForwardTimes` splits a forward, and the whole forward.
+pub(super) const STAGES: [&str; 6] = [
+    "foundation",
+    "least-squares init",
+    "prompt encoder",
+    "prompt decoder",
+    "propagation",
+    "total",
+];
+
+/// One forward's seconds per [`STAGES`] entry (`wall`: the whole forward, timed around it).
+pub(super) fn stage_seconds(t: &ForwardTimes, wall: f64) -> [f64; 6] {
+    [
+        t.foundation.as_secs_f64(),
+        t.align.as_secs_f64(),
+        t.prompt_encoder.as_secs_f64(),
+        t.prompt_decoder.as_secs_f64(),
+        t.propagation.as_secs_f64(),
+        wall,
+    ]
+}
+
 /// The official model of `preset` on the procedural weights, `resident` as asked, prepared as
 /// `DepthCompleter` holds it (one copy of the conv weights).
 pub(super) fn procedural_model(
@@ -271,15 +293,13 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             walls.push(c.elapsed().as_secs_f64());
             runs.push(t);
         }
-        let col = |f: fn(&ForwardTimes) -> f64| median(runs.iter().map(f).collect());
-        let ours = [
-            col(|t| t.foundation.as_secs_f64()),
-            col(|t| t.align.as_secs_f64()),
-            col(|t| t.prompt_encoder.as_secs_f64()),
-            col(|t| t.prompt_decoder.as_secs_f64()),
-            col(|t| t.propagation.as_secs_f64()),
-            median(walls),
-        ];
+        let per_run: Vec<[f64; 6]> = runs
+            .iter()
+            .zip(&walls)
+            .map(|(t, &wall)| stage_seconds(t, wall))
+            .collect();
+        let ours: [f64; 6] =
+            std::array::from_fn(|k| median(per_run.iter().map(|s| s[k]).collect()));
         // The whole run's peak: building and the warm-up (before the resets) included.
         let peak = [peak_before, rss::peak_rss()]
             .into_iter()
@@ -330,15 +350,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         } else {
             println!("  {:<24} {:>9}", "stage", "this (s)");
         }
-        let names = [
-            "foundation",
-            "least-squares init",
-            "prompt encoder",
-            "prompt decoder",
-            "propagation",
-            "total",
-        ];
-        for (name, v) in names.into_iter().zip(ours) {
+        for (name, v) in STAGES.into_iter().zip(ours) {
             // The least-squares fit takes about a millisecond: more digits.
             let prec = if name == "least-squares init" { 4 } else { 3 };
             match report.seconds(&key, name, v) {

@@ -12,35 +12,13 @@
 use anyhow::Result;
 use candle_core::{DType, Tensor};
 use candle_dprompt::api::Preset;
-use candle_dprompt::model::ForwardTimes;
 use candle_dprompt::weights::resident::Resident;
 use std::time::Instant;
 
 use super::foundation::median;
-use super::model::{procedural_model, sparse_input};
+use super::model::{procedural_model, sparse_input, stage_seconds, STAGES};
 use super::BenchArgs;
 use dprompt_tools::progress::starting;
-
-/// The stages printed, as `ForwardTimes` splits a forward, and the whole forward.
-const STAGES: [&str; 6] = [
-    "foundation",
-    "least-squares init",
-    "prompt encoder",
-    "prompt decoder",
-    "propagation",
-    "total",
-];
-
-fn stage_seconds(t: &ForwardTimes, wall: f64) -> [f64; 6] {
-    [
-        t.foundation.as_secs_f64(),
-        t.align.as_secs_f64(),
-        t.prompt_encoder.as_secs_f64(),
-        t.prompt_decoder.as_secs_f64(),
-        t.propagation.as_secs_f64(),
-        wall,
-    ]
-}
 
 /// Both models at `h x w`, `args.reps` rounds (at least 2, so that each order runs).
 pub fn run(

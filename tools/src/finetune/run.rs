@@ -120,13 +120,9 @@ pub fn run_with(
     let device = Device::Cpu;
     let size = args.train_size()?;
     let source = args.source()?;
-    // `--recompute-encoder auto` follows the checkpoint a run resumes (read here for its
-    // settings and dropped: it is read again once the model is built, not held beside it).
-    let resumed_encoder = match &args.resume {
-        Some(path) => Some(Checkpoint::read(path, &device)?.config.encoder_recomputed),
-        None => None,
-    };
-    let encoder = args.recompute_encoder.resolve(size, resumed_encoder);
+    // The flags' settings, checked before any work; on resume `--recompute-encoder auto`
+    // then follows the checkpoint (below).
+    let mut encoder = args.recompute_encoder.resolve(size, None);
     let tcfg = args.trainer_config(encoder)?;
     let sparsity = args.sparsity();
     if args.sp_max == 0 {
@@ -157,6 +153,10 @@ pub fn run_with(
         None => Trainer::new(&varmap, tcfg)?,
         Some(path) => {
             let ckpt = Checkpoint::read(path, &device)?;
+            encoder = args
+                .recompute_encoder
+                .resolve(size, Some(ckpt.config.encoder_recomputed));
+            let tcfg = args.trainer_config(encoder)?;
             if ckpt.config != tcfg {
                 return Err(FinetuneError::InvalidArgument(format!(
                     "--resume {}: the checkpoint was trained with {:?}, these flags give {:?}; \
