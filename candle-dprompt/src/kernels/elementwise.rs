@@ -2,7 +2,7 @@
 //! add, one rayon task per block of elements; and the task sizing that the row kernels of
 //! `kernels::norms` and `kernels::attention::softmax` share.
 
-use crate::kernels::float::Float;
+use crate::kernels::float::{CandleScalar, Float};
 use crate::kernels::simd::multiversion;
 use rayon::prelude::*;
 
@@ -45,6 +45,32 @@ pub(crate) fn gelu<T: Float>(x: &[T]) -> Vec<T> {
     out.par_chunks_mut(TASK_ELEMS)
         .zip(x.par_chunks(TASK_ELEMS))
         .for_each(|(o, x)| gelu_slice(o, x));
+    out
+}
+
+/// `grad * gelu'(x)` with `gelu'(x) = Phi(x) + x * phi(x)`, in one parallel pass that repeats,
+/// per element, the rounding of each candle op the formula was written with (`affine` as
+/// `v * mul + add`, `sqr` as `v * v`; no fused multiply-add), so that the values are the
+/// op-by-op formula's bit for bit: eleven single-threaded passes and ten temporaries less.
+pub(crate) fn gelu_backward<T: CandleScalar>(x: &[T], grad: &[T]) -> Vec<T> {
+    let zero = T::zero();
+    let one = T::one();
+    let half = T::from_f64(0.5);
+    let minus_half = T::from_f64(-0.5);
+    let inv_sqrt2 = T::from_f64(std::f64::consts::FRAC_1_SQRT_2);
+    let inv_sqrt_2pi =
+        T::from_f64(0.5 * std::f64::consts::FRAC_2_SQRT_PI * std::f64::consts::FRAC_1_SQRT_2);
+    let mut out = vec![zero; x.len()];
+    out.par_chunks_mut(TASK_ELEMS)
+        .zip(x.par_chunks(TASK_ELEMS).zip(grad.par_chunks(TASK_ELEMS)))
+        .for_each(|(o, (x, g))| {
+            for ((o, &x), &g) in o.iter_mut().zip(x).zip(g) {
+                let erf = (x * inv_sqrt2 + zero).candle_erf();
+                let cdf = (erf * one + one) * half + zero;
+                let pdf = ((x * x) * minus_half + zero).candle_exp() * inv_sqrt_2pi + zero;
+                *o = g * (cdf + x * pdf);
+            }
+        });
     out
 }
 

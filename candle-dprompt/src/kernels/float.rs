@@ -35,6 +35,60 @@ pub(crate) trait Float: candle_core::WithDType {
     fn sign(self) -> Self;
 }
 
+/// candle's CPU arithmetic, for the fused backward passes that must give the values of the
+/// candle-op formulas they replace bit for bit: std's `exp`, `sqrt` and `1 / x`, libm's `erf`
+/// as candle calls it, and candle's row sum (`sum_keepdim` over the last dim), whose order
+/// (AVX lanes where the CPU has them) is candle's own.
+pub(crate) trait CandleScalar: Float + candle_core::cpu::kernels::VecOps {
+    fn candle_exp(self) -> Self;
+    fn candle_erf(self) -> Self;
+    fn candle_sqrt(self) -> Self;
+    fn candle_recip(self) -> Self;
+    /// `xs.sum()` in candle's order.
+    fn candle_sum(xs: &[Self]) -> Self {
+        let mut out = Self::zero();
+        // SAFETY: `xs` holds `xs.len()` elements and `out` is one element.
+        unsafe {
+            <Self as candle_core::cpu::kernels::VecOps>::vec_reduce_sum(
+                xs.as_ptr(),
+                &mut out,
+                xs.len(),
+            )
+        };
+        out
+    }
+}
+
+impl CandleScalar for f32 {
+    fn candle_exp(self) -> Self {
+        f32::exp(self)
+    }
+    fn candle_erf(self) -> Self {
+        candle_core::cpu::erf::erf_f32(self)
+    }
+    fn candle_sqrt(self) -> Self {
+        f32::sqrt(self)
+    }
+    fn candle_recip(self) -> Self {
+        f32::recip(self)
+    }
+}
+
+impl CandleScalar for f64 {
+    fn candle_exp(self) -> Self {
+        f64::exp(self)
+    }
+    fn candle_erf(self) -> Self {
+        candle_core::cpu::erf::erf_f64(self)
+    }
+    fn candle_sqrt(self) -> Self {
+        f64::sqrt(self)
+    }
+    fn candle_recip(self) -> Self {
+        f64::recip(self)
+    }
+}
+
 /// `acc + a * b`: with `FUSED` rounded once ([`Float::fma`]), else a multiply and an add, each
 /// rounded. Kernels pass `FUSED = LEVEL.has_fma()` (see `kernels::simd::multiversion!`): fused
 /// where it is one instruction, not a libm call per element.

@@ -34,11 +34,7 @@ pub fn linear_layer_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Re
 impl Module for Linear {
     /// `x` `(..., in)` -> `(..., out)`.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut dims = x.dims().to_vec();
-        let k = dims.pop().unwrap_or(1);
-        let y = linear(&x.reshape(((), k))?, &self.weight, self.bias.as_ref())?;
-        dims.push(y.dim(1)?);
-        y.reshape(dims)
+        linear(x, &self.weight, self.bias.as_ref())
     }
 }
 

@@ -18,6 +18,7 @@ use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::c_order;
+use crate::ops::sums::sum_leading;
 
 /// `x + c`, `c` broadcast to `x`'s shape; no gradient for `c` when it tracks no op.
 pub fn add_constant(x: &Tensor, c: &Tensor) -> Result<Tensor> {
@@ -40,30 +41,101 @@ pub fn linear_constant_weight(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> 
         Some(split) => split,
         None => bail!("linear: a scalar input"),
     };
-    if w.track_op() || !x.track_op() || !x.is_contiguous() || !x.device().is_cpu() || dims.len() > 4
+    if w.track_op()
+        || !x.track_op()
+        || !x.is_contiguous()
+        || !x.device().is_cpu()
+        || !(2..=4).contains(&dims.len())
     {
         let layer = candle_nn::Linear::new(w.clone(), bias.cloned());
         return candle_core::Module::forward(&layer, x);
     }
-    let m: usize = lead.iter().product();
-    let (n, k2) = w.dims2()?;
+    let (_, k2) = w.dims2()?;
     if k != k2 {
         bail!(
             "linear: input {dims:?} and weight {:?} do not fit",
             w.dims()
         );
     }
-    let y = x
-        .reshape((m, k))?
-        .apply_op1(MatmulConstant { w: w.clone() })?;
-    let y = if dims.len() > 2 {
-        y.reshape([lead, &[n]].concat())?
-    } else {
-        y
-    };
+    // `x` as it is: the op reads it as its `(M, K)` rows (reshapes in the graph would each
+    // cost the backward a zeroed gradient and an add).
+    let y = x.apply_op1(MatmulConstant { w: w.clone() })?;
     match bias {
-        Some(b) => y.broadcast_add(b),
+        Some(b) => add_bias(&y, b),
         None => Ok(y),
+    }
+}
+
+/// `y + b` for `y` `(..., n)`, `b` `(n)`: candle's `broadcast_add` (the same one rounding per
+/// element), with the bias gradient summed by [`sum_leading`] (candle's sum bit for bit, without
+/// its per-element index division, which made the MSDA's bias sums a sixth of the backward's
+/// main-thread time at 228x304).
+fn add_bias(y: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let n = y.dim(candle_core::D::Minus1)?;
+    if b.dims() != [n] || !y.device().is_cpu() || !y.is_contiguous() || !b.track_op() {
+        return y.broadcast_add(b);
+    }
+    y.apply_op2(&b.contiguous()?, BiasAdd)
+}
+
+struct BiasAdd;
+
+impl CustomOp2 for BiasAdd {
+    fn name(&self) -> &'static str {
+        "add-bias"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        fn rows<T: candle_core::WithDType>(y: &[T], b: &[T]) -> Vec<T> {
+            let mut out = y.to_vec();
+            out.par_chunks_mut(b.len() * (1usize << 15).div_ceil(b.len()))
+                .for_each(|o| {
+                    for row in o.chunks_exact_mut(b.len()) {
+                        for (o, &b) in row.iter_mut().zip(b) {
+                            *o += b;
+                        }
+                    }
+                });
+            out
+        }
+        let n = l2.shape().elem_count();
+        if n == 0 || l1.dims().last() != Some(&n) {
+            bail!("add-bias: bias {:?} for {:?}", l2.dims(), l1.dims());
+        }
+        let out = match (s1, s2) {
+            (CpuStorage::F32(y), CpuStorage::F32(b)) => {
+                CpuStorage::F32(rows(&c_order(y, l1), &c_order(b, l2)))
+            }
+            (CpuStorage::F64(y), CpuStorage::F64(b)) => {
+                CpuStorage::F64(rows(&c_order(y, l1), &c_order(b, l2)))
+            }
+            _ => bail!(
+                "add-bias: unsupported dtypes ({:?}, {:?}); f32 or f64",
+                s1.dtype(),
+                s2.dtype()
+            ),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        _y: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let gb = match b.track_op() {
+            true => Some(sum_leading(&grad.reshape(((), b.elem_count()))?)?),
+            false => None,
+        };
+        Ok((Some(grad.clone()), gb))
     }
 }
 
@@ -77,21 +149,30 @@ impl candle_core::CustomOp1 for MatmulConstant {
         "matmul-constant-weight"
     }
 
+    /// candle-nn's contiguous path: `x` as `(M, K)` rows (the same layout its reshape gives),
+    /// times `w^T`, out as `(..., N)`.
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let (m, k) = l.shape().dims2()?;
+        let (lead, k) = match l.dims().split_last() {
+            Some((&k, lead)) if !lead.is_empty() && l.is_contiguous() => (lead, k),
+            _ => bail!("linear: input layout {l:?}, expected contiguous (..., K)"),
+        };
+        let m: usize = lead.iter().product();
+        let rows = Layout::contiguous_with_offset((m, k), l.start_offset());
         let wt = self.w.t()?;
         let n = wt.dim(1)?;
         let (ws, wl) = wt.storage_and_layout();
         let candle_core::Storage::Cpu(ws) = &*ws else {
             bail!("linear: the weight is not on the CPU")
         };
-        let out = s.matmul(ws, (1, m, n, k), l, wl)?;
-        Ok((out, Shape::from((m, n))))
+        let out = s.matmul(ws, (1, m, n, k), &rows, wl)?;
+        Ok((out, Shape::from([lead, &[n]].concat())))
     }
 
-    /// candle's matmul backward for the input: `grad @ (w^T)^T`.
-    fn bwd(&self, _x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(grad.matmul(&self.w.t()?.t()?)?))
+    /// candle's matmul backward for the input: `grad @ (w^T)^T` on the `(M, N)` rows.
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let n = self.w.dim(0)?;
+        let dx = grad.reshape(((), n))?.matmul(&self.w.t()?.t()?)?;
+        Ok(Some(dx.reshape(x.shape())?))
     }
 }
 

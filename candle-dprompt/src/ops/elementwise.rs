@@ -3,12 +3,13 @@
 //!
 //! candle's `gelu_erf` calls libm's scalar `erff` and its backward uses `1/sqrt(2 pi)` rounded
 //! to six digits; this one vectorises the f32 erf (`kernels::float::erf_f32`) and
-//! differentiates with the exact constants.
+//! differentiates with the exact constants ([`gelu_backward_reference`], run as one parallel
+//! pass with the same roundings: `kernels::elementwise::gelu_backward`).
 
 use candle_core::backend::BackendStorage;
-use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Storage, Tensor};
 
-use super::contiguous_slice as slice;
+use super::{c_order, contiguous_slice as slice};
 use crate::kernels::elementwise as kernels;
 
 /// `a + b` for two contiguous tensors of one shape, on rayon (the pool gemm uses) instead of
@@ -82,15 +83,40 @@ impl CustomOp1 for GeluOp {
         Ok((out, l.shape().clone()))
     }
 
-    /// `d/dx = Phi(x) + x * phi(x)` with `Phi(x) = (1 + erf(x / sqrt 2)) / 2` and
-    /// `phi(x) = exp(-x^2 / 2) / sqrt(2 pi)`.
+    /// `d/dx = Phi(x) + x * phi(x)`: [`gelu_backward_reference`]'s values, on the CPU in one
+    /// pass (`kernels::elementwise::gelu_backward`).
     fn bwd(&self, x: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let cdf = ((x * std::f64::consts::FRAC_1_SQRT_2)?.erf()? + 1.0)? * 0.5;
-        let inv_sqrt_2pi = 0.5 * std::f64::consts::FRAC_2_SQRT_PI * std::f64::consts::FRAC_1_SQRT_2;
-        let pdf = ((x.sqr()? * -0.5)?.exp()? * inv_sqrt_2pi)?;
-        let d = (cdf? + (x * pdf)?)?;
-        Ok(Some(grad.mul(&d)?))
+        if x.dims() != grad.dims() {
+            bail!("gelu: gradient {:?} for input {:?}", grad.dims(), x.dims());
+        }
+        let (xs, xl) = x.storage_and_layout();
+        let (gs, gl) = grad.storage_and_layout();
+        let out = match (&*xs, &*gs) {
+            (Storage::Cpu(CpuStorage::F32(xv)), Storage::Cpu(CpuStorage::F32(gv))) => {
+                let v = kernels::gelu_backward(&c_order(xv, xl), &c_order(gv, gl));
+                Tensor::from_vec(v, x.shape(), x.device())?
+            }
+            (Storage::Cpu(CpuStorage::F64(xv)), Storage::Cpu(CpuStorage::F64(gv))) => {
+                let v = kernels::gelu_backward(&c_order(xv, xl), &c_order(gv, gl));
+                Tensor::from_vec(v, x.shape(), x.device())?
+            }
+            _ => {
+                drop((xs, gs));
+                gelu_backward_reference(x, grad)?
+            }
+        };
+        Ok(Some(out))
     }
+}
+
+/// The input gradient of exact GELU with candle's ops: `grad * (Phi(x) + x * phi(x))` with
+/// `Phi(x) = (1 + erf(x / sqrt 2)) / 2` and `phi(x) = exp(-x^2 / 2) / sqrt(2 pi)`.
+pub fn gelu_backward_reference(x: &Tensor, grad: &Tensor) -> Result<Tensor> {
+    let cdf = ((x * std::f64::consts::FRAC_1_SQRT_2)?.erf()? + 1.0)? * 0.5;
+    let inv_sqrt_2pi = 0.5 * std::f64::consts::FRAC_2_SQRT_PI * std::f64::consts::FRAC_1_SQRT_2;
+    let pdf = ((x.sqr()? * -0.5)?.exp()? * inv_sqrt_2pi)?;
+    let d = (cdf? + (x * pdf)?)?;
+    grad.mul(&d)
 }
 
 #[cfg(test)]
@@ -126,6 +152,58 @@ mod tests {
         // f32 uses Abramowitz & Stegun's erf (|error| < 1.5e-7, as PyTorch's vectorised erf).
         let err = max_abs_diff(&gelu_erf(&x32)?.to_dtype(DType::F64)?, &y);
         assert!(err < 2e-6, "{err:e}");
+        Ok(())
+    }
+
+    /// The one-pass backward gives the op-by-op formula's values, in f32 and f64, for a
+    /// contiguous and a transposed upstream gradient (NaN, infinities, zeros of both signs,
+    /// huge and tiny values included).
+    #[test]
+    fn gelu_backward_is_the_candle_formula_bit_for_bit() -> Result<()> {
+        let dev = Device::Cpu;
+        let special = [
+            0.0f64,
+            -0.0,
+            1e-30,
+            -1e-30,
+            5.0,
+            -5.0,
+            9.5,
+            -9.5,
+            40.0,
+            -40.0,
+            1e30,
+            -1e30,
+            f64::NAN,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+        ];
+        let mut values = Tensor::randn(0f64, 3.0, 6 * 40 - special.len(), &dev)?.to_vec1()?;
+        values.extend(special);
+        let x = Tensor::from_vec(values, (6, 40), &dev)?;
+        let g = Tensor::randn(0f64, 1.0, (40, 6), &dev)?.t()?;
+        for dtype in [DType::F32, DType::F64] {
+            let (x, g) = (x.to_dtype(dtype)?, g.to_dtype(dtype)?);
+            for g in [g.contiguous()?, g.clone()] {
+                let xv = Var::from_tensor(&x)?;
+                let y = gelu_erf(xv.as_tensor())?;
+                let grads = (y * &g)?.sum_all()?.backward()?;
+                let fast = grads.get(xv.as_tensor()).expect("grad").flatten_all()?;
+                let want = gelu_backward_reference(&x, &g)?.flatten_all()?;
+                let (fast, want) = (
+                    fast.to_dtype(DType::F64)?.to_vec1::<f64>()?,
+                    want.to_dtype(DType::F64)?.to_vec1::<f64>()?,
+                );
+                // Equal as values (candle's gradient sum `0 + g` makes a -0 a +0), NaN where
+                // the formula gives NaN.
+                assert!(
+                    fast.iter()
+                        .zip(&want)
+                        .all(|(a, b)| a == b || (a.is_nan() && b.is_nan())),
+                    "{dtype:?}"
+                );
+            }
+        }
         Ok(())
     }
 }

@@ -10,12 +10,18 @@ use super::contiguous_slice;
 use crate::kernels::linear as kernel;
 use crate::ops::sums::sum_leading;
 
-/// `x @ w^T + bias`: `x` `(M, K)`, `w` `(N, K)`, `bias` `(N,)` -> `(M, N)`, f32 or f64.
+/// `x @ w^T + bias`: `x` `(..., K)`, `w` `(N, K)`, `bias` `(N,)` -> `(..., N)`, f32 or f64,
+/// over the rows of every leading dim. Inputs of any rank go in as they are: a reshape to
+/// `(M, K)` and back would be two more nodes of the graph, each of which candle's backward
+/// makes a zeroed gradient and adds into (at 228x304, reshapes were a fifth of the training
+/// step's gradient traffic).
 /// With f32 `x` and `bias`, `w` may be f16 or bf16 (a half-precision resident weight): it is
 /// widened for this call only. Differentiable in all three (inputs that track no op, such as frozen weights, get no
 /// gradient, which skips their product in the backward pass).
 pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    let (_, k) = x.dims2()?;
+    let Some(&k) = x.dims().last() else {
+        bail!("linear: a scalar input");
+    };
     let (n, k2) = w.dims2()?;
     let bias = match bias {
         Some(b) => b.clone(),
@@ -35,6 +41,14 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
 
 struct LinearOp;
 
+/// The leading dims and the last one of an input of rank >= 1.
+fn rows_of(dims: &[usize]) -> Result<(&[usize], usize)> {
+    match dims.split_last() {
+        Some((&k, lead)) => Ok((lead, k)),
+        None => bail!("linear: a scalar input"),
+    }
+}
+
 fn slice<'a, T>(data: &'a [T], layout: &Layout) -> Result<&'a [T]> {
     contiguous_slice(data, layout, "linear")
 }
@@ -53,7 +67,8 @@ impl CustomOp3 for LinearOp {
         s3: &CpuStorage,
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (m, k) = l1.shape().dims2()?;
+        let (lead, k) = rows_of(l1.dims())?;
+        let m: usize = lead.iter().product();
         let n = l3.shape().elem_count();
         let out = match (s1, s2, s3) {
             (CpuStorage::F32(x), CpuStorage::F32(w), CpuStorage::F32(b)) => CpuStorage::F32(
@@ -76,7 +91,7 @@ impl CustomOp3 for LinearOp {
                 s3.dtype()
             ),
         };
-        Ok((out, Shape::from((m, n))))
+        Ok((out, Shape::from([lead, &[n]].concat())))
     }
 
     /// `dx = g @ w`, `dw = g^T @ x`, `dbias = sum_rows g`; an input that tracks no op (a
@@ -89,19 +104,22 @@ impl CustomOp3 for LinearOp {
         _res: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (lead, k) = rows_of(x.dims())?;
+        let (x2, g2) = (x.reshape(((), k))?, g.reshape(((), w.dim(0)?))?);
         let dx = if x.track_op() {
             // A half-precision resident weight is widened for the product.
-            Some(g.matmul(&w.to_dtype(g.dtype())?)?)
+            let dx = g2.matmul(&w.to_dtype(g.dtype())?)?;
+            Some(dx.reshape([lead, &[k]].concat())?)
         } else {
             None
         };
         let dw = if w.track_op() {
-            Some(g.t()?.matmul(x)?)
+            Some(g2.t()?.matmul(&x2)?)
         } else {
             None
         };
         let db = if bias.track_op() {
-            Some(sum_leading(g)?)
+            Some(sum_leading(&g2)?)
         } else {
             None
         };
@@ -130,6 +148,43 @@ mod tests {
             Some(&b),
         )?;
         assert_eq!(y.dims(), &[0, 3]);
+        Ok(())
+    }
+
+    /// A `(B, N, K)` input gives the rows of the `(B * N, K)` product and the same gradients,
+    /// bit for bit, with no reshape in the graph.
+    #[test]
+    fn any_rank_is_the_rows_product() -> Result<()> {
+        use candle_core::Var;
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, (2, 7, 5), &dev)?)?;
+        let w = Var::from_tensor(&Tensor::randn(0f32, 1.0, (3, 5), &dev)?)?;
+        let b = Var::from_tensor(&Tensor::randn(0f32, 1.0, 3, &dev)?)?;
+        let up = Tensor::randn(0f32, 1.0, (2, 7, 3), &dev)?;
+        let y3 = linear(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()))?;
+        let y2 = linear(
+            &x.as_tensor().reshape((14, 5))?,
+            w.as_tensor(),
+            Some(b.as_tensor()),
+        )?
+        .reshape((2, 7, 3))?;
+        assert_eq!(y3.dims(), &[2, 7, 3]);
+        let bits = |t: &Tensor| -> Result<Vec<u32>> {
+            Ok(t.flatten_all()?
+                .to_vec1::<f32>()?
+                .iter()
+                .map(|v| v.to_bits())
+                .collect())
+        };
+        assert_eq!(bits(&y3)?, bits(&y2)?);
+        let g3 = (y3 * &up)?.sum_all()?.backward()?;
+        let g2 = (y2 * &up)?.sum_all()?.backward()?;
+        for v in [x.as_tensor(), w.as_tensor(), b.as_tensor()] {
+            let (a, c) = (g3.get(v).expect("grad"), g2.get(v).expect("grad"));
+            assert_eq!(a.dims(), v.dims());
+            assert_eq!(bits(a)?, bits(c)?);
+        }
+        assert!(linear(&Tensor::new(1f32, &dev)?, w.as_tensor(), None).is_err());
         Ok(())
     }
 }

@@ -71,6 +71,28 @@ pub(crate) fn contiguous_slice<'a, T>(
     }
 }
 
+/// `t.contiguous()` for a gradient: an f32 / f64 CPU tensor is gathered by
+/// [`c_order`]'s blocked copy (candle's strided copy walks one element at a time), as a new
+/// tensor that tracks no op; any other by candle.
+pub(crate) fn contiguous_gradient(t: &candle_core::Tensor) -> Result<candle_core::Tensor> {
+    use candle_core::{CpuStorage, Storage, Tensor};
+    if t.is_contiguous() {
+        return Ok(t.clone());
+    }
+    let gathered =
+        {
+            let (s, l) = t.storage_and_layout();
+            match &*s {
+                Storage::Cpu(CpuStorage::F32(v)) => Some(c_order(v, l).into_owned())
+                    .map(|v| Tensor::from_vec(v, t.shape(), t.device())),
+                Storage::Cpu(CpuStorage::F64(v)) => Some(c_order(v, l).into_owned())
+                    .map(|v| Tensor::from_vec(v, t.shape(), t.device())),
+                _ => None,
+            }
+        };
+    gathered.unwrap_or_else(|| t.contiguous())
+}
+
 /// Test support: a tensor of `shape` with values uniform in `[lo, hi)` from a tiny LCG (keeps
 /// the unit tests free of RNG crates and reproducible), f64.
 #[cfg(test)]
@@ -106,4 +128,38 @@ pub(crate) fn max_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> f64 
             m.max(x.abs())
         }
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device, Tensor};
+
+    /// The blocked gather is candle's `contiguous` value for value (a copy), for permuted,
+    /// narrowed and broadcast f32 / f64 views, and tracks no op.
+    #[test]
+    fn a_contiguous_gradient_is_candles_contiguous_copy() -> candle_core::Result<()> {
+        let t = Tensor::randn(0f32, 1.0, (3, 5, 4, 6), &Device::Cpu)?;
+        for dtype in [DType::F32, DType::F64] {
+            let t = t.to_dtype(dtype)?;
+            for v in [
+                t.permute((0, 3, 1, 2))?,
+                t.permute((3, 0, 1, 2))?,
+                t.narrow(2, 1, 2)?,
+                t.narrow(0, 1, 1)?.broadcast_as((2, 3, 5, 4, 6))?,
+            ] {
+                let ours = super::contiguous_gradient(&v)?;
+                assert!(ours.is_contiguous());
+                assert!(!ours.track_op());
+                let (a, b) = (
+                    ours.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?,
+                    v.contiguous()?
+                        .flatten_all()?
+                        .to_dtype(DType::F64)?
+                        .to_vec1::<f64>()?,
+                );
+                assert_eq!(a, b);
+            }
+        }
+        Ok(())
+    }
 }

@@ -52,7 +52,7 @@ impl candle_core::CustomOp1 for ToOhwi {
             WeightLayout::Conv => grad.permute((0, 3, 1, 2))?,
             WeightLayout::Transposed => grad.permute((3, 0, 1, 2))?,
         };
-        Ok(Some(g.contiguous()?))
+        Ok(Some(crate::ops::contiguous_gradient(&g)?))
     }
 }
 

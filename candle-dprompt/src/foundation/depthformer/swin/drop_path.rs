@@ -85,7 +85,8 @@ impl DropPath {
         let mut shape = vec![1; x.rank()];
         shape[0] = b;
         let factors = Tensor::from_vec(self.draw(b)?, shape, x.device())?;
-        x.broadcast_mul(&factors.to_dtype(x.dtype())?)
+        // A constant factor: candle's `broadcast_mul` would also compute its gradient.
+        crate::ops::constant::mul_constant(x, &factors.to_dtype(x.dtype())?)
     }
 }
 
