@@ -37,7 +37,7 @@ pub fn mul_constant(x: &Tensor, c: &Tensor) -> Result<Tensor> {
 /// layer.
 pub fn linear_constant_weight(x: &Tensor, w: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let dims = x.dims();
-    let (&k, lead) = match dims.split_last() {
+    let (&k, _) = match dims.split_last() {
         Some(split) => split,
         None => bail!("linear: a scalar input"),
     };
