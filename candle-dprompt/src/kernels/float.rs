@@ -44,6 +44,8 @@ pub(crate) trait CandleScalar: Float + candle_core::cpu::kernels::VecOps {
     fn candle_erf(self) -> Self;
     fn candle_sqrt(self) -> Self;
     fn candle_recip(self) -> Self;
+    /// std's `max` (candle's `relu` is `v.max(0)`).
+    fn candle_max(self, other: Self) -> Self;
     /// `xs.sum()` in candle's order.
     fn candle_sum(xs: &[Self]) -> Self {
         let mut out = Self::zero();
@@ -72,6 +74,9 @@ impl CandleScalar for f32 {
     fn candle_recip(self) -> Self {
         f32::recip(self)
     }
+    fn candle_max(self, other: Self) -> Self {
+        f32::max(self, other)
+    }
 }
 
 impl CandleScalar for f64 {
@@ -86,6 +91,9 @@ impl CandleScalar for f64 {
     }
     fn candle_recip(self) -> Self {
         f64::recip(self)
+    }
+    fn candle_max(self, other: Self) -> Self {
+        f64::max(self, other)
     }
 }
 

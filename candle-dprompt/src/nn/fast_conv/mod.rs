@@ -58,6 +58,6 @@ pub fn add_relu(y: Tensor, r: &Tensor) -> Result<Tensor> {
         crate::ops::conv::add_relu::add_relu_in_place(&y, r)?;
         Ok(y)
     } else {
-        y.add(r)?.relu()
+        crate::ops::conv::add_relu::add_relu(&y, r)
     }
 }
