@@ -17,7 +17,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::c_order;
+use super::{float_pair, PairKernel};
+use crate::kernels::float::CandleScalar;
 use crate::ops::sums::sum_leading;
 
 /// `x + c`, `c` broadcast to `x`'s shape; no gradient for `c` when it tracks no op.
@@ -80,6 +81,22 @@ fn add_bias(y: &Tensor, b: &Tensor) -> Result<Tensor> {
 
 struct BiasAdd;
 
+impl PairKernel for BiasAdd {
+    /// `y + b` per row of `b.len()`.
+    fn run<T: CandleScalar>(&self, y: &[T], b: &[T]) -> Vec<T> {
+        let mut out = y.to_vec();
+        out.par_chunks_mut(b.len() * (1usize << 15).div_ceil(b.len()))
+            .for_each(|o| {
+                for row in o.chunks_exact_mut(b.len()) {
+                    for (o, &b) in row.iter_mut().zip(b) {
+                        *o += b;
+                    }
+                }
+            });
+        out
+    }
+}
+
 impl CustomOp2 for BiasAdd {
     fn name(&self) -> &'static str {
         "add-bias"
@@ -92,35 +109,11 @@ impl CustomOp2 for BiasAdd {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        fn rows<T: candle_core::WithDType>(y: &[T], b: &[T]) -> Vec<T> {
-            let mut out = y.to_vec();
-            out.par_chunks_mut(b.len() * (1usize << 15).div_ceil(b.len()))
-                .for_each(|o| {
-                    for row in o.chunks_exact_mut(b.len()) {
-                        for (o, &b) in row.iter_mut().zip(b) {
-                            *o += b;
-                        }
-                    }
-                });
-            out
-        }
         let n = l2.shape().elem_count();
         if n == 0 || l1.dims().last() != Some(&n) {
             bail!("add-bias: bias {:?} for {:?}", l2.dims(), l1.dims());
         }
-        let out = match (s1, s2) {
-            (CpuStorage::F32(y), CpuStorage::F32(b)) => {
-                CpuStorage::F32(rows(&c_order(y, l1), &c_order(b, l2)))
-            }
-            (CpuStorage::F64(y), CpuStorage::F64(b)) => {
-                CpuStorage::F64(rows(&c_order(y, l1), &c_order(b, l2)))
-            }
-            _ => bail!(
-                "add-bias: unsupported dtypes ({:?}, {:?}); f32 or f64",
-                s1.dtype(),
-                s2.dtype()
-            ),
-        };
+        let out = float_pair("add-bias", (s1, l1), (s2, l2), self)?;
         Ok((out, l1.shape().clone()))
     }
 
@@ -196,6 +189,12 @@ fn with_constant(x: &Tensor, c: &Tensor, kind: Kind) -> Result<Tensor> {
 
 struct ConstantOp(Kind);
 
+impl PairKernel for ConstantOp {
+    fn run<T: CandleScalar>(&self, x: &[T], c: &[T]) -> Vec<T> {
+        apply(self.0, x, c)
+    }
+}
+
 fn apply<T: candle_core::WithDType>(kind: Kind, x: &[T], c: &[T]) -> Vec<T> {
     let mut out = Vec::with_capacity(x.len());
     const CHUNK: usize = 1 << 15;
@@ -237,19 +236,7 @@ impl CustomOp2 for ConstantOp {
                 l2.dims()
             );
         }
-        let out = match (s1, s2) {
-            (CpuStorage::F32(x), CpuStorage::F32(c)) => {
-                CpuStorage::F32(apply(self.0, &c_order(x, l1), &c_order(c, l2)))
-            }
-            (CpuStorage::F64(x), CpuStorage::F64(c)) => {
-                CpuStorage::F64(apply(self.0, &c_order(x, l1), &c_order(c, l2)))
-            }
-            _ => bail!(
-                "constant operand: unsupported dtypes ({:?}, {:?}); f32 or f64",
-                s1.dtype(),
-                s2.dtype()
-            ),
-        };
+        let out = float_pair("constant operand", (s1, l1), (s2, l2), self)?;
         Ok((out, l1.shape().clone()))
     }
 

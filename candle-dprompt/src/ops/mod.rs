@@ -71,6 +71,36 @@ pub(crate) fn contiguous_slice<'a, T>(
     }
 }
 
+/// A kernel over two operands of one float type, for [`float_pair`].
+pub(crate) trait PairKernel {
+    fn run<T: crate::kernels::float::CandleScalar>(&self, a: &[T], b: &[T]) -> Vec<T>;
+}
+
+/// `kernel` on two f32 or two f64 CPU operands in C order (`what` names the op in the error
+/// for any other pair of dtypes).
+pub(crate) fn float_pair(
+    what: &str,
+    (s1, l1): (&candle_core::CpuStorage, &Layout),
+    (s2, l2): (&candle_core::CpuStorage, &Layout),
+    kernel: &impl PairKernel,
+) -> Result<candle_core::CpuStorage> {
+    use candle_core::backend::BackendStorage;
+    use candle_core::CpuStorage;
+    Ok(match (s1, s2) {
+        (CpuStorage::F32(a), CpuStorage::F32(b)) => {
+            CpuStorage::F32(kernel.run(&c_order(a, l1), &c_order(b, l2)))
+        }
+        (CpuStorage::F64(a), CpuStorage::F64(b)) => {
+            CpuStorage::F64(kernel.run(&c_order(a, l1), &c_order(b, l2)))
+        }
+        _ => bail!(
+            "{what}: unsupported dtypes ({:?}, {:?}); f32 or f64",
+            s1.dtype(),
+            s2.dtype()
+        ),
+    })
+}
+
 /// `t.contiguous()` for a gradient: an f32 / f64 CPU tensor is gathered by
 /// [`c_order`]'s blocked copy (candle's strided copy walks one element at a time), as a new
 /// tensor that tracks no op; any other by candle.

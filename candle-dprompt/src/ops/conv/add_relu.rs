@@ -2,12 +2,11 @@
 //! inference ([`add_relu_in_place`], no backward: used only where nothing is tracked), and as
 //! one differentiable op in training ([`add_relu`]).
 
-use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::kernels::float::CandleScalar;
-use crate::ops::c_order;
+use crate::ops::{c_order, float_pair, PairKernel};
 
 use crate::kernels::conv as kernels;
 
@@ -70,6 +69,21 @@ const CHUNK: usize = 1 << 15;
 
 struct AddRelu;
 
+impl PairKernel for AddRelu {
+    /// `(y + r).max(0)`, candle's `add` then `relu`.
+    fn run<T: CandleScalar>(&self, y: &[T], r: &[T]) -> Vec<T> {
+        let mut out = vec![T::zero(); y.len()];
+        out.par_chunks_mut(CHUNK)
+            .zip(y.par_chunks(CHUNK).zip(r.par_chunks(CHUNK)))
+            .for_each(|(o, (y, r))| {
+                for ((o, &y), &r) in o.iter_mut().zip(y).zip(r) {
+                    *o = (y + r).candle_max(T::zero());
+                }
+            });
+        out
+    }
+}
+
 impl CustomOp2 for AddRelu {
     fn name(&self) -> &'static str {
         "add-relu"
@@ -82,33 +96,10 @@ impl CustomOp2 for AddRelu {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        fn run<T: CandleScalar>(y: &[T], r: &[T]) -> Vec<T> {
-            let mut out = vec![T::zero(); y.len()];
-            out.par_chunks_mut(CHUNK)
-                .zip(y.par_chunks(CHUNK).zip(r.par_chunks(CHUNK)))
-                .for_each(|(o, (y, r))| {
-                    for ((o, &y), &r) in o.iter_mut().zip(y).zip(r) {
-                        *o = (y + r).candle_max(T::zero());
-                    }
-                });
-            out
-        }
         if l1.dims() != l2.dims() {
             bail!("add_relu: shapes {:?} and {:?}", l1.dims(), l2.dims());
         }
-        let out = match (s1, s2) {
-            (CpuStorage::F32(y), CpuStorage::F32(r)) => {
-                CpuStorage::F32(run(&c_order(y, l1), &c_order(r, l2)))
-            }
-            (CpuStorage::F64(y), CpuStorage::F64(r)) => {
-                CpuStorage::F64(run(&c_order(y, l1), &c_order(r, l2)))
-            }
-            _ => bail!(
-                "add_relu: unsupported dtypes ({:?}, {:?}); f32 or f64",
-                s1.dtype(),
-                s2.dtype()
-            ),
-        };
+        let out = float_pair("add_relu", (s1, l1), (s2, l2), self)?;
         Ok((out, l1.shape().clone()))
     }
 
