@@ -31,6 +31,66 @@ pub fn mul_constant(x: &Tensor, c: &Tensor) -> Result<Tensor> {
     with_constant(x, c, Kind::Mul)
 }
 
+/// `sum(x * c)` over every element, `c` a constant of `x`'s shape: `mul_constant(x, c)` then
+/// `sum_all` (the products summed in candle's order, so the same value) as one node, whose
+/// backward gives `x` `grad * c` (the same values) and `c` nothing. The pair kept the products
+/// alive for the backward and gave them a zeroed gradient and an add, each as large as `x`
+/// (the surrogate `sum <output, output gradient>` of a recomputed segment). Where `x` tracks no
+/// op or `c` does, or off the CPU: the pair.
+pub fn dot_constant(x: &Tensor, c: &Tensor) -> Result<Tensor> {
+    let fused = !c.track_op()
+        && x.track_op()
+        && x.device().is_cpu()
+        && x.dims() == c.dims()
+        && x.dtype() == c.dtype()
+        && matches!(x.dtype(), candle_core::DType::F32 | candle_core::DType::F64);
+    match fused {
+        true => x.apply_op2(c, DotConstant),
+        false => mul_constant(x, c)?.sum_all(),
+    }
+}
+
+struct DotConstant;
+
+impl PairKernel for DotConstant {
+    /// The products, then candle's sum of them.
+    fn run<T: CandleScalar>(&self, x: &[T], c: &[T]) -> Vec<T> {
+        let products = apply(Kind::Mul, x, c);
+        vec![T::candle_sum(&products)]
+    }
+}
+
+impl CustomOp2 for DotConstant {
+    fn name(&self) -> &'static str {
+        "dot-constant"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.dims() != l2.dims() {
+            bail!("dot-constant: shapes {:?} and {:?}", l1.dims(), l2.dims());
+        }
+        let out = float_pair("dot-constant", (s1, l1), (s2, l2), self)?;
+        Ok((out, Shape::from(())))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        c: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        // candle's `sum_all` backward broadcasts `grad`; `mul`'s then multiplies it by `c`.
+        Ok((Some(c.broadcast_mul(grad)?), None))
+    }
+}
+
 /// candle-nn's `Linear::forward` (`x @ w^T`, then `+ bias` broadcast) for `x` `(..., k)`,
 /// `w` `(n, k)`: the same calls on the same layouts, so the same values, but with a weight
 /// that tracks no op the backward computes no gradient for it (candle's matmul computes both
@@ -340,6 +400,32 @@ mod tests {
         );
         // A shape that does not fit is an error.
         assert!(linear_constant_weight(x.as_tensor(), &w.t()?, None).is_err());
+        Ok(())
+    }
+
+    /// `dot_constant` is `mul_constant` then `sum_all`: the same value and the same gradient
+    /// for `x`, bit for bit (f32, f64, a transposed `x`), none for `c`, one node.
+    #[test]
+    fn a_constant_dot_is_mul_then_sum_all() -> Result<()> {
+        let dev = Device::Cpu;
+        for dtype in [DType::F32, DType::F64] {
+            let base = Tensor::randn(0f64, 1.0, (30, 17), &dev)?.to_dtype(dtype)?;
+            let c = Tensor::randn(0f64, 1.0, (17, 30), &dev)?.to_dtype(dtype)?;
+            let x = Var::from_tensor(&base)?;
+            let xt = x.as_tensor().t()?;
+            let ours = (dot_constant(&xt, &c)? * 3.0)?;
+            let theirs = (mul_constant(&xt, &c)?.sum_all()? * 3.0)?;
+            assert_eq!(ours.dims(), theirs.dims());
+            assert_eq!(bits(&ours), bits(&theirs));
+            let (go, gt) = (ours.backward()?, theirs.backward()?);
+            assert_eq!(
+                bits(go.get(x.as_tensor()).expect("ours")),
+                bits(gt.get(x.as_tensor()).expect("candle's"))
+            );
+            assert!(go.get(&c).is_none());
+        }
+        let x = Var::from_tensor(&Tensor::zeros(3, DType::F32, &dev)?)?;
+        assert!(dot_constant(x.as_tensor(), &Tensor::zeros(4, DType::F32, &dev)?).is_err());
         Ok(())
     }
 }

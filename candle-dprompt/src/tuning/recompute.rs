@@ -37,7 +37,7 @@ use super::select::{is_buffer, sorted_vars};
 use super::Result;
 use crate::foundation::FoundationOutput;
 use crate::model::{DepthPrompting, DepthPromptingOutput, Parts};
-use crate::ops::constant::mul_constant;
+use crate::ops::constant::dot_constant;
 use crate::prompt::EncoderFeatures;
 
 /// Which parts [`recomputed_step`] recomputes for the backward.
@@ -256,8 +256,9 @@ fn surrogate_of(
     for (o, g) in outputs.iter().zip(seeds) {
         if let (Some(g), true) = (g, o.track_op()) {
             // The seed is a constant: candle's `mul` would also give it a gradient, as large
-            // as the output, held to the end of the segment's backward.
-            let term = mul_constant(o, g)?.sum_all()?;
+            // as the output, held to the end of the segment's backward; and one node keeps no
+            // products for the backward.
+            let term = dot_constant(o, g)?;
             surrogate = Some(match surrogate {
                 Some(s) => s.add(&term)?,
                 None => term,
