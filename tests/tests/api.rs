@@ -12,7 +12,7 @@ use candle_dprompt::api::{
 use candle_dprompt::config::DepthPromptConfig;
 use candle_dprompt::foundation::{Foundation, FoundationOutput};
 use candle_dprompt::frame::DepthMap;
-use candle_dprompt::model::DepthPrompting;
+use candle_dprompt::model::{DepthPrompting, ForwardTimes};
 use candle_dprompt::ops::bilinear;
 use candle_dprompt::weights::loader::LoadError;
 use candle_dprompt::weights::procedural::ProceduralWeights;
@@ -277,6 +277,39 @@ fn complete_runs_the_model_on_the_mapped_inputs() {
         SparseDepth::from_dense(w, h, vec![0.0; w * h]),
         Err(Error::NoSparsePoints(_))
     ));
+}
+
+/// A stage hook sees every stage of each forward, in order, once, and changes no value.
+#[test]
+fn a_stage_hook_sees_each_stage_in_order_and_changes_nothing() {
+    let (w, h) = (60usize, 45usize);
+    let spec = spec((24, 32), Fit::Letterbox);
+    let plain = DepthCompleter::from_model(
+        tiny_model(procedural_vb()).expect("model"),
+        spec.clone(),
+        &Device::Cpu,
+        DType::F32,
+    )
+    .expect("api");
+    let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+    let log = std::sync::Arc::clone(&seen);
+    let hooked = DepthCompleter::from_model(
+        tiny_model(procedural_vb()).expect("model"),
+        spec,
+        &Device::Cpu,
+        DType::F32,
+    )
+    .expect("api")
+    .with_stage_hook(move |stage| log.lock().expect("log").push(stage));
+    let (img, s) = (frame(w as u32, h as u32), sparse(w, h));
+    let want = plain.complete(&img, &s).expect("complete");
+    for round in 1..=2 {
+        let got = hooked.complete(&img, &s).expect("complete");
+        assert_eq!(got.depth, want.depth);
+        assert_eq!(got.aligned_foundation, want.aligned_foundation);
+        let stages = ForwardTimes::STAGES.repeat(round);
+        assert_eq!(*seen.lock().expect("log"), stages, "after {round} forwards");
+    }
 }
 
 /// Writes the tiny model's weights (every key it asks for, procedural values) as `dtype`.

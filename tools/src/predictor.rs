@@ -239,6 +239,15 @@ impl ModelPredictor {
         )?;
         // What loading left free (f32 values narrowed, BatchNorm folds) goes back to the OS.
         crate::memory::release_free_memory();
+        let (h, w) = completer.input_spec().working_size;
+        let hook = resident
+            .is_half()
+            .then(|| crate::memory::lean_stage_hook(h * w))
+            .flatten();
+        let completer = match hook {
+            Some(hook) => completer.with_stage_hook(hook),
+            None => completer,
+        };
         Ok(Self::from_completer(completer, method))
     }
 

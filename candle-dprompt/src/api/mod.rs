@@ -61,6 +61,7 @@ pub use sparse::SparseDepth;
 pub use crate::preset::{Preset, TINY_WORKING_SIZE};
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use candle_core::{DType, Device};
 use candle_nn::VarBuilder;
@@ -127,6 +128,17 @@ pub struct DepthCompleter {
     spec: InputSpec,
     device: Device,
     dtype: DType,
+    stage_hook: Option<StageHook>,
+}
+
+/// What [`DepthCompleter::with_stage_hook`] calls as each stage of a forward ends.
+#[derive(Clone)]
+struct StageHook(Arc<dyn Fn(&'static str) + Send + Sync>);
+
+impl std::fmt::Debug for StageHook {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("StageHook")
+    }
 }
 
 fn check_dtype(dtype: DType) -> Result<(), ApiError> {
@@ -209,7 +221,20 @@ impl DepthCompleter {
             spec,
             device: device.clone(),
             dtype,
+            stage_hook: None,
         })
+    }
+
+    /// Calls `hook` with each stage's name ([`crate::model::ForwardTimes::STAGES`]) as it
+    /// ends in every forward of [`Self::complete`] / [`Self::complete_map`], before the next
+    /// stage starts; the output is the same, bit for bit. For a process short of memory: the
+    /// foundation's working set is the largest of the forward, and the prompt branch's large
+    /// maps rarely fit the free pieces it leaves, so returning what it freed to the OS there
+    /// (`malloc_trim` with glibc) bounds the peak by the live memory of each stage (`dprompt`
+    /// does so with half-precision weights: at 352x1216, 2.55 -> 2.45 GB).
+    pub fn with_stage_hook(mut self, hook: impl Fn(&'static str) + Send + Sync + 'static) -> Self {
+        self.stage_hook = Some(StageHook(Arc::new(hook)));
+        self
     }
 
     pub fn model(&self) -> &DepthPrompting {
@@ -258,7 +283,14 @@ impl DepthCompleter {
         let dep = plan
             .sparse_tensor(sparse, &self.device)?
             .to_dtype(self.dtype)?;
-        let out = self.model.forward(&x, &dep)?;
+        let out = match &self.stage_hook {
+            None => self.model.forward(&x, &dep)?,
+            Some(StageHook(hook)) => {
+                self.model
+                    .forward_observed(&x, &dep, false, &mut |stage| hook(stage))?
+                    .0
+            }
+        };
         let foundation = plan.map_back(&out.pred_init)?;
         let aligned_foundation = match out.pred_inter.first() {
             Some(init) => plan.map_back(init)?,

@@ -268,7 +268,17 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             .sum_all()?
             .to_scalar::<f32>()?;
         starting(&format!("{h}x{w}: warm-up forward"));
-        model.forward_timed(&rgb, &dep, false)?;
+        // As `dprompt infer` runs a lean forward (`ModelPredictor`).
+        let hook = resident
+            .is_half()
+            .then(|| dprompt_tools::memory::lean_stage_hook(h * w))
+            .flatten();
+        let mut between = |stage: &'static str| {
+            if let Some(hook) = &hook {
+                hook(stage)
+            }
+        };
+        model.forward_observed(&rgb, &dep, false, &mut between)?;
         let rss_warm = rss::current_rss();
         // One more forward, observed: the peak resident memory of each stage (the high-water
         // mark reset as each stage starts, where the kernel allows it).
@@ -284,12 +294,14 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             dprompt_tools::memory::release_free_memory();
             rss::reset_peak();
         })?;
+        // The timed forwards' own peak, apart from the warm-up's (and the observed one's).
+        rss::reset_peak();
         let mut runs: Vec<ForwardTimes> = Vec::new();
         let mut walls = Vec::new();
         starting(&format!("{h}x{w}: {} timed forwards", args.reps.max(1)));
         for _ in 0..args.reps.max(1) {
             let c = Instant::now();
-            let (_, t) = model.forward_timed(&rgb, &dep, false)?;
+            let (_, t) = model.forward_observed(&rgb, &dep, false, &mut between)?;
             walls.push(c.elapsed().as_secs_f64());
             runs.push(t);
         }
@@ -313,10 +325,12 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         );
         println!(
             "  memory: resident {} after building (peak {} so far), {} after the warm-up \
-             forward",
+             forward (peak {} so far); peak of the timed forwards {}",
             rss::gb(rss_built),
             rss::gb(peak_built),
-            rss::gb(rss_warm)
+            rss::gb(rss_warm),
+            rss::gb(peak_before),
+            rss::gb(resets.then(rss::peak_rss).flatten())
         );
         if resets {
             let stages: Vec<String> = stage_peaks
