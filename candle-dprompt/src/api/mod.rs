@@ -231,7 +231,8 @@ impl DepthCompleter {
     /// foundation's working set is the largest of the forward, and the prompt branch's large
     /// maps rarely fit the free pieces it leaves, so returning what it freed to the OS there
     /// (`malloc_trim` with glibc) bounds the peak by the live memory of each stage (`dprompt`
-    /// does so with half-precision weights: at 352x1216, 2.55 -> 2.45 GB).
+    /// does so with half-precision weights on inputs of 400,000 pixels and more: at 352x1216
+    /// 2.55 -> 2.41-2.46 GB; on small inputs it raised the later forwards' peak instead).
     pub fn with_stage_hook(mut self, hook: impl Fn(&'static str) + Send + Sync + 'static) -> Self {
         self.stage_hook = Some(StageHook(Arc::new(hook)));
         self

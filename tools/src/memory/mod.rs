@@ -30,7 +30,7 @@ pub const LEAN_TRIM_MIN_PIXELS: usize = 400_000;
 /// a lean forward at `pixels` of network input, `None` below [`LEAN_TRIM_MIN_PIXELS`]: after
 /// the foundation, whose working set is the largest of the forward, what it freed goes back to
 /// the OS, so that the prompt branch's large maps, which do not fit the free pieces it leaves in
-/// the heap, are not mapped on top of them (at 352x1216 the peak went 2.55 -> 2.42 GB; the
+/// the heap, are not mapped on top of them (at 352x1216 the peak went 2.55 -> 2.41-2.46 GB; the
 /// pages the prompt branch then faults in again, about 0.1 M per forward, cost well under 1 %).
 pub fn lean_stage_hook(pixels: usize) -> Option<impl Fn(&'static str) + Send + Sync + 'static> {
     (pixels >= LEAN_TRIM_MIN_PIXELS).then_some(|stage: &'static str| {
