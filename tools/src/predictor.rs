@@ -240,11 +240,7 @@ impl ModelPredictor {
         // What loading left free (f32 values narrowed, BatchNorm folds) goes back to the OS.
         crate::memory::release_free_memory();
         let (h, w) = completer.input_spec().working_size;
-        let hook = resident
-            .is_half()
-            .then(|| crate::memory::lean_stage_hook(h * w))
-            .flatten();
-        let completer = match hook {
+        let completer = match crate::memory::lean_stage_hook(resident, h * w) {
             Some(hook) => completer.with_stage_hook(hook),
             None => completer,
         };

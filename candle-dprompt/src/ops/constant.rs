@@ -17,7 +17,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{float_pair, PairKernel};
+use super::{float_pair, same_shape_pair, PairKernel};
 use crate::kernels::float::CandleScalar;
 use crate::ops::sums::sum_leading;
 
@@ -72,10 +72,7 @@ impl CustomOp2 for DotConstant {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        if l1.dims() != l2.dims() {
-            bail!("dot-constant: shapes {:?} and {:?}", l1.dims(), l2.dims());
-        }
-        let out = float_pair("dot-constant", (s1, l1), (s2, l2), self)?;
+        let out = same_shape_pair("dot-constant", (s1, l1), (s2, l2), self)?;
         Ok((out, Shape::from(())))
     }
 
@@ -289,14 +286,7 @@ impl CustomOp2 for ConstantOp {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        if l1.dims() != l2.dims() {
-            bail!(
-                "constant operand: shapes {:?} and {:?}",
-                l1.dims(),
-                l2.dims()
-            );
-        }
-        let out = float_pair("constant operand", (s1, l1), (s2, l2), self)?;
+        let out = same_shape_pair("constant operand", (s1, l1), (s2, l2), self)?;
         Ok((out, l1.shape().clone()))
     }
 

@@ -101,6 +101,19 @@ pub(crate) fn float_pair(
     })
 }
 
+/// [`float_pair`] on two operands of one shape (`what: shapes .. and ..` otherwise).
+pub(crate) fn same_shape_pair(
+    what: &str,
+    a: (&candle_core::CpuStorage, &Layout),
+    b: (&candle_core::CpuStorage, &Layout),
+    kernel: &impl PairKernel,
+) -> Result<candle_core::CpuStorage> {
+    if a.1.dims() != b.1.dims() {
+        bail!("{what}: shapes {:?} and {:?}", a.1.dims(), b.1.dims());
+    }
+    float_pair(what, a, b, kernel)
+}
+
 /// `t.contiguous()` for a gradient: an f32 / f64 CPU tensor is gathered by
 /// [`c_order`]'s blocked copy (candle's strided copy walks one element at a time), as a new
 /// tensor that tracks no op; any other by candle.

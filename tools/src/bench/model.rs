@@ -269,10 +269,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             .to_scalar::<f32>()?;
         starting(&format!("{h}x{w}: warm-up forward"));
         // As `dprompt infer` runs a lean forward (`ModelPredictor`).
-        let hook = resident
-            .is_half()
-            .then(|| dprompt_tools::memory::lean_stage_hook(h * w))
-            .flatten();
+        let hook = dprompt_tools::memory::lean_stage_hook(resident, h * w);
         let mut between = |stage: &'static str| {
             if let Some(hook) = &hook {
                 hook(stage)

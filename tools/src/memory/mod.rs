@@ -27,13 +27,17 @@ pub fn release_free_memory() {
 pub const LEAN_TRIM_MIN_PIXELS: usize = 400_000;
 
 /// The stage hook (`DepthCompleter::with_stage_hook`, `DepthPrompting::forward_observed`) of
-/// a lean forward at `pixels` of network input, `None` below [`LEAN_TRIM_MIN_PIXELS`]: after
+/// a forward with `resident` weights at `pixels` of network input: `None` for f32 weights and
+/// below [`LEAN_TRIM_MIN_PIXELS`]; for half-precision ones (a lean run) above it, after
 /// the foundation, whose working set is the largest of the forward, what it freed goes back to
 /// the OS, so that the prompt branch's large maps, which do not fit the free pieces it leaves in
 /// the heap, are not mapped on top of them (at 352x1216 the peak went 2.55 -> 2.41-2.46 GB; the
 /// pages the prompt branch then faults in again, about 0.1 M per forward, cost well under 1 %).
-pub fn lean_stage_hook(pixels: usize) -> Option<impl Fn(&'static str) + Send + Sync + 'static> {
-    (pixels >= LEAN_TRIM_MIN_PIXELS).then_some(|stage: &'static str| {
+pub fn lean_stage_hook(
+    resident: candle_dprompt::weights::resident::Resident,
+    pixels: usize,
+) -> Option<impl Fn(&'static str) + Send + Sync + 'static> {
+    (resident.is_half() && pixels >= LEAN_TRIM_MIN_PIXELS).then_some(|stage: &'static str| {
         if stage == candle_dprompt::model::ForwardTimes::STAGES[0] {
             release_free_memory();
         }
@@ -43,12 +47,14 @@ pub fn lean_stage_hook(pixels: usize) -> Option<impl Fn(&'static str) + Send + S
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_dprompt::weights::resident::Resident;
 
     #[test]
     fn a_lean_forward_trims_after_the_foundation_on_large_inputs_only() {
-        assert!(lean_stage_hook(228 * 304).is_none());
-        assert!(lean_stage_hook(240 * 1216).is_none());
-        let hook = lean_stage_hook(352 * 1216).expect("the full KITTI frame trims");
+        assert!(lean_stage_hook(Resident::F16, 228 * 304).is_none());
+        assert!(lean_stage_hook(Resident::F16, 240 * 1216).is_none());
+        assert!(lean_stage_hook(Resident::F32, 352 * 1216).is_none());
+        let hook = lean_stage_hook(Resident::Bf16, 352 * 1216).expect("the full KITTI frame trims");
         for stage in candle_dprompt::model::ForwardTimes::STAGES {
             hook(stage);
         }

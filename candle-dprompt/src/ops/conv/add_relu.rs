@@ -6,7 +6,7 @@ use candle_core::{bail, CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use crate::kernels::float::CandleScalar;
-use crate::ops::{c_order, float_pair, PairKernel};
+use crate::ops::{c_order, same_shape_pair, PairKernel};
 
 use crate::kernels::conv as kernels;
 
@@ -96,10 +96,7 @@ impl CustomOp2 for AddRelu {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        if l1.dims() != l2.dims() {
-            bail!("add_relu: shapes {:?} and {:?}", l1.dims(), l2.dims());
-        }
-        let out = float_pair("add_relu", (s1, l1), (s2, l2), self)?;
+        let out = same_shape_pair("add_relu", (s1, l1), (s2, l2), self)?;
         Ok((out, l1.shape().clone()))
     }
 
