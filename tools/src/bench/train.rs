@@ -12,6 +12,12 @@
 //! work, not training work). Random
 //! initialisation: the cost does not depend on the values. Each size runs in its own child
 //! process, so its peak RSS is its own (weights, optimizer moments and the autodiff graph).
+//!
+//! Per size: a warm-up step; one step observed from a trimmed heap (the peak RSS, the
+//! resident memory per stage); then `--reps` rounds of one timed step and one eval forward of
+//! the prepared model, whose ratios' median is the step / forward figure: on a shared host the
+//! speed drifts by tens of percent within a minute, and a ratio of medians taken minutes apart
+//! moved with it (4.3x to 6.1x for one binary at 228x304).
 
 use std::time::Instant;
 
@@ -126,21 +132,15 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             trainer.config().trainable,
         );
         let model = (&built.model, &built.varmap);
-        for step in 0..=args.reps.max(1) as u64 {
+        let step_at = |step: u64, trainer: &mut Trainer| -> Result<_> {
             let mb = micro_batch(&frames, &[0], &recipe, step, 0, &device)?;
-            let s = train_micro_batch(model, &mut trainer, &mb, SEED ^ step, &loss_cfg, graph)?;
+            let s = train_micro_batch(model, trainer, &mb, SEED ^ step, &loss_cfg, graph)?;
             let report = s.report.context("no optimizer step was taken")?;
             anyhow::ensure!(report.loss.is_finite(), "non-finite loss {}", report.loss);
-            // Step 0 is the warm-up (first-touch allocations, lazily built weights).
-            if step > 0 {
-                fwd.push(s.forward_s);
-                bwd.push(s.backward_s);
-                upd.push(s.update_s);
-            }
-        }
-        // One more step, observed: the peak of the step from a trimmed heap and, with one
-        // graph, what it holds after each stage of the forward (it only grows until the
-        // backward).
+            Ok(s)
+        };
+        // The warm-up (first-touch allocations, lazily built weights).
+        step_at(0, &mut trainer)?;
         let memory = {
             let mb = micro_batch(&frames, &[0], &recipe, 0, 0, &device)?;
             dprompt_tools::memory::release_free_memory();
@@ -170,6 +170,24 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             rows.push(("peak during the step".to_string(), rss::peak_rss()));
             rows
         };
+        // The process's peak is that step's: the model, the optimizer and the step.
+        let peak = rss::peak_rss();
+        // The inference forward the step is compared with, timed in the same rounds: on a
+        // shared host the speed drifts by tens of percent within a minute, so a ratio of two
+        // medians taken minutes apart says little; each round's ratio sees the same host.
+        let inference = InferenceForward::new(&built.varmap, preset, &frames, &recipe)?;
+        inference.seconds()?;
+        let (mut forwards, mut ratios) = (Vec::new(), Vec::new());
+        for step in 1..=args.reps.max(1) as u64 {
+            let s = step_at(step, &mut trainer)?;
+            let forward = inference.seconds()?;
+            fwd.push(s.forward_s);
+            bwd.push(s.backward_s);
+            upd.push(s.update_s);
+            forwards.push(forward);
+            ratios.push((s.forward_s + s.backward_s + s.update_s) / forward);
+        }
+        drop(inference);
         let (f, b, u) = (median(fwd), median(bwd), median(upd));
         println!(
             "\n{h}x{w} ({} preset, {trainable} trainable values): model built in {build_s:.1} s; \
@@ -188,7 +206,6 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             let note = report.note(&key, name, v, Unit::Seconds);
             println!("  {name:<29} {v:>8.3} s{note}");
         }
-        let peak = rss::peak_rss();
         let vs = report.peak_rss(&key, peak).map(|p| {
             let r = report.ratio(peak.unwrap_or(0) as f64, p as f64);
             format!("   baseline {}, ratio {r}", rss::gb(Some(p)))
@@ -202,9 +219,7 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         for (name, v) in memory {
             println!("    {name:<32} {:>8}", rss::gb(v));
         }
-        // The inference forward at this size, in this process (after the peak was read: the
-        // prepared model's folded weights are extra memory).
-        let forward = inference_forward(&built.varmap, preset, &frames, &recipe, args.reps)?;
+        let forward = median(forwards);
         let note = report.note(
             &key,
             "inference forward (prepared, eval)",
@@ -212,33 +227,43 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             Unit::Seconds,
         );
         println!(
-            "  inference forward (prepared)  {forward:>8.3} s{note}   step / forward {:.1}x",
-            (f + b + u) / forward
+            "  inference forward (prepared)  {forward:>8.3} s{note}   step / forward {:.2}x",
+            median(ratios.clone())
+        );
+        println!(
+            "  (each of the {} rounds times one step, then one forward; the ratio is the median \
+             of the rounds' ratios)",
+            ratios.len()
         );
     }
     Ok(())
 }
 
-/// Median seconds of the prepared model's eval forward over the training frame, with the
-/// trained variables' current values (one warm-up forward first).
-fn inference_forward(
-    varmap: &candle_nn::VarMap,
-    preset: Preset,
-    frames: &[dprompt_tools::finetune::data::TrainFrame],
-    recipe: &BatchRecipe,
-    reps: usize,
-) -> Result<f64> {
-    let device = Device::Cpu;
-    let vb = candle_nn::VarBuilder::from_varmap(varmap, candle_core::DType::F32, &device);
-    let model = DepthPrompting::new(&preset.config(), vb)?.prepare_for_inference_lean()?;
-    let mb = micro_batch(frames, &[0], recipe, 0, 0, &device)?;
-    let mut times = Vec::new();
-    for rep in 0..=reps.max(1) {
-        let t = Instant::now();
-        model.forward(&mb.rgb, &mb.sparse)?;
-        if rep > 0 {
-            times.push(t.elapsed().as_secs_f64());
-        }
+/// The prepared model's eval forward over the training frame (built from the variables'
+/// values when the benchmark starts: the cost does not depend on them).
+struct InferenceForward {
+    model: DepthPrompting,
+    mb: dprompt_tools::finetune::batch::MicroBatch,
+}
+
+impl InferenceForward {
+    fn new(
+        varmap: &candle_nn::VarMap,
+        preset: Preset,
+        frames: &[dprompt_tools::finetune::data::TrainFrame],
+        recipe: &BatchRecipe,
+    ) -> Result<Self> {
+        let device = Device::Cpu;
+        let vb = candle_nn::VarBuilder::from_varmap(varmap, candle_core::DType::F32, &device);
+        let model = DepthPrompting::new(&preset.config(), vb)?.prepare_for_inference_lean()?;
+        let mb = micro_batch(frames, &[0], recipe, 0, 0, &device)?;
+        Ok(Self { model, mb })
     }
-    Ok(median(times))
+
+    /// Seconds of one forward.
+    fn seconds(&self) -> Result<f64> {
+        let t = Instant::now();
+        self.model.forward(&self.mb.rgb, &self.mb.sparse)?;
+        Ok(t.elapsed().as_secs_f64())
+    }
 }
