@@ -14,6 +14,26 @@ use rayon::prelude::*;
 /// Source-contiguous elements read at once (four 64-byte cache lines of f32; 16 and 256 were
 /// slower for the 1536-channel weights).
 const BLOCK: usize = 64;
+/// The block where each step of the innermost output axis jumps far in the source and either
+/// that axis is long or the block's elements land far apart in the output: a conv weight
+/// transposed between its channel axes (the flipped relayout of an input gradient, a
+/// transposed conv's weight gradient back to PyTorch's order). There 64 elements per read
+/// left each task streaming from hundreds of pages at once; 8 were 2-4x faster for the
+/// official weights (Zen 5; e.g. (512, 3, 3, 2304) flipped: 36 -> 16-20 ms), and slower where
+/// the reads run on contiguously (a (C, H, W) map from (H, W, C) with C = 64: 1.9 -> 5.4 ms).
+const SMALL_BLOCK: usize = 8;
+/// Source stride (elements) of the innermost output axis from which a step counts as far.
+const FAR_STRIDE: usize = 256;
+
+/// The block for a copy read in blocks along source-contiguous axis `b`.
+fn block_for(view: &View4, b: usize, out_strides: [usize; 4]) -> usize {
+    let far = view.strides[3].unsigned_abs() >= FAR_STRIDE;
+    let scattered = view.dims[3] >= 16 || out_strides[b] >= FAR_STRIDE;
+    match far && scattered {
+        true => SMALL_BLOCK,
+        false => BLOCK,
+    }
+}
 /// Below this many elements one thread copies (spawning costs more than it saves).
 const PARALLEL_MIN: usize = 1 << 16;
 
@@ -147,15 +167,16 @@ pub(crate) fn strided_copy<T: Copy + Send + Sync>(src: &[T], view: View4) -> Vec
             // Tasks: the blocks of axis b, times every index of the two other outer axes.
             let others: Vec<usize> = (0..3).filter(|&d| d != b).collect();
             let (oa, ob) = (others[0], others[1]);
-            let blocks = view.dims[b].div_ceil(BLOCK);
-            let tasks = blocks * view.dims[oa] * view.dims[ob];
             let out_strides = [d1 * d2 * d3, d2 * d3, d3, 1];
+            let block = block_for(&view, b, out_strides);
+            let blocks = view.dims[b].div_ceil(block);
+            let tasks = blocks * view.dims[oa] * view.dims[ob];
             let task = |t: usize| {
                 let blk = t % blocks;
                 let rest = t / blocks;
                 let (ia, ib) = (rest / view.dims[ob], rest % view.dims[ob]);
-                let j0 = blk * BLOCK;
-                let jn = BLOCK.min(view.dims[b] - j0);
+                let j0 = blk * block;
+                let jn = block.min(view.dims[b] - j0);
                 let mut idx = [0usize; 4];
                 idx[oa] = ia;
                 idx[ob] = ib;

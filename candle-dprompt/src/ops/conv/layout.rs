@@ -31,13 +31,42 @@ impl candle_core::CustomOp1 for ToOhwi {
             WeightLayout::Conv => (a, b),
             WeightLayout::Transposed => (b, a),
         };
+        // A permuted view (the transposed conv's input gradient hands its weight over as one)
+        // is read once through the composed strides, not made contiguous first and then
+        // relaid out.
+        let view = match l.is_contiguous() {
+            true => None,
+            false => {
+                let st = l.stride();
+                let signed = |i: usize| isize::try_from(st[i]).map_err(candle_core::Error::wrap);
+                let (s_out, s_in) = match self.0 {
+                    WeightLayout::Conv => (signed(0)?, signed(1)?),
+                    WeightLayout::Transposed => (signed(1)?, signed(0)?),
+                };
+                Some(View4 {
+                    dims: [cout, kh, kw, cin],
+                    strides: [s_out, signed(2)?, signed(3)?, s_in],
+                    offset: l.start_offset(),
+                })
+            }
+        };
+        fn relaid<T: Copy + Default + Send + Sync>(
+            w: &[T],
+            l: &Layout,
+            dims: (usize, usize, usize, usize),
+            layout: WeightLayout,
+            view: Option<View4>,
+        ) -> Vec<T> {
+            match view {
+                Some(v) => strided_copy(w, v),
+                None => kernel::to_ohwi(&c_order(w, l), dims, layout).0,
+            }
+        }
         // f32, or a half-precision resident weight kept in its own dtype.
         let out = match s {
-            CpuStorage::F32(w) => CpuStorage::F32(kernel::to_ohwi(&c_order(w, l), dims, self.0).0),
-            CpuStorage::F16(w) => CpuStorage::F16(kernel::to_ohwi(&c_order(w, l), dims, self.0).0),
-            CpuStorage::BF16(w) => {
-                CpuStorage::BF16(kernel::to_ohwi(&c_order(w, l), dims, self.0).0)
-            }
+            CpuStorage::F32(w) => CpuStorage::F32(relaid(w, l, dims, self.0, view)),
+            CpuStorage::F16(w) => CpuStorage::F16(relaid(w, l, dims, self.0, view)),
+            CpuStorage::BF16(w) => CpuStorage::BF16(relaid(w, l, dims, self.0, view)),
             other => candle_core::bail!(
                 "weight relayout: the weight must be f32, f16 or bf16, got {:?}",
                 other.dtype()
@@ -146,6 +175,45 @@ mod tests {
             let gb = (composed(v.as_tensor())? * &up)?.sum_all()?.backward()?;
             let (ga, gb) = (ga.get(&v).expect("grad"), gb.get(&v).expect("grad"));
             assert_eq!((ga - gb)?.abs()?.max_all()?.to_scalar::<f32>()?, 0.0);
+        }
+        Ok(())
+    }
+
+    /// `to_ohwi` of a contiguous weight and of the permuted views a conv backward hands over
+    /// (with an offset, and large enough for the strided copy's far-stride block), both
+    /// layouts, f32 and f16: candle's `permute` + `contiguous`, and so is the gradient.
+    #[test]
+    fn the_relayout_of_any_view_is_candles_permute_and_so_is_its_gradient() -> Result<()> {
+        let dev = Device::Cpu;
+        let ohwi = Tensor::randn(0f32, 1.0, (1, 37, 3, 3, 300), &dev)?.get(0)?;
+        let views = [
+            Tensor::randn(0f32, 1.0, (29, 300, 3, 3), &dev)?,
+            ohwi.permute((3, 0, 1, 2))?,
+            ohwi.permute((3, 0, 1, 2))?.narrow(1, 2, 33)?,
+            ohwi.permute((0, 3, 1, 2))?,
+        ];
+        for layout in [WeightLayout::Conv, WeightLayout::Transposed] {
+            let composed = |w: &Tensor| match layout {
+                WeightLayout::Conv => w.permute((0, 2, 3, 1))?.contiguous(),
+                WeightLayout::Transposed => w.permute((1, 2, 3, 0))?.contiguous(),
+            };
+            for w in &views {
+                for dtype in [DType::F32, DType::F16] {
+                    let w = w.to_dtype(dtype)?;
+                    let (a, b) = (to_ohwi(&w, layout)?, composed(&w)?);
+                    assert_eq!(a.dims(), b.dims());
+                    let diff = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?;
+                    assert_eq!(diff.abs()?.max_all()?.to_scalar::<f64>()?, 0.0);
+                }
+                let v = Var::from_tensor(&w.contiguous()?)?;
+                let up = Tensor::randn(0f32, 1.0, composed(w)?.dims(), &dev)?;
+                let ga = (to_ohwi(v.as_tensor(), layout)? * &up)?
+                    .sum_all()?
+                    .backward()?;
+                let gb = (composed(v.as_tensor())? * &up)?.sum_all()?.backward()?;
+                let (ga, gb) = (ga.get(&v).expect("grad"), gb.get(&v).expect("grad"));
+                assert_eq!((ga - gb)?.abs()?.max_all()?.to_scalar::<f32>()?, 0.0);
+            }
         }
         Ok(())
     }
