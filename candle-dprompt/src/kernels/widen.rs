@@ -14,6 +14,7 @@ use std::mem::MaybeUninit;
 use half::{bf16, f16};
 use rayon::prelude::*;
 
+#[cfg(target_arch = "x86_64")]
 use crate::kernels::simd::{level, SimdLevel};
 
 /// Values per parallel block: large enough that the thread hand-off is negligible.

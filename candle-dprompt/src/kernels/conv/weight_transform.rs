@@ -17,7 +17,9 @@ use half::{bf16, f16};
 use rayon::prelude::*;
 
 use super::OutPtr;
-use crate::kernels::simd::{level, SimdLevel};
+use crate::kernels::simd::level;
+#[cfg(target_arch = "x86_64")]
+use crate::kernels::simd::SimdLevel;
 use crate::kernels::widen::widen_into;
 
 /// A conv weight in the kernels' layout `(cout, k, k, cin)`, as stored.
