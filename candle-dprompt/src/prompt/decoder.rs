@@ -8,7 +8,7 @@
 //! convs exactly double the size while the encoder rounds up, so at 228x304 `dec6`, `dec5`,
 //! `dec4` come out one row/column larger than the encoder map they meet and are cropped.
 
-use candle_core::{bail, Result, Tensor};
+use candle_core::{bail, ModuleT, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::config::DepthPromptConfig;
@@ -218,16 +218,26 @@ impl PromptDecoder {
             false => self.merged_heads(&[&fd2, fe2])?,
             true => None,
         };
+        // In training both heads' first convs read one concatenation of [fd2, fe2] (its
+        // gradient sums both heads' before it is split), not a copy each.
+        let shared = match train {
+            true => Some(fast_conv::cat_cropped(&[&fd2, fe2])?),
+            false => None,
+        };
+        let head1 = |conv: &ConvBn| match &shared {
+            Some(cat) => conv.forward_t(cat, train),
+            None => conv.forward_cat_t(&[&fd2, fe2], train),
+        };
         let (gd_fd1, cf_fd1) = match merged {
             Some((g, c)) => (g, Some(c)),
-            None => (self.gd_dec1.forward_cat_t(&[&fd2, fe2], train)?, None),
+            None => (head1(&self.gd_dec1)?, None),
         };
         let guide = self.gd_dec0.forward_cat_t(&[&gd_fd1, fe1], train)?;
         let confidence = match &self.confidence {
             Some(head) => {
                 let cf_fd1 = match cf_fd1 {
                     Some(c) => c,
-                    None => head.cf_dec1.forward_cat_t(&[&fd2, fe2], train)?,
+                    None => head1(&head.cf_dec1)?,
                 };
                 Some(head.cf_dec0.forward_cat_t(&[&cf_fd1, fe1], train)?)
             }
