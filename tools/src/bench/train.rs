@@ -14,10 +14,11 @@
 //! process, so its peak RSS is its own (weights, optimizer moments and the autodiff graph).
 //!
 //! Per size: a warm-up step; one step observed from a trimmed heap (the peak RSS, the
-//! resident memory per stage); then `--reps` rounds of one timed step and one eval forward of
-//! the prepared model, whose ratios' median is the step / forward figure: on a shared host the
-//! speed drifts by tens of percent within a minute, and a ratio of medians taken minutes apart
-//! moved with it (4.3x to 6.1x for one binary at 228x304).
+//! resident memory per stage); then `--reps` rounds of one timed step and two eval forwards of
+//! the prepared model, the second timed, whose ratios' median is the step / forward figure: on
+//! a shared host the speed drifts by tens of percent within a minute, and a ratio of medians
+//! taken minutes apart moved with it (4.3x to 6.1x for one binary at 228x304). The rounds hold
+//! the prepared model beside the training (about 4 GB more at 240x1216 than the step's peak).
 
 use std::time::Instant;
 
@@ -180,6 +181,10 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
         let (mut forwards, mut ratios) = (Vec::new(), Vec::new());
         for step in 1..=args.reps.max(1) as u64 {
             let s = step_at(step, &mut trainer)?;
+            // Untimed first: after a step at a large crop (memory handed back between its
+            // passes) the first forward faulted in most of its working set again and took 2.6x
+            // the forward of a settled heap (240x1216: 14.5-15.9 s against 5.5 s).
+            inference.seconds()?;
             let forward = inference.seconds()?;
             fwd.push(s.forward_s);
             bwd.push(s.backward_s);
@@ -231,8 +236,8 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             median(ratios.clone())
         );
         println!(
-            "  (each of the {} rounds times one step, then one forward; the ratio is the median \
-             of the rounds' ratios)",
+            "  (each of the {} rounds times one step, then the second of two forwards; the ratio \
+             is the median of the rounds' ratios)",
             ratios.len()
         );
     }
