@@ -140,38 +140,24 @@ mod tests {
 
     use super::*;
 
-    /// `flip` + `permute` + `contiguous` with candle's ops.
-    fn composed(w: &Tensor) -> Result<Tensor> {
-        w.contiguous()?
-            .flip(&[2, 3])?
-            .permute((1, 2, 3, 0))?
-            .contiguous()
-    }
-
-    #[test]
-    fn the_flipped_relayout_is_candles_composition_and_so_is_its_gradient() -> Result<()> {
-        let dev = Device::Cpu;
-        // Contiguous and as the conv backward hands it over (a permuted OHWI weight), with an
-        // offset, f32 and f16.
-        let ohwi = Tensor::randn(0f32, 1.0, (1, 19, 3, 3, 21), &dev)?.get(0)?;
-        let views = [
-            Tensor::randn(0f32, 1.0, (21, 19, 3, 3), &dev)?,
-            ohwi.permute((0, 3, 1, 2))?,
-            ohwi.permute((0, 3, 1, 2))?.narrow(1, 2, 17)?,
-        ];
-        for w in &views {
+    /// `relayout` equals candle's `composed` on every view, f32 and f16 (bit for bit: a pure
+    /// copy), and so does its gradient.
+    fn assert_relayout_is(
+        relayout: impl Fn(&Tensor) -> Result<Tensor>,
+        composed: impl Fn(&Tensor) -> Result<Tensor>,
+        views: &[Tensor],
+    ) -> Result<()> {
+        for w in views {
             for dtype in [DType::F32, DType::F16] {
                 let w = w.to_dtype(dtype)?;
-                let (a, b) = (to_flipped_ohwi(&w)?, composed(&w)?);
+                let (a, b) = (relayout(&w)?, composed(&w)?);
                 assert_eq!(a.dims(), b.dims());
                 let diff = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?;
                 assert_eq!(diff.abs()?.max_all()?.to_scalar::<f64>()?, 0.0);
             }
             let v = Var::from_tensor(&w.contiguous()?)?;
-            let up = Tensor::randn(0f32, 1.0, composed(w)?.dims(), &dev)?;
-            let ga = (to_flipped_ohwi(v.as_tensor())? * &up)?
-                .sum_all()?
-                .backward()?;
+            let up = Tensor::randn(0f32, 1.0, composed(w)?.dims(), w.device())?;
+            let ga = (relayout(v.as_tensor())? * &up)?.sum_all()?.backward()?;
             let gb = (composed(v.as_tensor())? * &up)?.sum_all()?.backward()?;
             let (ga, gb) = (ga.get(&v).expect("grad"), gb.get(&v).expect("grad"));
             assert_eq!((ga - gb)?.abs()?.max_all()?.to_scalar::<f32>()?, 0.0);
@@ -179,9 +165,30 @@ mod tests {
         Ok(())
     }
 
+    #[test]
+    fn the_flipped_relayout_is_candles_composition_and_so_is_its_gradient() -> Result<()> {
+        let dev = Device::Cpu;
+        // Contiguous and as the conv backward hands it over (a permuted OHWI weight), with an
+        // offset.
+        let ohwi = Tensor::randn(0f32, 1.0, (1, 19, 3, 3, 21), &dev)?.get(0)?;
+        let views = [
+            Tensor::randn(0f32, 1.0, (21, 19, 3, 3), &dev)?,
+            ohwi.permute((0, 3, 1, 2))?,
+            ohwi.permute((0, 3, 1, 2))?.narrow(1, 2, 17)?,
+        ];
+        // `flip` + `permute` + `contiguous` with candle's ops.
+        let composed = |w: &Tensor| {
+            w.contiguous()?
+                .flip(&[2, 3])?
+                .permute((1, 2, 3, 0))?
+                .contiguous()
+        };
+        assert_relayout_is(to_flipped_ohwi, composed, &views)
+    }
+
     /// `to_ohwi` of a contiguous weight and of the permuted views a conv backward hands over
     /// (with an offset, and large enough for the strided copy's far-stride block), both
-    /// layouts, f32 and f16: candle's `permute` + `contiguous`, and so is the gradient.
+    /// layouts: candle's `permute` + `contiguous`.
     #[test]
     fn the_relayout_of_any_view_is_candles_permute_and_so_is_its_gradient() -> Result<()> {
         let dev = Device::Cpu;
@@ -197,23 +204,7 @@ mod tests {
                 WeightLayout::Conv => w.permute((0, 2, 3, 1))?.contiguous(),
                 WeightLayout::Transposed => w.permute((1, 2, 3, 0))?.contiguous(),
             };
-            for w in &views {
-                for dtype in [DType::F32, DType::F16] {
-                    let w = w.to_dtype(dtype)?;
-                    let (a, b) = (to_ohwi(&w, layout)?, composed(&w)?);
-                    assert_eq!(a.dims(), b.dims());
-                    let diff = (a.to_dtype(DType::F64)? - b.to_dtype(DType::F64)?)?;
-                    assert_eq!(diff.abs()?.max_all()?.to_scalar::<f64>()?, 0.0);
-                }
-                let v = Var::from_tensor(&w.contiguous()?)?;
-                let up = Tensor::randn(0f32, 1.0, composed(w)?.dims(), &dev)?;
-                let ga = (to_ohwi(v.as_tensor(), layout)? * &up)?
-                    .sum_all()?
-                    .backward()?;
-                let gb = (composed(v.as_tensor())? * &up)?.sum_all()?.backward()?;
-                let (ga, gb) = (ga.get(&v).expect("grad"), gb.get(&v).expect("grad"));
-                assert_eq!((ga - gb)?.abs()?.max_all()?.to_scalar::<f32>()?, 0.0);
-            }
+            assert_relayout_is(|w| to_ohwi(w, layout), composed, &views)?;
         }
         Ok(())
     }
