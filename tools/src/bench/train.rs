@@ -244,8 +244,8 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
     Ok(())
 }
 
-/// The prepared model's eval forward over the training frame (built from the variables'
-/// values when the benchmark starts: the cost does not depend on them).
+/// The prepared model's eval forward over the training frame (a snapshot of the variables
+/// before the timed rounds: the cost does not depend on their values).
 struct InferenceForward {
     model: DepthPrompting,
     mb: dprompt_tools::finetune::batch::MicroBatch,
