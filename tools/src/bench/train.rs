@@ -231,14 +231,14 @@ pub fn run(args: &BenchArgs, report: &mut Report) -> Result<()> {
             forward,
             Unit::Seconds,
         );
+        let rounds = ratios.len();
         println!(
             "  inference forward (prepared)  {forward:>8.3} s{note}   step / forward {:.2}x",
-            median(ratios.clone())
+            median(ratios)
         );
         println!(
-            "  (each of the {} rounds times one step, then the second of two forwards; the ratio \
-             is the median of the rounds' ratios)",
-            ratios.len()
+            "  (each of the {rounds} rounds times one step, then the second of two forwards; the \
+             ratio is the median of the rounds' ratios)"
         );
     }
     Ok(())

@@ -38,16 +38,15 @@ impl candle_core::CustomOp1 for ToOhwi {
             true => None,
             false => {
                 let st = l.stride();
-                let signed = |i: usize| isize::try_from(st[i]).map_err(candle_core::Error::wrap);
                 let (s_out, s_in) = match self.0 {
-                    WeightLayout::Conv => (signed(0)?, signed(1)?),
-                    WeightLayout::Transposed => (signed(1)?, signed(0)?),
+                    WeightLayout::Conv => (st[0], st[1]),
+                    WeightLayout::Transposed => (st[1], st[0]),
                 };
-                Some(View4 {
-                    dims: [cout, kh, kw, cin],
-                    strides: [s_out, signed(2)?, signed(3)?, s_in],
-                    offset: l.start_offset(),
-                })
+                let strides = [s_out, st[2], st[3], s_in];
+                match View4::of(&[cout, kh, kw, cin], &strides, l.start_offset()) {
+                    Some(v) => Some(v),
+                    None => candle_core::bail!("weight relayout: strides {st:?} out of range"),
+                }
             }
         };
         fn relaid<T: Copy + Default + Send + Sync>(
