@@ -2,7 +2,7 @@
 //! add, one rayon task per block of elements; and the task sizing that the row kernels of
 //! `kernels::norms` and `kernels::attention::softmax` share.
 
-use crate::kernels::float::{CandleScalar, Float};
+use crate::kernels::float::Float;
 use crate::kernels::simd::multiversion;
 use rayon::prelude::*;
 
@@ -48,29 +48,38 @@ pub(crate) fn gelu<T: Float>(x: &[T]) -> Vec<T> {
     out
 }
 
+multiversion! {
+    #[simd(avx2)]
+    /// `out = grad * gelu'(x)` elementwise (see [`gelu_backward`]).
+    fn gelu_backward_slice<T: Float>(out: &mut [T], x: &[T], grad: &[T]) {
+        let zero = T::zero();
+        let one = T::one();
+        let half = T::from_f64(0.5);
+        let minus_half = T::from_f64(-0.5);
+        let inv_sqrt2 = T::from_f64(std::f64::consts::FRAC_1_SQRT_2);
+        let inv_sqrt_2pi =
+            T::from_f64(0.5 * std::f64::consts::FRAC_2_SQRT_PI * std::f64::consts::FRAC_1_SQRT_2);
+        for ((o, &x), &g) in out.iter_mut().zip(x).zip(grad) {
+            let erf = (x * inv_sqrt2 + zero).erf();
+            let cdf = (erf * one + one) * half + zero;
+            let pdf = ((x * x) * minus_half + zero).exp() * inv_sqrt_2pi + zero;
+            *o = g * (cdf + x * pdf);
+        }
+    }
+}
+
 /// `grad * gelu'(x)` with `gelu'(x) = Phi(x) + x * phi(x)`, in one parallel pass that repeats,
 /// per element, the rounding of each candle op the formula was written with (`affine` as
-/// `v * mul + add`, `sqr` as `v * v`; no fused multiply-add), so that the values are the
-/// op-by-op formula's bit for bit: eleven single-threaded passes and ten temporaries less.
-pub(crate) fn gelu_backward<T: CandleScalar>(x: &[T], grad: &[T]) -> Vec<T> {
-    let zero = T::zero();
-    let one = T::one();
-    let half = T::from_f64(0.5);
-    let minus_half = T::from_f64(-0.5);
-    let inv_sqrt2 = T::from_f64(std::f64::consts::FRAC_1_SQRT_2);
-    let inv_sqrt_2pi =
-        T::from_f64(0.5 * std::f64::consts::FRAC_2_SQRT_PI * std::f64::consts::FRAC_1_SQRT_2);
-    let mut out = vec![zero; x.len()];
+/// `v * mul + add`, `sqr` as `v * v`; no fused multiply-add), but with this crate's erf and
+/// exp ([`Float`]): in f64 those are candle's, so the values are the op-by-op formula's bit for
+/// bit; in f32 they are the vectorised ones the forward uses (Abramowitz & Stegun's erf,
+/// Cephes' exp), within a few 1e-7 of it. candle's f32 erf is libm's scalar `erff` (with two
+/// scalar `expf` calls inside), which made this pass 20-30x the forward's GELU.
+pub(crate) fn gelu_backward<T: Float>(x: &[T], grad: &[T]) -> Vec<T> {
+    let mut out = vec![T::zero(); x.len()];
     out.par_chunks_mut(TASK_ELEMS)
         .zip(x.par_chunks(TASK_ELEMS).zip(grad.par_chunks(TASK_ELEMS)))
-        .for_each(|(o, (x, g))| {
-            for ((o, &x), &g) in o.iter_mut().zip(x).zip(g) {
-                let erf = (x * inv_sqrt2 + zero).candle_erf();
-                let cdf = (erf * one + one) * half + zero;
-                let pdf = ((x * x) * minus_half + zero).candle_exp() * inv_sqrt_2pi + zero;
-                *o = g * (cdf + x * pdf);
-            }
-        });
+        .for_each(|(o, (x, g))| gelu_backward_slice(o, x, g));
     out
 }
 

@@ -36,12 +36,10 @@ pub(crate) trait Float: candle_core::WithDType {
 }
 
 /// candle's CPU arithmetic, for the fused backward passes that must give the values of the
-/// candle-op formulas they replace bit for bit: std's `exp`, `sqrt` and `1 / x`, libm's `erf`
-/// as candle calls it, and candle's row sum (`sum_keepdim` over the last dim), whose order
-/// (AVX lanes where the CPU has them) is candle's own.
+/// candle-op formulas they replace bit for bit: std's `sqrt` and `1 / x`, and candle's row sum
+/// (`sum_keepdim` over the last dim), whose order (AVX lanes where the CPU has them) is
+/// candle's own.
 pub(crate) trait CandleScalar: Float + candle_core::cpu::kernels::VecOps {
-    fn candle_exp(self) -> Self;
-    fn candle_erf(self) -> Self;
     fn candle_sqrt(self) -> Self;
     fn candle_recip(self) -> Self;
     /// std's `max` (candle's `relu` is `v.max(0)`).
@@ -62,12 +60,6 @@ pub(crate) trait CandleScalar: Float + candle_core::cpu::kernels::VecOps {
 }
 
 impl CandleScalar for f32 {
-    fn candle_exp(self) -> Self {
-        f32::exp(self)
-    }
-    fn candle_erf(self) -> Self {
-        candle_core::cpu::erf::erf_f32(self)
-    }
     fn candle_sqrt(self) -> Self {
         f32::sqrt(self)
     }
@@ -80,12 +72,6 @@ impl CandleScalar for f32 {
 }
 
 impl CandleScalar for f64 {
-    fn candle_exp(self) -> Self {
-        f64::exp(self)
-    }
-    fn candle_erf(self) -> Self {
-        candle_core::cpu::erf::erf_f64(self)
-    }
     fn candle_sqrt(self) -> Self {
         f64::sqrt(self)
     }

@@ -3,8 +3,9 @@
 //!
 //! candle's `gelu_erf` calls libm's scalar `erff` and its backward uses `1/sqrt(2 pi)` rounded
 //! to six digits; this one vectorises the f32 erf (`kernels::float::erf_f32`) and
-//! differentiates with the exact constants ([`gelu_backward_reference`], run as one parallel
-//! pass with the same roundings: `kernels::elementwise::gelu_backward`).
+//! differentiates with the exact constants ([`gelu_backward_reference`]'s formula, run as one
+//! parallel pass with the same roundings and, in f32, the forward's vectorised erf and exp:
+//! `kernels::elementwise::gelu_backward`).
 
 use candle_core::backend::BackendStorage;
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Storage, Tensor};
@@ -83,8 +84,8 @@ impl CustomOp1 for GeluOp {
         Ok((out, l.shape().clone()))
     }
 
-    /// `d/dx = Phi(x) + x * phi(x)`: [`gelu_backward_reference`]'s values, on the CPU in one
-    /// pass (`kernels::elementwise::gelu_backward`).
+    /// `d/dx = Phi(x) + x * phi(x)`: [`gelu_backward_reference`]'s formula, on the CPU in one
+    /// pass (`kernels::elementwise::gelu_backward`: its values in f64, within a few 1e-7 in f32).
     fn bwd(&self, x: &Tensor, _y: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         if x.dims() != grad.dims() {
             bail!("gelu: gradient {:?} for input {:?}", grad.dims(), x.dims());
@@ -155,11 +156,12 @@ mod tests {
         Ok(())
     }
 
-    /// The one-pass backward gives the op-by-op formula's values, in f32 and f64, for a
-    /// contiguous and a transposed upstream gradient (NaN, infinities, zeros of both signs,
-    /// huge and tiny values included).
+    /// The one-pass backward gives the op-by-op formula's values: in f64 bit for bit (the same
+    /// erf and exp), in f32 within the vectorised erf's and exp's error (a few 1e-7 of the
+    /// gradient's scale), for a contiguous and a transposed upstream gradient (NaN,
+    /// infinities, zeros of both signs, huge and tiny values included).
     #[test]
-    fn gelu_backward_is_the_candle_formula_bit_for_bit() -> Result<()> {
+    fn gelu_backward_is_the_candle_formula() -> Result<()> {
         let dev = Device::Cpu;
         let special = [
             0.0f64,
@@ -194,14 +196,18 @@ mod tests {
                     fast.to_dtype(DType::F64)?.to_vec1::<f64>()?,
                     want.to_dtype(DType::F64)?.to_vec1::<f64>()?,
                 );
-                // Equal as values (candle's gradient sum `0 + g` makes a -0 a +0), NaN where
-                // the formula gives NaN.
-                assert!(
-                    fast.iter()
-                        .zip(&want)
-                        .all(|(a, b)| a == b || (a.is_nan() && b.is_nan())),
-                    "{dtype:?}"
-                );
+                let gs = g.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+                // f64: equal as values (candle's gradient sum `0 + g` makes a -0 a +0); f32:
+                // |erf| and |x phi(x)| errors of about 2e-7 and 1e-7, times |g|. NaN where the
+                // formula gives NaN.
+                let tol = match dtype {
+                    DType::F64 => 0.0,
+                    _ => 4e-7,
+                };
+                for ((a, b), g) in fast.iter().zip(&want).zip(&gs) {
+                    let ok = (a - b).abs() <= tol * g.abs() || (a.is_nan() && b.is_nan());
+                    assert!(ok, "{dtype:?}: {a} vs {b} (upstream {g})");
+                }
             }
         }
         Ok(())
