@@ -3,6 +3,7 @@
 //! normalisation with the activation fused, and its backward, one rayon task per channel.
 
 use crate::kernels::float::Float;
+use crate::kernels::simd::multiversion;
 use crate::nn::activation::Activation;
 use rayon::prelude::*;
 
@@ -49,9 +50,24 @@ pub(crate) fn channel_stats<T: Float>(x: &[T], d: Dims) -> Vec<(f64, f64)> {
 pub(crate) fn forward<T: Float>(
     x: &[T],
     d: Dims,
+    stats: (&[f64], &[f64]),
+    affine: (&[T], &[T]),
+    act: Option<Activation>,
+) -> Vec<T> {
+    match act {
+        None => forward_as(x, d, stats, affine, Identity),
+        Some(Activation::Relu) => forward_as(x, d, stats, affine, Relu),
+        Some(Activation::LeakyRelu(s)) => forward_as(x, d, stats, affine, Leaky(T::from_f64(s))),
+        Some(Activation::Sigmoid) => forward_as(x, d, stats, affine, Sigmoid),
+    }
+}
+
+fn forward_as<T: Float, A: Fused<T>>(
+    x: &[T],
+    d: Dims,
     (mean, rstd): (&[f64], &[f64]),
     (gamma, beta): (&[T], &[T]),
-    act: Option<Activation>,
+    act: A,
 ) -> Vec<T> {
     let mut out = vec![T::zero(); x.len()];
     let p = d.plane;
@@ -61,38 +77,90 @@ pub(crate) fn forward<T: Float>(
         .for_each(|(i, (o, x))| {
             let c = i % d.channels;
             let (m, r) = (T::from_f64(mean[c]), T::from_f64(rstd[c]));
-            for (o, &x) in o.iter_mut().zip(x) {
-                *o = activate(((x - m) * r) * gamma[c] + beta[c], act);
-            }
+            normalise_plane(o, x, [m, r, gamma[c], beta[c]], act);
         });
     out
 }
 
-fn activate<T: Float>(y: T, act: Option<Activation>) -> T {
-    match act {
-        None => y,
-        Some(Activation::Relu) => y.maximum(T::zero()),
-        Some(Activation::LeakyRelu(s)) => match y > T::zero() {
-            true => y,
-            false => y * T::from_f64(s),
-        },
-        Some(Activation::Sigmoid) => T::one() / (T::one() + (T::zero() - y).exp()),
+multiversion! {
+    #[simd(avx512, avx2)]
+    /// One plane of [`forward`]; `mrgb` = (mean, rstd, gamma, beta) of its channel.
+    fn normalise_plane<T: Float, A: Fused<T>>(o: &mut [T], x: &[T], mrgb: [T; 4], act: A) {
+        let [m, r, g, b] = mrgb;
+        for (o, &x) in o.iter_mut().zip(x) {
+            *o = act.apply(((x - m) * r) * g + b);
+        }
     }
 }
 
-/// The activation's derivative from its output `y`.
-fn derivative<T: Float>(y: T, act: Option<Activation>) -> T {
-    match act {
-        None => T::one(),
-        Some(Activation::Relu) => match y > T::zero() {
+/// The activation fused into the BatchNorm, chosen once per call: a `match` per element kept
+/// the passes scalar (an indirect jump in every iteration), 10 ns per value in the backward.
+trait Fused<T: Float>: Copy + Send + Sync {
+    fn apply(self, y: T) -> T;
+    /// The derivative, from the output `y`.
+    fn derivative(self, y: T) -> T;
+}
+
+#[derive(Clone, Copy)]
+struct Identity;
+#[derive(Clone, Copy)]
+struct Relu;
+/// The negative slope, in `T`.
+#[derive(Clone, Copy)]
+struct Leaky<T>(T);
+#[derive(Clone, Copy)]
+struct Sigmoid;
+
+impl<T: Float> Fused<T> for Identity {
+    #[inline(always)]
+    fn apply(self, y: T) -> T {
+        y
+    }
+    #[inline(always)]
+    fn derivative(self, _y: T) -> T {
+        T::one()
+    }
+}
+
+impl<T: Float> Fused<T> for Relu {
+    #[inline(always)]
+    fn apply(self, y: T) -> T {
+        y.maximum(T::zero())
+    }
+    #[inline(always)]
+    fn derivative(self, y: T) -> T {
+        match y > T::zero() {
             true => T::one(),
             false => T::zero(),
-        },
-        Some(Activation::LeakyRelu(s)) => match y > T::zero() {
+        }
+    }
+}
+
+impl<T: Float> Fused<T> for Leaky<T> {
+    #[inline(always)]
+    fn apply(self, y: T) -> T {
+        match y > T::zero() {
+            true => y,
+            false => y * self.0,
+        }
+    }
+    #[inline(always)]
+    fn derivative(self, y: T) -> T {
+        match y > T::zero() {
             true => T::one(),
-            false => T::from_f64(s),
-        },
-        Some(Activation::Sigmoid) => y * (T::one() - y),
+            false => self.0,
+        }
+    }
+}
+
+impl<T: Float> Fused<T> for Sigmoid {
+    #[inline(always)]
+    fn apply(self, y: T) -> T {
+        T::one() / (T::one() + (T::zero() - y).exp())
+    }
+    #[inline(always)]
+    fn derivative(self, y: T) -> T {
+        y * (T::one() - y)
     }
 }
 
@@ -126,6 +194,20 @@ pub(crate) fn backward<T: Float>(
     s: &Saved<T>,
     want: Wanted,
 ) -> (Option<Vec<T>>, Vec<f64>, Vec<f64>) {
+    match s.act {
+        None => backward_as(g, s, want, Identity),
+        Some(Activation::Relu) => backward_as(g, s, want, Relu),
+        Some(Activation::LeakyRelu(slope)) => backward_as(g, s, want, Leaky(T::from_f64(slope))),
+        Some(Activation::Sigmoid) => backward_as(g, s, want, Sigmoid),
+    }
+}
+
+fn backward_as<T: Float, A: Fused<T>>(
+    g: &[T],
+    s: &Saved<T>,
+    want: Wanted,
+    act: A,
+) -> (Option<Vec<T>>, Vec<f64>, Vec<f64>) {
     let Saved {
         x,
         y,
@@ -133,25 +215,18 @@ pub(crate) fn backward<T: Float>(
         mean,
         rstd,
         gamma,
-        act,
+        ..
     } = *s;
     let n = d.per_channel().max(1) as f64;
-    let pre = |gv: T, yv: T| (gv * derivative(yv, act)).to_f64();
-    // Per channel: (sum h, sum h xhat).
+    // Per channel: (sum h, sum h xhat), each a sum in element order.
     let sums: Vec<(f64, f64)> = (0..d.channels)
         .into_par_iter()
         .map(|c| {
-            let (m, r) = (mean[c], rstd[c]);
-            let mut sh = 0.0;
-            let mut shx = 0.0;
+            let mut acc = [0.0, 0.0];
             for ((g, x), y) in d.planes(g, c).zip(d.planes(x, c)).zip(d.planes(y, c)) {
-                for ((&gv, &xv), &yv) in g.iter().zip(x).zip(y) {
-                    let h = pre(gv, yv);
-                    sh += h;
-                    shx += h * (xv.to_f64() - m) * r;
-                }
+                plane_sums(g, x, y, [mean[c], rstd[c]], act, &mut acc);
             }
-            (sh, shx)
+            (acc[0], acc[1])
         })
         .collect();
     let dx = want.x.then(|| {
@@ -162,13 +237,9 @@ pub(crate) fn backward<T: Float>(
             .enumerate()
             .for_each(|(i, (o, ((g, x), y)))| {
                 let c = i % d.channels;
-                let (m, r) = (mean[c], rstd[c]);
                 let (sh, shx) = sums[c];
-                let k = gamma[c].to_f64() * r;
-                for (((o, &gv), &xv), &yv) in o.iter_mut().zip(g).zip(x).zip(y) {
-                    let xhat = (xv.to_f64() - m) * r;
-                    *o = T::from_f64(k * (pre(gv, yv) - (sh + xhat * shx) / n));
-                }
+                let k = gamma[c].to_f64() * rstd[c];
+                plane_dx(o, [g, x, y], [mean[c], rstd[c], sh, shx, k, n], act);
             });
         dx
     });
@@ -181,4 +252,40 @@ pub(crate) fn backward<T: Float>(
         false => Vec::new(),
     };
     (dx, dgamma, dbeta)
+}
+
+/// `h`, the gradient before the activation, in f64.
+#[inline(always)]
+fn pre_activation<T: Float, A: Fused<T>>(g: T, y: T, act: A) -> f64 {
+    (g * act.derivative(y)).to_f64()
+}
+
+multiversion! {
+    #[simd(avx512, avx2)]
+    /// Adds one plane's `sum h` and `sum h xhat` to `acc` (`mr` = the channel's mean, rstd).
+    /// Two chains of dependent adds: they stay scalar, in element order.
+    fn plane_sums<T: Float, A: Fused<T>>(g: &[T], x: &[T], y: &[T], mr: [f64; 2], act: A, acc: &mut [f64; 2]) {
+        let [m, r] = mr;
+        let [mut sh, mut shx] = *acc;
+        for ((&gv, &xv), &yv) in g.iter().zip(x).zip(y) {
+            let h = pre_activation(gv, yv, act);
+            sh += h;
+            shx += h * (xv.to_f64() - m) * r;
+        }
+        *acc = [sh, shx];
+    }
+}
+
+multiversion! {
+    #[simd(avx512, avx2)]
+    /// One plane of `dx = k (h - (sum h + xhat sum h xhat) / n)`, `k = gamma rstd`; `c` = the
+    /// channel's (mean, rstd, sum h, sum h xhat, k, n).
+    fn plane_dx<T: Float, A: Fused<T>>(o: &mut [T], gxy: [&[T]; 3], c: [f64; 6], act: A) {
+        let [g, x, y] = gxy;
+        let [m, r, sh, shx, k, n] = c;
+        for (((o, &gv), &xv), &yv) in o.iter_mut().zip(g).zip(x).zip(y) {
+            let xhat = (xv.to_f64() - m) * r;
+            *o = T::from_f64(k * (pre_activation(gv, yv, act) - (sh + xhat * shx) / n));
+        }
+    }
 }
