@@ -21,29 +21,78 @@ impl Dims {
         self.batch * self.plane
     }
 
-    /// The planes of channel `c`, one per sample.
-    fn planes<'a, T>(&self, x: &'a [T], c: usize) -> impl Iterator<Item = &'a [T]> {
-        let (cs, p) = (self.channels * self.plane, self.plane);
-        (0..self.batch).map(move |b| &x[b * cs + c * p..b * cs + (c + 1) * p])
+    /// The plane of channel `c` of sample `b`.
+    fn plane_of<'a, T>(&self, x: &'a [T], b: usize, c: usize) -> &'a [T] {
+        let start = (b * self.channels + c) * self.plane;
+        &x[start..start + self.plane]
     }
 }
 
-/// Per-channel mean and biased variance (f64).
+/// Channels whose per-channel sums one task runs side by side. Each sum is a chain of
+/// dependent f64 adds, kept in element order (so the values do not depend on it); one chain
+/// alone waits on each add's latency, several of different channels overlap.
+const CHAINED: usize = 4;
+
+/// The channels of task `t` of the [`CHAINED`]-channel tasks: `CHAINED` indices, the last real
+/// channel repeated where the channels run out (its sums computed again, then dropped).
+fn chained_channels(t: usize, channels: usize) -> ([usize; CHAINED], usize) {
+    let first = t * CHAINED;
+    let real = (channels - first).min(CHAINED);
+    (std::array::from_fn(|k| first + k.min(real - 1)), real)
+}
+
+/// Per-channel mean and biased variance (f64): two passes, each channel's sum in element
+/// order from -0 (as `Iterator::sum`).
 pub(crate) fn channel_stats<T: Float>(x: &[T], d: Dims) -> Vec<(f64, f64)> {
     let n = d.per_channel().max(1) as f64;
-    (0..d.channels)
+    let tasks: Vec<Vec<(f64, f64)>> = (0..d.channels.div_ceil(CHAINED))
         .into_par_iter()
-        .map(|c| {
-            let mean = d.planes(x, c).flatten().map(|v| v.to_f64()).sum::<f64>() / n;
-            let var = d
-                .planes(x, c)
-                .flatten()
-                .map(|v| (v.to_f64() - mean).powi(2))
-                .sum::<f64>()
-                / n;
-            (mean, var)
+        .map(|t| {
+            let (cs, real) = chained_channels(t, d.channels);
+            let mut sums = [-0.0; CHAINED];
+            for b in 0..d.batch {
+                add_plane_sums(
+                    cs.map(|c| d.plane_of(x, b, c)),
+                    [0.0; CHAINED],
+                    false,
+                    &mut sums,
+                );
+            }
+            let mean = sums.map(|s| s / n);
+            let mut sq = [-0.0; CHAINED];
+            for b in 0..d.batch {
+                add_plane_sums(cs.map(|c| d.plane_of(x, b, c)), mean, true, &mut sq);
+            }
+            (0..real).map(|k| (mean[k], sq[k] / n)).collect()
         })
-        .collect()
+        .collect();
+    tasks.into_iter().flatten().collect()
+}
+
+multiversion! {
+    #[simd(avx512, avx2)]
+    /// `acc[k] += sum_i v_ki` over equally long planes, `v = x` or, with `squared`,
+    /// `(x - mean[k])^2`.
+    fn add_plane_sums<T: Float>(planes: [&[T]; CHAINED], mean: [f64; CHAINED], squared: bool, acc: &mut [f64; CHAINED]) {
+        let len = planes[0].len();
+        let planes = planes.map(|p| &p[..len]);
+        match squared {
+            false => {
+                for i in 0..len {
+                    for k in 0..CHAINED {
+                        acc[k] += planes[k][i].to_f64();
+                    }
+                }
+            }
+            true => {
+                for i in 0..len {
+                    for k in 0..CHAINED {
+                        acc[k] += (planes[k][i].to_f64() - mean[k]).powi(2);
+                    }
+                }
+            }
+        }
+    }
 }
 
 /// `act((x - mean) * rstd * gamma + beta)` with the per-channel `mean`, `rstd`.
@@ -219,16 +268,20 @@ fn backward_as<T: Float, A: Fused<T>>(
     } = *s;
     let n = d.per_channel().max(1) as f64;
     // Per channel: (sum h, sum h xhat), each a sum in element order.
-    let sums: Vec<(f64, f64)> = (0..d.channels)
+    let tasks: Vec<Vec<(f64, f64)>> = (0..d.channels.div_ceil(CHAINED))
         .into_par_iter()
-        .map(|c| {
-            let mut acc = [0.0, 0.0];
-            for ((g, x), y) in d.planes(g, c).zip(d.planes(x, c)).zip(d.planes(y, c)) {
-                plane_sums(g, x, y, [mean[c], rstd[c]], act, &mut acc);
+        .map(|t| {
+            let (cs, real) = chained_channels(t, d.channels);
+            let mut acc = [[0.0, 0.0]; CHAINED];
+            let mr = cs.map(|c| [mean[c], rstd[c]]);
+            for b in 0..d.batch {
+                let gxy = [g, x, y].map(|v| cs.map(|c| d.plane_of(v, b, c)));
+                add_gradient_sums(gxy, mr, act, &mut acc);
             }
-            (acc[0], acc[1])
+            acc[..real].iter().map(|a| (a[0], a[1])).collect()
         })
         .collect();
+    let sums: Vec<(f64, f64)> = tasks.into_iter().flatten().collect();
     let dx = want.x.then(|| {
         let mut dx = vec![T::zero(); x.len()];
         let p = d.plane.max(1);
@@ -262,17 +315,19 @@ fn pre_activation<T: Float, A: Fused<T>>(g: T, y: T, act: A) -> f64 {
 
 multiversion! {
     #[simd(avx512, avx2)]
-    /// Adds one plane's `sum h` and `sum h xhat` to `acc` (`mr` = the channel's mean, rstd).
-    /// Two chains of dependent adds: they stay scalar, in element order.
-    fn plane_sums<T: Float, A: Fused<T>>(g: &[T], x: &[T], y: &[T], mr: [f64; 2], act: A, acc: &mut [f64; 2]) {
-        let [m, r] = mr;
-        let [mut sh, mut shx] = *acc;
-        for ((&gv, &xv), &yv) in g.iter().zip(x).zip(y) {
-            let h = pre_activation(gv, yv, act);
-            sh += h;
-            shx += h * (xv.to_f64() - m) * r;
+    /// Adds `sum h` and `sum h xhat` of equally long planes (`gxy[0..3][k]`: g, x, y of channel
+    /// `k`, `mr[k]` its mean and rstd) to `acc[k]`, each in element order.
+    fn add_gradient_sums<T: Float, A: Fused<T>>(gxy: [[&[T]; CHAINED]; 3], mr: [[f64; 2]; CHAINED], act: A, acc: &mut [[f64; 2]; CHAINED]) {
+        let len = gxy[0][0].len();
+        let [g, x, y] = gxy.map(|planes| planes.map(|p| &p[..len]));
+        for i in 0..len {
+            for k in 0..CHAINED {
+                let [m, r] = mr[k];
+                let h = pre_activation(g[k][i], y[k][i], act);
+                acc[k][0] += h;
+                acc[k][1] += h * (x[k][i].to_f64() - m) * r;
+            }
         }
-        *acc = [sh, shx];
     }
 }
 
