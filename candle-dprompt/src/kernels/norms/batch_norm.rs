@@ -1,6 +1,7 @@
 //! The train-mode BatchNorm kernels (`ops::batch_norm`): per-channel batch statistics of a
 //! `(B, C, H, W)` map in f64 (two passes: mean, then centred variance, as PyTorch), the
-//! normalisation with the activation fused, and its backward, one rayon task per channel.
+//! normalisation with the activation fused, and its backward. The per-channel sums run one
+//! rayon task per [`CHAINED`] channels, the elementwise passes one per plane.
 
 use crate::kernels::float::Float;
 use crate::kernels::simd::multiversion;
