@@ -31,6 +31,8 @@
 //!   (`rows`, and the loops of `step`, `forward` and `backward` around the stencils) is
 //!   form 1.
 //! - `bilinear`, `norms::l1`, `linear`'s transpose: form 1, and no SIMD builds.
+//! - `norms::batch_norm` and `adam` (form 1; sums in f64, each one chain in element order):
+//!   bit-identical at every level.
 //!
 //! # Layout
 //!
@@ -44,7 +46,9 @@
 //! - [`strided_copy`]: a strided (permuted, flipped) view of up to four axes into C order,
 //!   reading whole cache lines (weight relayouts, `ops::c_order`).
 //! - [`sums`]: the backward passes' bias-gradient sums, in candle's order.
+//! - [`adam`]: the optimizer's update of one parameter in one pass (`tuning::adam`).
 
+pub(crate) mod adam;
 pub(crate) mod attention;
 pub(crate) mod bilinear;
 pub(crate) mod conv;

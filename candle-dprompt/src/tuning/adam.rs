@@ -19,6 +19,7 @@ use candle_core::{Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 use super::{Result, TuningError};
+use crate::kernels::adam as adam_kernel;
 
 /// Adam's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -229,22 +230,17 @@ impl Adam {
                 )));
             }
             let g = g.to_dtype(theta.dtype())?;
-            let g = if self.cfg.weight_decay != 0.0 {
-                g.add(&theta.affine(self.cfg.weight_decay, 0.0)?)?
-            } else {
-                g
-            };
             p.step += 1;
-            // torch: exp_avg.lerp_(grad, 1 - beta1); exp_avg_sq.mul_(beta2).addcmul_(g, g, 1 - beta2)
-            let m = p.m.add(&g.sub(&p.m)?.affine(1.0 - b1, 0.0)?)?;
-            let v = p.v.affine(b2, 0.0)?.add(&g.sqr()?.affine(1.0 - b2, 0.0)?)?;
             let t = p.step as i32;
             let bc1 = 1.0 - b1.powi(t);
             let bc2_sqrt = (1.0 - b2.powi(t)).sqrt();
             let step_size = lr / bc1;
-            let denom = v.sqrt()?.affine(1.0 / bc2_sqrt, self.cfg.eps)?;
-            let upd = m.div(&denom)?.affine(step_size, 0.0)?;
-            let new = theta.sub(&upd)?;
+            let consts = ((b1, b2), (1.0 / bc2_sqrt, self.cfg.eps, step_size));
+            let wd = self.cfg.weight_decay;
+            let (new, m, v) = match fused_update(theta, &g, (&p.m, &p.v), consts, wd)? {
+                Some(updated) => updated,
+                None => formula_update(theta, &g, (&p.m, &p.v), consts, wd)?,
+            };
             p.var.set(&new.detach())?;
             p.m = m.detach();
             p.v = v.detach();
@@ -253,9 +249,138 @@ impl Adam {
     }
 }
 
+/// The constants of one step: `(beta1, beta2)` and `(1 / sqrt(1 - beta2^t), eps, lr / (1 -
+/// beta1^t))`.
+type StepConstants = ((f64, f64), (f64, f64, f64));
+
+/// The update of [`Adam::step`] with candle's ops (any dtype, any device): the new parameter
+/// and moments.
+fn formula_update(
+    theta: &Tensor,
+    g: &Tensor,
+    (m, v): (&Tensor, &Tensor),
+    ((b1, b2), (inv_bias2, eps, step_size)): StepConstants,
+    weight_decay: f64,
+) -> Result<(Tensor, Tensor, Tensor)> {
+    let g = if weight_decay != 0.0 {
+        g.add(&theta.affine(weight_decay, 0.0)?)?
+    } else {
+        g.clone()
+    };
+    // torch: exp_avg.lerp_(grad, 1 - beta1); exp_avg_sq.mul_(beta2).addcmul_(g, g, 1 - beta2)
+    let m = m.add(&g.sub(m)?.affine(1.0 - b1, 0.0)?)?;
+    let v = v.affine(b2, 0.0)?.add(&g.sqr()?.affine(1.0 - b2, 0.0)?)?;
+    let denom = v.sqrt()?.affine(inv_bias2, eps)?;
+    let upd = m.div(&denom)?.affine(step_size, 0.0)?;
+    Ok((theta.sub(&upd)?, m, v))
+}
+
+/// The update of [`Adam::step`] as one parallel pass (`kernels::adam`: the formula's values
+/// bit for bit) for contiguous f32 or f64 CPU tensors: the new parameter and moments; `None`
+/// for anything else, which the formula's candle ops then run.
+fn fused_update(
+    theta: &Tensor,
+    g: &Tensor,
+    (m, v): (&Tensor, &Tensor),
+    consts: StepConstants,
+    weight_decay: f64,
+) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+    use candle_core::{CpuStorage, Storage};
+    fn run<T: crate::kernels::float::CandleScalar>(
+        [theta, g, m, v]: [&[T]; 4],
+        (betas, rest): StepConstants,
+        weight_decay: f64,
+    ) -> [Vec<T>; 3] {
+        let k = adam_kernel::AdamStep::new(betas, rest, weight_decay);
+        let (theta, m, v) = adam_kernel::update(theta, g, (m, v), k);
+        [theta, m, v]
+    }
+    let (shape, dev) = (theta.shape().clone(), theta.device().clone());
+    let guards = [theta, g, m, v].map(|t| t.storage_and_layout());
+    let Some(r) = guards
+        .iter()
+        .map(|(_, l)| l.contiguous_offsets())
+        .collect::<Option<Vec<_>>>()
+    else {
+        return Ok(None);
+    };
+    let updated = match [&*guards[0].0, &*guards[1].0, &*guards[2].0, &*guards[3].0] {
+        [Storage::Cpu(CpuStorage::F32(a)), Storage::Cpu(CpuStorage::F32(b)), Storage::Cpu(CpuStorage::F32(c)), Storage::Cpu(CpuStorage::F32(d))] =>
+        {
+            let parts = [
+                &a[r[0].0..r[0].1],
+                &b[r[1].0..r[1].1],
+                &c[r[2].0..r[2].1],
+                &d[r[3].0..r[3].1],
+            ];
+            run(parts, consts, weight_decay).map(|x| Tensor::from_vec(x, shape.clone(), &dev))
+        }
+        [Storage::Cpu(CpuStorage::F64(a)), Storage::Cpu(CpuStorage::F64(b)), Storage::Cpu(CpuStorage::F64(c)), Storage::Cpu(CpuStorage::F64(d))] =>
+        {
+            let parts = [
+                &a[r[0].0..r[0].1],
+                &b[r[1].0..r[1].1],
+                &c[r[2].0..r[2].1],
+                &d[r[3].0..r[3].1],
+            ];
+            run(parts, consts, weight_decay).map(|x| Tensor::from_vec(x, shape.clone(), &dev))
+        }
+        _ => return Ok(None),
+    };
+    drop(guards);
+    let [theta, m, v] = updated;
+    Ok(Some((theta?, m?, v?)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The one-pass update gives the formula's parameter and moments bit for bit, f32 and
+    /// f64, with and without weight decay, over several steps (a length that is not a
+    /// multiple of the pass's chunks).
+    #[test]
+    fn the_fused_update_is_the_formula_bit_for_bit() -> candle_core::Result<()> {
+        use candle_core::{DType, Device};
+        let dev = Device::Cpu;
+        let n = 40_003;
+        for dtype in [DType::F32, DType::F64] {
+            for wd in [0.0, 0.01] {
+                let mut theta = Tensor::randn(0f64, 1.0, n, &dev)?.to_dtype(dtype)?;
+                let mut m = theta.zeros_like()?;
+                let mut v = theta.zeros_like()?;
+                for t in 1..=3i32 {
+                    let g = Tensor::randn(0f64, 0.1, n, &dev)?.to_dtype(dtype)?;
+                    let (b1, b2, lr) = (0.9f64, 0.999f64, 2e-3);
+                    let consts = (
+                        (b1, b2),
+                        (
+                            1.0 / (1.0 - b2.powi(t)).sqrt(),
+                            1e-8,
+                            lr / (1.0 - b1.powi(t)),
+                        ),
+                    );
+                    let fused = fused_update(&theta, &g, (&m, &v), consts, wd)
+                        .expect("fused")
+                        .expect("a CPU f32 / f64 update");
+                    let want = formula_update(&theta, &g, (&m, &v), consts, wd).expect("formula");
+                    let bits = |x: &Tensor| -> candle_core::Result<Vec<u64>> {
+                        let x = x.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+                        Ok(x.iter().map(|v| v.to_bits()).collect())
+                    };
+                    for (a, b) in [
+                        (&fused.0, &want.0),
+                        (&fused.1, &want.1),
+                        (&fused.2, &want.2),
+                    ] {
+                        assert_eq!(bits(a)?, bits(b)?, "{dtype:?} wd {wd} step {t}");
+                    }
+                    (theta, m, v) = want;
+                }
+            }
+        }
+        Ok(())
+    }
 
     #[test]
     fn reference_schedule_factors() {

@@ -76,19 +76,20 @@ multiversion! {
     /// `(x - mean[k])^2`.
     fn add_plane_sums<T: Float>(planes: [&[T]; CHAINED], mean: [f64; CHAINED], squared: bool, acc: &mut [f64; CHAINED]) {
         let len = planes[0].len();
-        let planes = planes.map(|p| &p[..len]);
+        let [p0, p1, p2, p3] = planes.map(|p| &p[..len]);
+        let values = p0.iter().zip(p1).zip(p2).zip(p3);
         match squared {
             false => {
-                for i in 0..len {
-                    for k in 0..CHAINED {
-                        acc[k] += planes[k][i].to_f64();
+                for (((&a, &b), &c), &d) in values {
+                    for (s, v) in acc.iter_mut().zip([a, b, c, d]) {
+                        *s += v.to_f64();
                     }
                 }
             }
             true => {
-                for i in 0..len {
-                    for k in 0..CHAINED {
-                        acc[k] += (planes[k][i].to_f64() - mean[k]).powi(2);
+                for (((&a, &b), &c), &d) in values {
+                    for ((s, v), m) in acc.iter_mut().zip([a, b, c, d]).zip(mean) {
+                        *s += (v.to_f64() - m).powi(2);
                     }
                 }
             }
