@@ -285,15 +285,18 @@ fn fused_update(
     consts: StepConstants,
     weight_decay: f64,
 ) -> Result<Option<(Tensor, Tensor, Tensor)>> {
-    use candle_core::{CpuStorage, Storage};
+    use candle_core::{CpuStorage, Device, Shape, Storage};
+    /// The update of the contiguous ranges `r` of `data` (theta, g, m, v) as tensors.
     fn run<T: crate::kernels::float::CandleScalar>(
-        [theta, g, m, v]: [&[T]; 4],
-        (betas, rest): StepConstants,
-        weight_decay: f64,
-    ) -> [Vec<T>; 3] {
-        let k = adam_kernel::AdamStep::new(betas, rest, weight_decay);
+        data: [&[T]; 4],
+        r: &[(usize, usize)],
+        (consts, weight_decay): (StepConstants, f64),
+        (shape, dev): (&Shape, &Device),
+    ) -> [candle_core::Result<Tensor>; 3] {
+        let [theta, g, m, v]: [&[T]; 4] = std::array::from_fn(|i| &data[i][r[i].0..r[i].1]);
+        let k = adam_kernel::AdamStep::new(consts.0, consts.1, weight_decay);
         let (theta, m, v) = adam_kernel::update(theta, g, (m, v), k);
-        [theta, m, v]
+        [theta, m, v].map(|x| Tensor::from_vec(x, shape.clone(), dev))
     }
     let (shape, dev) = (theta.shape().clone(), theta.device().clone());
     let guards = [theta, g, m, v].map(|t| t.storage_and_layout());
@@ -304,26 +307,14 @@ fn fused_update(
     else {
         return Ok(None);
     };
+    let step = (consts, weight_decay);
+    use CpuStorage::{F32, F64};
     let updated = match [&*guards[0].0, &*guards[1].0, &*guards[2].0, &*guards[3].0] {
-        [Storage::Cpu(CpuStorage::F32(a)), Storage::Cpu(CpuStorage::F32(b)), Storage::Cpu(CpuStorage::F32(c)), Storage::Cpu(CpuStorage::F32(d))] =>
-        {
-            let parts = [
-                &a[r[0].0..r[0].1],
-                &b[r[1].0..r[1].1],
-                &c[r[2].0..r[2].1],
-                &d[r[3].0..r[3].1],
-            ];
-            run(parts, consts, weight_decay).map(|x| Tensor::from_vec(x, shape.clone(), &dev))
+        [Storage::Cpu(F32(a)), Storage::Cpu(F32(b)), Storage::Cpu(F32(c)), Storage::Cpu(F32(d))] => {
+            run([a, b, c, d], &r, step, (&shape, &dev))
         }
-        [Storage::Cpu(CpuStorage::F64(a)), Storage::Cpu(CpuStorage::F64(b)), Storage::Cpu(CpuStorage::F64(c)), Storage::Cpu(CpuStorage::F64(d))] =>
-        {
-            let parts = [
-                &a[r[0].0..r[0].1],
-                &b[r[1].0..r[1].1],
-                &c[r[2].0..r[2].1],
-                &d[r[3].0..r[3].1],
-            ];
-            run(parts, consts, weight_decay).map(|x| Tensor::from_vec(x, shape.clone(), &dev))
+        [Storage::Cpu(F64(a)), Storage::Cpu(F64(b)), Storage::Cpu(F64(c)), Storage::Cpu(F64(d))] => {
+            run([a, b, c, d], &r, step, (&shape, &dev))
         }
         _ => return Ok(None),
     };
